@@ -1,0 +1,46 @@
+"""D3P's shared math: networks, noise schedule, the per-row DDIM step, samplers, checkpoints."""
+
+from .checkpoint import (
+    CheckpointError,
+    CheckpointIncompatibleError,
+    CheckpointMissingError,
+    CheckpointTamperedError,
+    CheckpointTruncatedError,
+    load_checkpoint,
+    read_manifest,
+    save_checkpoint,
+)
+from .diffusion import ddim_step, ddim_transition, gaussian_log_prob
+from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig, count_parameters, next_level
+from .policy import DiffusionPolicy, Normalizer, PolicySpec, parse_sampler
+from .sampling import AdaptorStrides, ChainResult, FixedSteps, sample_chain
+from .schedule import NoiseSchedule
+
+__all__ = [
+    "Adaptor",
+    "AdaptorConfig",
+    "AdaptorStrides",
+    "ChainResult",
+    "CheckpointError",
+    "CheckpointIncompatibleError",
+    "CheckpointMissingError",
+    "CheckpointTamperedError",
+    "CheckpointTruncatedError",
+    "DiffusionMLP",
+    "DiffusionPolicy",
+    "FixedSteps",
+    "NetworkConfig",
+    "NoiseSchedule",
+    "Normalizer",
+    "PolicySpec",
+    "count_parameters",
+    "ddim_step",
+    "ddim_transition",
+    "gaussian_log_prob",
+    "load_checkpoint",
+    "next_level",
+    "parse_sampler",
+    "read_manifest",
+    "sample_chain",
+    "save_checkpoint",
+]

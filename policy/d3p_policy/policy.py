@@ -1,0 +1,137 @@
+"""A diffusion policy: base network, optional adaptor, schedule and normalisation in one object.
+
+Both training (evaluation) and serving go through ``DiffusionPolicy.act``-level functions here, so
+the served policy computes exactly what was trained.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig
+from .sampling import AdaptorStrides, ChainResult, FixedSteps, StrideRule, sample_chain
+from .schedule import NoiseSchedule
+
+
+class Normalizer(nn.Module):
+    """Min/max scaling to [-1, 1] of observations and actions, with the dataset's statistics."""
+
+    obs_min: torch.Tensor
+    obs_max: torch.Tensor
+    act_min: torch.Tensor
+    act_max: torch.Tensor
+
+    def __init__(self, obs_min: np.ndarray, obs_max: np.ndarray, act_min: np.ndarray, act_max: np.ndarray):
+        super().__init__()
+        for name, v in (("obs_min", obs_min), ("obs_max", obs_max), ("act_min", act_min), ("act_max", act_max)):
+            self.register_buffer(name, torch.as_tensor(np.asarray(v, dtype=np.float32)))
+
+    @staticmethod
+    def _scale(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        # A constant dimension maps to 0 instead of dividing by zero.
+        return torch.where(hi - lo > 1e-6, hi - lo, torch.ones_like(hi))
+
+    def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return 2 * (obs - self.obs_min) / self._scale(self.obs_min, self.obs_max) - 1
+
+    def normalize_action(self, act: torch.Tensor) -> torch.Tensor:
+        return 2 * (act - self.act_min) / self._scale(self.act_min, self.act_max) - 1
+
+    def unnormalize_action(self, act: torch.Tensor) -> torch.Tensor:
+        return (act + 1) / 2 * self._scale(self.act_min, self.act_max) + self.act_min
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: getattr(self, k).tolist() for k in ("obs_min", "obs_max", "act_min", "act_max")}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalizer:
+        return cls(*(np.asarray(d[k], dtype=np.float32) for k in ("obs_min", "obs_max", "act_min", "act_max")))
+
+    @classmethod
+    def fit(cls, obs: np.ndarray, actions: np.ndarray) -> Normalizer:
+        """From a dataset: obs (n, obs_dim), actions (n, action_dim)."""
+        return cls(obs.min(0), obs.max(0), actions.min(0), actions.max(0))
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """What a policy consumes and produces; the contract the server validates requests against."""
+
+    task: str
+    obs_keys: tuple[str, ...]
+    obs_shapes: dict[str, list[int]]
+    action_dim: int
+    horizon_steps: int  # Tp
+    act_steps: int  # Ta
+
+    @property
+    def obs_dim(self) -> int:
+        return int(sum(int(np.prod(self.obs_shapes[k])) for k in self.obs_keys))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["obs_keys"] = list(self.obs_keys)
+        return d
+
+
+def parse_sampler(text: str) -> tuple[str, int]:
+    """'fixed:K' → ('fixed', K); 'd3p' → ('d3p', 0). Raises ValueError naming the bad part."""
+    if text == "d3p":
+        return "d3p", 0
+    mode, _, steps = text.partition(":")
+    if mode != "fixed" or not steps.isdigit():
+        raise ValueError(f"sampler must be 'fixed:K' (K an integer) or 'd3p', got {text!r}")
+    return "fixed", int(steps)
+
+
+class DiffusionPolicy(nn.Module):
+    """Base network + optional adaptor + normaliser + schedule."""
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        network: NetworkConfig,
+        normalizer: Normalizer,
+        schedule: NoiseSchedule | None = None,
+        adaptor: AdaptorConfig | None = None,
+    ):
+        super().__init__()
+        self.spec = spec
+        self.schedule = schedule or NoiseSchedule()
+        self.model = DiffusionMLP(network)
+        self.normalizer = normalizer
+        self.adaptor = Adaptor(adaptor) if adaptor is not None else None
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def stride_rule(self, sampler: str, generator: torch.Generator | None = None) -> StrideRule:
+        """The rule for a sampler string ('fixed:K' or 'd3p')."""
+        mode, steps = parse_sampler(sampler)
+        if mode == "fixed":
+            return FixedSteps(self.schedule, steps)
+        if self.adaptor is None:
+            raise ValueError("sampler 'd3p' needs a checkpoint with an adaptor; this one has none")
+        return AdaptorStrides(self.adaptor, deterministic=True, generator=generator)
+
+    @torch.inference_mode()
+    def sample(
+        self,
+        obs: np.ndarray | torch.Tensor,
+        sampler: str = "fixed:10",
+        generator: torch.Generator | None = None,
+    ) -> tuple[np.ndarray, ChainResult]:
+        """Action chunks for raw observations (B, obs_dim). Returns (actions (B, Tp, Da) in env
+        units, the chain result with NFE and levels)."""
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
+        if o.dim() != 2 or o.shape[1] != self.spec.obs_dim:
+            raise ValueError(f"obs must have shape (B, {self.spec.obs_dim}), got {tuple(o.shape)}")
+        on = self.normalizer.normalize_obs(o)
+        chain = sample_chain(self.model, self.schedule, on, self.stride_rule(sampler, generator), eta=0.0, generator=generator)
+        actions = self.normalizer.unnormalize_action(chain.actions.clamp(-1, 1))
+        return actions.cpu().numpy(), chain

@@ -1,0 +1,124 @@
+"""Samplers built on the one per-row denoising step.
+
+A sampler is a denoising chain plus a *stride rule* that says, for each row, which level comes
+next. ``FixedSteps`` walks the K-step DDIM grid; ``AdaptorStrides`` asks the adaptor. Both drive
+``sample_chain``, so fixed-K and D3P sampling differ only in that rule — exactly as in the server's
+batched engine, which runs the same functions one step at a time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import torch
+
+from .diffusion import ddim_step
+from .networks import Adaptor, DiffusionMLP, next_level
+from .schedule import NoiseSchedule
+
+
+class StrideRule(Protocol):
+    def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        """Next level (B,) int64 for rows at ``level`` (B,) with chunks x (B, Tp, Da)."""
+        ...
+
+
+class FixedSteps:
+    """The fixed K-step sampler: rows move along round(linspace(N, 0, K + 1))."""
+
+    def __init__(self, schedule: NoiseSchedule, steps: int):
+        self.steps = steps
+        grid = schedule.fixed_levels(steps)
+        table = torch.full((schedule.num_levels + 1,), -1, dtype=torch.int64)
+        for a, b in zip(grid[:-1], grid[1:]):
+            table[a] = b
+        self._next = table
+
+    def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        nxt = self._next.to(level.device)[level]
+        if torch.any(nxt < 0):
+            raise ValueError(f"level not on the {self.steps}-step grid: {level[nxt < 0].tolist()}")
+        return nxt
+
+
+class AdaptorStrides:
+    """D3P's rule: the adaptor picks the stride; deterministic (k = mean) unless told to sample."""
+
+    def __init__(self, adaptor: Adaptor, deterministic: bool = True, generator: torch.Generator | None = None):
+        self.adaptor = adaptor
+        self.deterministic = deterministic
+        self.generator = generator
+
+    def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self.adaptor(obs, x, level)
+        k = mean
+        if not self.deterministic:
+            k = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator).to(mean.device)
+        return next_level(level, k)
+
+
+@dataclass
+class ChainResult:
+    """What a batch of denoising chains produced."""
+
+    actions: torch.Tensor  # (B, Tp, Da) normalised clean chunks, in [-1, 1]
+    nfe: torch.Tensor  # (B,) base-network evaluations per row
+    levels: list[list[int]] = field(default_factory=list)  # levels each row visited, top to 0
+
+
+def denoise_once(
+    model: DiffusionMLP,
+    schedule_tables: tuple[torch.Tensor, torch.Tensor],
+    obs: torch.Tensor,
+    x: torch.Tensor,
+    level: torch.Tensor,
+    level_to: torch.Tensor,
+    eta: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """One base-network evaluation and one DDIM step for rows at mixed levels. Returns x_j."""
+    level_t, level_ab = schedule_tables
+    eps = model(x, level_t.to(level.device)[level], obs)
+    return ddim_step(x, eps, level, level_to, level_ab, eta=eta, generator=generator).x_next
+
+
+def initial_noise(batch: int, horizon_steps: int, action_dim: int, generator: torch.Generator | None) -> torch.Tensor:
+    """X^N ~ N(0, I), drawn on the CPU so a seed gives the same chunk on every device. (B, Tp, Da)."""
+    return torch.randn((batch, horizon_steps, action_dim), generator=generator)
+
+
+@torch.inference_mode()
+def sample_chain(
+    model: DiffusionMLP,
+    schedule: NoiseSchedule,
+    obs: torch.Tensor,
+    rule: StrideRule,
+    eta: float = 0.0,
+    generator: torch.Generator | None = None,
+    x_init: torch.Tensor | None = None,
+) -> ChainResult:
+    """Denoise a batch from the top level to level 0, each row on its own path.
+
+    obs: (B, obs_dim) normalised. Rows that reach level 0 drop out of later forwards.
+    """
+    cfg = model.config
+    b = obs.shape[0]
+    device = obs.device
+    x = (x_init if x_init is not None else initial_noise(b, cfg.horizon_steps, cfg.action_dim, generator)).to(device)
+    tables = (schedule.level_timesteps(), schedule.level_alpha_bars())
+    level = torch.full((b,), schedule.num_levels, dtype=torch.int64, device=device)
+    nfe = torch.zeros(b, dtype=torch.int64)
+    visited = [[schedule.num_levels] for _ in range(b)]
+    while True:
+        active = torch.nonzero(level > 0).squeeze(-1)
+        if active.numel() == 0:
+            break
+        xa, la, oa = x[active], level[active], obs[active]
+        nxt = rule(oa, xa, la)
+        x[active] = denoise_once(model, tables, oa, xa, la, nxt, eta, generator)
+        level[active] = nxt
+        nfe[active.cpu()] += 1
+        for r, j in zip(active.tolist(), nxt.tolist()):
+            visited[r].append(j)
+    return ChainResult(actions=x, nfe=nfe, levels=visited)

@@ -1,0 +1,121 @@
+"""Checkpoint round trip and each refusal case."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from d3p_policy import (
+    AdaptorConfig,
+    CheckpointIncompatibleError,
+    CheckpointMissingError,
+    CheckpointTamperedError,
+    CheckpointTruncatedError,
+    DiffusionPolicy,
+    NetworkConfig,
+    Normalizer,
+    PolicySpec,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+SHAPES = {"object": [10], "robot0_eef_pos": [3], "robot0_eef_quat": [4], "robot0_gripper_qpos": [2]}
+
+
+def make_policy(adaptor: bool = True) -> DiffusionPolicy:
+    torch.manual_seed(0)
+    spec = PolicySpec("lift", KEYS, SHAPES, 7, 4, 4)
+    rng = np.random.default_rng(0)
+    lo = rng.normal(size=19).astype(np.float32)
+    norm = Normalizer(lo, lo + 2.0, -np.ones(7, np.float32), np.ones(7, np.float32))
+    return DiffusionPolicy(spec, NetworkConfig(19, 7, 4, hidden_dim=32), norm, adaptor=AdaptorConfig(19, 7, 4) if adaptor else None)
+
+
+@pytest.fixture()
+def saved(tmp_path: Path) -> tuple[DiffusionPolicy, Path]:
+    policy = make_policy()
+    d = save_checkpoint(policy, tmp_path / "ckpt", provenance={"command": "test"})
+    return policy, d
+
+
+def test_round_trip_gives_identical_outputs(saved: tuple[DiffusionPolicy, Path]) -> None:
+    policy, d = saved
+    loaded = load_checkpoint(d)
+    obs = np.random.default_rng(1).normal(size=(3, 19)).astype(np.float32)
+    for sampler in ("fixed:10", "fixed:3", "d3p"):
+        a, ca = policy.eval().sample(obs, sampler, generator=torch.Generator().manual_seed(5))
+        b, cb = loaded.sample(obs, sampler, generator=torch.Generator().manual_seed(5))
+        np.testing.assert_array_equal(a, b)
+        assert ca.nfe.tolist() == cb.nfe.tolist()
+    manifest = json.loads((d / "manifest.json").read_text())
+    assert manifest["spec"]["obs_keys"] == list(KEYS)
+    assert manifest["adaptor"]["trained"] is False
+    assert manifest["provenance"]["command"] == "test"
+
+
+def test_missing(tmp_path: Path, saved: tuple[DiffusionPolicy, Path]) -> None:
+    with pytest.raises(CheckpointMissingError, match="does not exist"):
+        load_checkpoint(tmp_path / "nope")
+    _, d = saved
+    (d / "model.safetensors").unlink()
+    with pytest.raises(CheckpointMissingError, match="no weights file"):
+        load_checkpoint(d)
+
+
+def test_truncated(saved: tuple[DiffusionPolicy, Path]) -> None:
+    _, d = saved
+    w = d / "model.safetensors"
+    w.write_bytes(w.read_bytes()[:-100])
+    with pytest.raises(CheckpointTruncatedError, match="truncated"):
+        load_checkpoint(d)
+
+
+def test_tampered(saved: tuple[DiffusionPolicy, Path]) -> None:
+    _, d = saved
+    w = d / "model.safetensors"
+    blob = bytearray(w.read_bytes())
+    blob[-5] ^= 0xFF
+    w.write_bytes(bytes(blob))
+    with pytest.raises(CheckpointTamperedError, match="SHA-256"):
+        load_checkpoint(d)
+
+
+def test_incompatible_schema(saved: tuple[DiffusionPolicy, Path]) -> None:
+    _, d = saved
+    m = json.loads((d / "manifest.json").read_text())
+    m["schema_version"] = 99
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(CheckpointIncompatibleError, match="schema_version 99"):
+        load_checkpoint(d)
+
+
+def test_incompatible_shapes(saved: tuple[DiffusionPolicy, Path]) -> None:
+    _, d = saved
+    m = json.loads((d / "manifest.json").read_text())
+    m["network"]["hidden_dim"] = 64  # weights were saved at width 32
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(CheckpointIncompatibleError, match="wrong shape"):
+        load_checkpoint(d)
+
+
+def test_truncated_manifest(saved: tuple[DiffusionPolicy, Path]) -> None:
+    _, d = saved
+    text = (d / "manifest.json").read_text()
+    (d / "manifest.json").write_text(text[: len(text) // 2])
+    with pytest.raises(CheckpointTruncatedError, match="not valid JSON"):
+        load_checkpoint(d)
+
+
+def test_d3p_sampler_needs_adaptor(tmp_path: Path) -> None:
+    policy = make_policy(adaptor=False)
+    d = save_checkpoint(policy, tmp_path / "noadaptor")
+    loaded = load_checkpoint(d)
+    with pytest.raises(ValueError, match="needs a checkpoint with an adaptor"):
+        loaded.sample(np.zeros((1, 19), np.float32), "d3p")
+    with pytest.raises(ValueError, match="obs must have shape"):
+        loaded.sample(np.zeros((1, 18), np.float32), "fixed:2")

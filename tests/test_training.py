@@ -1,0 +1,173 @@
+"""End to end on robosuite: experts, datasets, a tiny BC run (with resume) and evaluate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from d3p_policy import load_checkpoint, read_manifest
+from d3p_training.bc import BCConfig, train_bc
+from d3p_training.cli import main as cli_main
+from d3p_training.collect import rollout_expert
+from d3p_training.data import DatasetError, read_dataset, write_dataset
+from d3p_training.envs import OBS_KEYS, TASKS, TaskEnv
+from d3p_training.evaluate import EvalConfig, evaluate
+from d3p_training.experts import ExpertConfig
+
+
+@pytest.fixture(scope="module")
+def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three real Lift expert demonstrations (with noise), written in robomimic layout."""
+    env = TaskEnv("lift")
+    episodes = []
+    for seed in range(3):
+        ep, ok = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
+        assert ok
+        episodes.append(ep)
+    path = tmp_path_factory.mktemp("data") / "lift.hdf5"
+    write_dataset(path, episodes, env.env_args())
+    env.close()
+    return path
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_expert_succeeds_on_a_seeded_episode(task: str) -> None:
+    env = TaskEnv(task)
+    ep, ok = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
+    assert ok, f"{task} expert failed on seed 3"
+    assert ep.flat_obs(OBS_KEYS).shape == (len(ep), TASKS[task].obs_dim)
+    assert ep.actions.shape == (len(ep), 7)
+    assert np.all(np.abs(ep.actions) <= 1.0)
+    assert ep.rewards[-1] == 1.0  # the last recorded step is in success
+    env.close()
+
+
+def test_reset_seed_fixes_initial_state() -> None:
+    env = TaskEnv("lift")
+    a = env.reset(seed=11)
+    env.reset(seed=12)
+    b = env.reset(seed=11)
+    np.testing.assert_allclose(a[:3], b[:3], atol=1e-6)  # cube position
+    env.close()
+
+
+def test_dataset_round_trip_and_errors(lift_dataset: Path, tmp_path: Path) -> None:
+    episodes, env_args = read_dataset(lift_dataset, OBS_KEYS)
+    assert len(episodes) == 3 and env_args["env_name"] == "Lift"
+    assert episodes[0].flat_obs(OBS_KEYS).shape[1] == 19
+    with pytest.raises(DatasetError, match="no key 'robot0_joint_pos'"):
+        read_dataset(lift_dataset, [*OBS_KEYS, "robot0_joint_pos"])
+    broken = tmp_path / "broken.hdf5"
+    with h5py.File(broken, "w") as f:
+        f.create_group("data/demo_0/obs")
+    with pytest.raises(DatasetError, match="'data/demo_0' has no 'actions'"):
+        read_dataset(broken, OBS_KEYS)
+    with h5py.File(tmp_path / "empty.hdf5", "w") as f:
+        f.create_group("other")
+    with pytest.raises(DatasetError, match="no 'data' group"):
+        read_dataset(tmp_path / "empty.hdf5", OBS_KEYS)
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_dataset(tmp_path / "missing.hdf5", OBS_KEYS)
+
+
+def test_reads_robomimic_style_file(tmp_path: Path) -> None:
+    # robomimic's own files carry next_obs, an extra 'mask' group and other obs keys: all ignored.
+    path = tmp_path / "robomimic.hdf5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data")
+        g.attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1, "env_kwargs": {}})
+        f.create_group("mask")
+        for i in (0, 1, 10):
+            d = g.create_group(f"demo_{i}")
+            d.attrs["num_samples"] = 5
+            d.create_dataset("actions", data=np.zeros((5, 7)))
+            d.create_dataset("rewards", data=np.zeros(5))
+            d.create_dataset("dones", data=np.zeros(5))
+            d.create_dataset("states", data=np.zeros((5, 32)))
+            for k, n in (
+                ("object", 10),
+                ("robot0_eef_pos", 3),
+                ("robot0_eef_quat", 4),
+                ("robot0_gripper_qpos", 2),
+                ("robot0_joint_pos", 7),
+            ):
+                d.create_dataset(f"obs/{k}", data=np.full((5, n), i, dtype=np.float64))
+                d.create_dataset(f"next_obs/{k}", data=np.zeros((5, n)))
+    episodes, _ = read_dataset(path, OBS_KEYS)
+    assert [int(e.obs["object"][0, 0]) for e in episodes] == [0, 1, 10]  # numeric demo order
+
+
+def test_tiny_bc_decreases_loss_writes_checkpoint_and_resumes(lift_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "bc"
+    cfg = BCConfig(
+        dataset=lift_dataset,
+        out=out,
+        task="lift",
+        iterations=300,
+        batch_size=64,
+        hidden_dim=128,
+        lr=1e-3,
+        checkpoint_every=150,
+        log_every=25,
+        ema_start=50,
+        command=["test"],
+    )
+    train_bc(cfg)
+    rows = (out / "log.csv").read_text().splitlines()[1:]
+    losses = [float(r.split(",")[1]) for r in rows]
+    assert losses[-1] < 0.6 * losses[0], losses
+    policy = load_checkpoint(out)
+    manifest = read_manifest(out)
+    assert manifest["provenance"]["iterations"] == 300 and manifest["provenance"]["command"] == "test"
+    actions, chain = policy.sample(np.zeros((2, 19), np.float32), "fixed:5")
+    assert actions.shape == (2, 4, 7) and chain.nfe.tolist() == [5, 5]
+    # Resume: asking for more iterations continues from the saved state rather than restarting.
+    cfg.iterations = 400
+    train_bc(cfg)
+    rows = (out / "log.csv").read_text().splitlines()[1:]
+    iters = [int(r.split(",")[0]) for r in rows]
+    assert iters == sorted(iters) and iters[-1] == 400 and len(iters) == len(set(iters))
+    assert read_manifest(out)["provenance"]["iterations"] == 400
+
+
+def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None:
+    ckpt = tmp_path / "bc"
+    train_bc(
+        BCConfig(
+            dataset=lift_dataset, out=ckpt, task="lift", iterations=20, batch_size=32, hidden_dim=32, checkpoint_every=1000, ema_start=10
+        )
+    )
+    out = tmp_path / "eval"
+    result = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3", "fixed:1"], episodes=2, workers=1, horizon=12))
+    for name, k in (("fixed:3", 3), ("fixed:1", 1)):
+        s = result["samplers"][name]
+        assert s["episodes"] == 2
+        assert s["nfe_mean"] == k
+        rows = [json.loads(x) for x in (out / f"episodes-{name.replace(':', '')}.jsonl").read_text().splitlines()]
+        assert {r["seed"] for r in rows} == {100_000, 100_001}
+        assert all(r["chunks"] == 3 for r in rows)  # 12 steps / Ta = 4
+    assert (out / "plot.png").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["checkpoint_sha256"] == read_manifest(ckpt)["weights"]["sha256"]
+
+
+def test_evaluate_refuses_d3p_without_adaptor(lift_dataset: Path, tmp_path: Path) -> None:
+    ckpt = tmp_path / "bc"
+    train_bc(BCConfig(dataset=lift_dataset, out=ckpt, task="lift", iterations=2, batch_size=8, hidden_dim=16))
+    with pytest.raises(ValueError, match="needs a checkpoint with an adaptor"):
+        evaluate(EvalConfig(checkpoint=ckpt, out=tmp_path / "e", samplers=["d3p"], episodes=1))
+    with pytest.raises(ValueError, match="sampler must be"):
+        evaluate(EvalConfig(checkpoint=ckpt, out=tmp_path / "e", samplers=["ddim:3"], episodes=1))
+
+
+def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str]) -> None:
+    for sub in ("collect", "check-expert", "bc", "evaluate"):
+        with pytest.raises(SystemExit) as e:
+            cli_main([sub, "--help"])
+        assert e.value.code == 0
+        text = capsys.readouterr().out
+        assert "--task" in text or "--checkpoint" in text

@@ -1,0 +1,165 @@
+"""``d3p-train``: demonstrations, behaviour cloning and evaluation from one command.
+
+d3p-train collect  --task lift --num-demos 100 --out data/lift.hdf5
+d3p-train bc       --task lift --dataset data/lift.hdf5 --out checkpoints/lift-bc
+d3p-train evaluate --checkpoint checkpoints/lift-bc --sampler fixed:10 --sampler fixed:1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .envs import TASKS
+
+
+def _add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("collect", help="scripted demonstrations into a robomimic-layout HDF5 file")
+    p.add_argument("--task", required=True, choices=sorted(TASKS), help="task to demonstrate")
+    p.add_argument("--num-demos", type=int, default=100, help="successful episodes to keep (default 100)")
+    p.add_argument("--out", type=Path, required=True, help="HDF5 file to write (replaced atomically)")
+    p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
+    p.add_argument("--action-noise", type=float, default=0.1, help="std of Gaussian noise on executed actions (default 0.1)")
+    p.add_argument("--jitter", type=float, default=0.01, help="per-episode waypoint jitter scale in metres (default 0.01)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i (default 0)")
+    p.add_argument("--post-success-steps", type=int, default=20, help="steps recorded after the first success (default 20)")
+
+
+def _add_check_expert(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check-expert", help="success rate of the scripted expert over N seeded episodes")
+    p.add_argument("--task", required=True, choices=sorted(TASKS), help="task to run")
+    p.add_argument("--episodes", type=int, default=50, help="episodes (default 50)")
+    p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
+    p.add_argument("--action-noise", type=float, default=0.0, help="std of executed-action noise (default 0: clean)")
+    p.add_argument("--jitter", type=float, default=0.0, help="waypoint jitter in metres (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
+
+
+def _add_bc(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bc", help="behaviour cloning of the base diffusion policy (resumable)")
+    p.add_argument("--task", required=True, choices=sorted(TASKS), help="task the dataset is for")
+    p.add_argument("--dataset", type=Path, required=True, help="robomimic-layout HDF5 demonstrations")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory; rerun with the same --out to resume")
+    p.add_argument("--iterations", type=int, default=60_000, help="gradient steps (default 60000)")
+    p.add_argument("--batch-size", type=int, default=256, help="batch size (default 256)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate, cosine-decayed (default 3e-4)")
+    p.add_argument("--lr-min", type=float, default=1e-5, help="final learning rate (default 1e-5)")
+    p.add_argument("--weight-decay", type=float, default=1e-6, help="AdamW weight decay (default 1e-6)")
+    p.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the shipped weights (default 0.999)")
+    p.add_argument("--ema-start", type=int, default=1000, help="iteration at which the EMA starts (default 1000)")
+    p.add_argument("--hidden-dim", type=int, default=512, help="width of the residual MLP (default 512)")
+    p.add_argument("--num-blocks", type=int, default=1, help="residual blocks of two layers (default 1, as DPPO)")
+    p.add_argument("--checkpoint-every", type=int, default=5000, help="iterations between checkpoints (default 5000)")
+    p.add_argument("--log-every", type=int, default=200, help="iterations between log.csv rows (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="roll a checkpoint out in parallel environments")
+    p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory")
+    p.add_argument("--out", type=Path, default=None, help="results directory (default <checkpoint>/eval)")
+    p.add_argument(
+        "--sampler",
+        action="append",
+        default=None,
+        help="'fixed:K' (K in 1..10) or 'd3p'; repeat for several (default fixed:10)",
+    )
+    p.add_argument("--episodes", type=int, default=50, help="episodes per sampler (default 50)")
+    p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
+    p.add_argument("--seed", type=int, default=100_000, help="seed of the first episode (default 100000)")
+    p.add_argument("--horizon", type=int, default=None, help="episode length (default: the task's horizon)")
+    p.add_argument("--device", default="cpu", help="device for the policy in each worker (default cpu)")
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="d3p-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_collect(sub)
+    _add_check_expert(sub)
+    _add_bc(sub)
+    _add_evaluate(sub)
+    args = parser.parse_args(argv)
+    command = ["d3p-train", *argv]
+
+    if args.command == "collect":
+        from .collect import CollectConfig, collect
+
+        stats = collect(
+            CollectConfig(
+                args.task, args.num_demos, args.out, args.workers, args.action_noise, args.jitter, args.seed, args.post_success_steps
+            )
+        )
+        print(json.dumps(stats, indent=2))
+    elif args.command == "check-expert":
+        from .collect import check_expert
+
+        result = check_expert(args.task, args.episodes, args.workers, args.action_noise, args.jitter, args.seed)
+        result["command"] = " ".join(command)
+        text = json.dumps(result, indent=2)
+        print(text)
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(text + "\n")
+    elif args.command == "bc":
+        from .bc import BCConfig, train_bc
+
+        cfg = BCConfig(
+            dataset=args.dataset,
+            out=args.out,
+            task=args.task,
+            iterations=args.iterations,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            lr_min=args.lr_min,
+            weight_decay=args.weight_decay,
+            ema_decay=args.ema_decay,
+            ema_start=args.ema_start,
+            hidden_dim=args.hidden_dim,
+            num_blocks=args.num_blocks,
+            checkpoint_every=args.checkpoint_every,
+            log_every=args.log_every,
+            seed=args.seed,
+            threads=args.threads,
+            device=resolve_device(args.device),
+            command=command,
+        )
+        print(json.dumps(train_bc(cfg), indent=2))
+    elif args.command == "evaluate":
+        from .evaluate import EvalConfig, evaluate
+
+        cfg = EvalConfig(
+            checkpoint=args.checkpoint,
+            out=args.out or args.checkpoint / "eval",
+            samplers=args.sampler or ["fixed:10"],
+            episodes=args.episodes,
+            workers=args.workers,
+            seed=args.seed,
+            horizon=args.horizon,
+            device=args.device,
+        )
+        result = evaluate(cfg)
+        for name, s in result["samplers"].items():
+            print(
+                f"{name:>9}: success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%})  "
+                f"return {s['return_mean']:.1f}±{s['return_std']:.1f}  NFE {s['nfe_mean']:.2f}±{s['nfe_std']:.2f}"
+            )
+        print(f"wrote {cfg.out / 'summary.json'} and {cfg.out / 'plot.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

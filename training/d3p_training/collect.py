@@ -1,0 +1,145 @@
+"""Collect scripted demonstrations in parallel processes into a robomimic-layout HDF5 file."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .data import Episode, write_dataset
+from .envs import OBS_KEYS, TaskEnv, get_task
+from .experts import ExpertConfig, make_expert
+
+_ENV: TaskEnv | None = None
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    num_demos: int
+    out: Path
+    workers: int = 2
+    action_noise: float = 0.1
+    jitter: float = 0.01
+    seed: int = 0
+    post_success_steps: int = 20  # steps kept after the first success (holding, releasing)
+
+
+def _init_worker(task: str) -> None:
+    global _ENV
+    import torch
+
+    torch.set_num_threads(1)
+    _ENV = TaskEnv(task)
+
+
+def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int) -> tuple[Episode, bool]:
+    """One expert episode from the initial state of ``seed``. Stops ``post_success_steps`` after the
+    first success, or at the horizon. Returns (episode, succeeded)."""
+    env.reset(seed=seed)
+    expert = make_expert(env.spec.name, config, seed=seed)
+    expert.reset(env)
+    obs: dict[str, list[np.ndarray]] = {k: [] for k in OBS_KEYS}
+    actions, rewards, states = [], [], []
+    first_success = None
+    raw_key = {"object": "object-state"}
+    for t in range(env.spec.horizon):
+        for k in OBS_KEYS:
+            obs[k].append(np.asarray(env.obs_dict[raw_key.get(k, k)], dtype=np.float32))
+        states.append(np.asarray(env.raw.sim.get_state().flatten()))
+        clean, noisy = expert.act(env)
+        _, reward, success = env.step(noisy)
+        actions.append(clean.astype(np.float32))
+        rewards.append(reward)
+        if success and first_success is None:
+            first_success = t
+        if first_success is not None and t - first_success >= post_success_steps:
+            break
+    n = len(actions)
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    ep = Episode(
+        obs={k: np.stack(v) for k, v in obs.items()},
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards, dtype=np.float32),
+        dones=dones,
+        states=np.stack(states),
+        seed=seed,
+    )
+    return ep, first_success is not None
+
+
+def _work(args: tuple[int, float, float, int]) -> tuple[Episode, bool]:
+    seed, noise, jitter, post = args
+    assert _ENV is not None
+    return rollout_expert(_ENV, seed, ExpertConfig(action_noise=noise, jitter=jitter), post)
+
+
+def collect(cfg: CollectConfig) -> dict:
+    """Run experts until ``num_demos`` successful episodes are in hand; write them. Returns stats."""
+    spec = get_task(cfg.task)
+    start = time.time()
+    kept: list[Episode] = []
+    tried = succeeded = 0
+    workers = max(1, min(cfg.workers, cfg.num_demos))
+    max_tries = cfg.num_demos * 3
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg.task,)) as pool:
+        with tqdm(total=cfg.num_demos, desc=f"collect {cfg.task}", unit="demo") as bar:
+            next_seed = cfg.seed
+            while len(kept) < cfg.num_demos and tried < max_tries:
+                batch = [(next_seed + i, cfg.action_noise, cfg.jitter, cfg.post_success_steps) for i in range(workers * 4)]
+                next_seed += len(batch)
+                for ep, ok in pool.map(_work, batch):
+                    tried += 1
+                    succeeded += ok
+                    if ok and len(kept) < cfg.num_demos:
+                        kept.append(ep)
+                        bar.update(1)
+                bar.set_postfix(success=f"{len(kept)}/{tried}")
+    if len(kept) < cfg.num_demos:
+        raise RuntimeError(f"only {len(kept)} of {tried} expert episodes succeeded; wanted {cfg.num_demos}")
+    env = TaskEnv(cfg.task)
+    env.reset(seed=0)
+    wall = time.time() - start
+    stats = {
+        "task": cfg.task,
+        "demos": len(kept),
+        "attempts": tried,
+        "expert_success_rate": succeeded / tried,
+        "action_noise": cfg.action_noise,
+        "jitter": cfg.jitter,
+        "mean_length": float(np.mean([len(e) for e in kept])),
+        "wall_time_s": round(wall, 1),
+        "obs_keys": list(OBS_KEYS),
+        "obs_shapes": env.obs_shapes(),
+    }
+    write_dataset(cfg.out, kept, env.env_args(), extra_attrs={"d3p_collect": stats, "horizon": spec.horizon})
+    env.close()
+    return stats
+
+
+def check_expert(task: str, episodes: int, workers: int = 2, action_noise: float = 0.0, jitter: float = 0.0, seed: int = 0) -> dict:
+    """Success rate of the scripted expert over exactly ``episodes`` seeded episodes."""
+    start = time.time()
+    ctx = mp.get_context("spawn")
+    jobs = [(seed + i, action_noise, jitter, 0) for i in range(episodes)]
+    with ProcessPoolExecutor(max(1, min(workers, episodes)), mp_context=ctx, initializer=_init_worker, initargs=(task,)) as pool:
+        results = list(tqdm(pool.map(_work, jobs), total=episodes, desc=f"expert {task}", unit="ep"))
+    ok = [s for _, s in results]
+    failed = [seed + i for i, s in enumerate(ok) if not s]
+    return {
+        "task": task,
+        "episodes": episodes,
+        "successes": int(sum(ok)),
+        "success_rate": float(np.mean(ok)),
+        "failed_seeds": failed,
+        "action_noise": action_noise,
+        "jitter": jitter,
+        "wall_time_s": round(time.time() - start, 1),
+    }

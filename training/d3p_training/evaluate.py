@@ -1,0 +1,214 @@
+"""Evaluate a checkpoint with one or more samplers in parallel environment processes.
+
+Every sampler runs on the same initial states (episode seeds), episodes run to the horizon, and
+each finished episode is appended to ``episodes-<sampler>.jsonl`` at once, so an interrupted
+evaluation resumes where it stopped. ``summary.json`` and a success/return-vs-NFE plot are
+rebuilt from those files at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from d3p_policy import DiffusionPolicy, load_checkpoint, parse_sampler, read_manifest
+
+from .envs import TaskEnv
+
+EVAL_SEED_BASE = 100_000  # far from the demonstration seeds, so evaluation states are unseen
+
+_POLICY: DiffusionPolicy | None = None
+_ENV: TaskEnv | None = None
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: Path
+    out: Path
+    samplers: list[str] = field(default_factory=lambda: ["fixed:10"])
+    episodes: int = 50
+    workers: int = 2
+    seed: int = EVAL_SEED_BASE
+    horizon: int | None = None  # default: the task's horizon
+    device: str = "cpu"
+
+
+def _init_worker(checkpoint: str, device: str) -> None:
+    global _POLICY, _ENV
+    import torch
+
+    torch.set_num_threads(1)
+    _POLICY = load_checkpoint(checkpoint, device=device)
+    _ENV = TaskEnv(_POLICY.spec.task)
+
+
+def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
+    """One episode executing Ta actions of each sampled chunk. Returns its per-episode record."""
+    import torch
+
+    horizon = horizon or env.spec.horizon
+    gen = torch.Generator().manual_seed(seed)
+    obs = env.reset(seed=seed)
+    total, first_success, nfe, t0 = 0.0, None, [], time.time()
+    inference_s = 0.0
+    t = 0
+    while t < horizon:
+        ti = time.perf_counter()
+        actions, chain = policy.sample(obs[None], sampler, generator=gen)
+        inference_s += time.perf_counter() - ti
+        nfe.append(int(chain.nfe[0]))
+        for a in actions[0, : policy.spec.act_steps]:
+            obs, reward, success = env.step(a)
+            total += reward
+            if success and first_success is None:
+                first_success = t
+            t += 1
+            if t >= horizon:
+                break
+    return {
+        "seed": seed,
+        "sampler": sampler,
+        "success": first_success is not None,
+        "return": total,
+        "first_success_step": first_success,
+        "nfe_mean": float(np.mean(nfe)),
+        "nfe": nfe,
+        "chunks": len(nfe),
+        "inference_s": round(inference_s, 4),
+        "wall_s": round(time.time() - t0, 3),
+    }
+
+
+def _work(args: tuple[str, int, int | None]) -> dict[str, Any]:
+    sampler, seed, horizon = args
+    assert _POLICY is not None and _ENV is not None
+    return run_episode(_POLICY, _ENV, sampler, seed, horizon)
+
+
+def _episodes_path(out: Path, sampler: str) -> Path:
+    return out / f"episodes-{sampler.replace(':', '')}.jsonl"
+
+
+def _read_episodes(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line cut short by an interruption: that episode runs again
+    return rows
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate, return, first-success step and NFE per action over episodes."""
+    nfe_all = np.concatenate([np.asarray(r["nfe"], dtype=float) for r in rows]) if rows else np.zeros(0)
+    firsts = [r["first_success_step"] for r in rows if r["first_success_step"] is not None]
+    returns = np.asarray([r["return"] for r in rows], dtype=float)
+    return {
+        "episodes": len(rows),
+        "success_rate": float(np.mean([r["success"] for r in rows])) if rows else 0.0,
+        "successes": int(sum(r["success"] for r in rows)),
+        "return_mean": float(returns.mean()) if rows else 0.0,
+        "return_std": float(returns.std()) if rows else 0.0,
+        "first_success_step_mean": float(np.mean(firsts)) if firsts else None,
+        "nfe_mean": float(nfe_all.mean()) if nfe_all.size else 0.0,
+        "nfe_std": float(nfe_all.std()) if nfe_all.size else 0.0,
+        "nfe_total": int(nfe_all.sum()),
+        "episode_wall_s_mean": float(np.mean([r["wall_s"] for r in rows])) if rows else 0.0,
+        "inference_s_per_chunk": float(sum(r["inference_s"] for r in rows) / max(sum(r["chunks"] for r in rows), 1)),
+    }
+
+
+def plot_summary(summaries: dict[str, dict[str, Any]], path: Path, title: str) -> None:
+    """Success rate and mean return against mean NFE per action, one point per sampler."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    fixed = sorted(((s["nfe_mean"], s, n) for n, s in summaries.items() if n.startswith("fixed")), key=lambda v: v[0])
+    other = [(s["nfe_mean"], s, n) for n, s in summaries.items() if not n.startswith("fixed")]
+    for ax, key, label in ((axes[0], "success_rate", "success rate"), (axes[1], "return_mean", "mean episodic return")):
+        if fixed:
+            ax.plot([f[0] for f in fixed], [f[1][key] for f in fixed], "o-", label="fixed K steps")
+            for x, s, n in fixed:
+                ax.annotate(n.split(":")[1], (x, s[key]), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        for x, s, n in other:
+            ax.plot([x], [s[key]], "*", markersize=14, label=n)
+        ax.set_xlabel("NFE per action")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Run (or finish) every sampler's episodes; write summary.json and plot.png. Returns the summary."""
+    manifest = read_manifest(cfg.checkpoint)
+    for s in cfg.samplers:
+        mode, steps = parse_sampler(s)
+        n_levels = manifest["schedule"]["num_levels"]
+        if mode == "fixed" and not 1 <= steps <= n_levels:
+            raise ValueError(f"sampler {s!r}: K must be in 1..{n_levels}")
+        if mode == "d3p" and not manifest.get("adaptor"):
+            raise ValueError(f"sampler 'd3p' needs a checkpoint with an adaptor; {cfg.checkpoint} has none")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    todo = []
+    for s in cfg.samplers:
+        done = {r["seed"] for r in _read_episodes(_episodes_path(cfg.out, s))}
+        todo += [(s, seed, cfg.horizon) for seed in seeds if seed not in done]
+    start = time.time()
+    if todo:
+        ctx = mp.get_context("spawn")
+        workers = max(1, min(cfg.workers, len(todo)))
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(str(cfg.checkpoint), cfg.device)) as pool:
+            futures = [pool.submit(_work, job) for job in todo]
+            with tqdm(total=len(todo), desc=f"evaluate {manifest['task']}", unit="ep") as bar:
+                for fut in as_completed(futures):
+                    row = fut.result()
+                    with open(_episodes_path(cfg.out, row["sampler"]), "a") as f:
+                        f.write(json.dumps(row) + "\n")
+                    bar.update(1)
+    wall = time.time() - start
+    summaries = {}
+    for s in cfg.samplers:
+        rows = [r for r in _read_episodes(_episodes_path(cfg.out, s)) if r["seed"] in set(seeds)]
+        summaries[s] = summarize(rows)
+    result = {
+        "task": manifest["task"],
+        "checkpoint": str(cfg.checkpoint),
+        "checkpoint_sha256": manifest["weights"]["sha256"],
+        "episodes_per_sampler": cfg.episodes,
+        "seeds": [seeds[0], seeds[-1]],
+        "workers": cfg.workers,
+        "wall_time_s_this_run": round(wall, 1),
+        "samplers": summaries,
+    }
+    previous = cfg.out / "summary.json"
+    if previous.exists():
+        try:
+            old = json.loads(previous.read_text())
+            result["wall_time_s_total"] = round(float(old.get("wall_time_s_total", 0.0)) + wall, 1)
+        except (json.JSONDecodeError, ValueError):
+            result["wall_time_s_total"] = round(wall, 1)
+    else:
+        result["wall_time_s_total"] = round(wall, 1)
+    (cfg.out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_summary(summaries, cfg.out / "plot.png", f"{manifest['task']}: {cfg.episodes} episodes per sampler")
+    return result

@@ -1,0 +1,320 @@
+"""Scripted experts that read the privileged object pose and drive the Panda through the task.
+
+Each expert is a small state machine over waypoints (approach, descend, grasp, lift, move,
+place/insert, release). Diversity for behaviour cloning comes from two sources: waypoint jitter
+(drawn once per episode) and per-step Gaussian action noise. The *executed* action carries the
+noise; the *recorded* action is the expert's clean command for the state it is in, so the dataset
+teaches how to recover from perturbed states (DART-style data collection).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .envs import TaskEnv
+
+# Panda under OSC_POSE: an action of 1 asks for a 5 cm / 0.5 rad offset of the goal.
+_POS_GAIN = 12.0  # action per metre of position error
+_ROT_GAIN = 1.5  # action per radian of orientation error
+_OPEN, _CLOSE = -1.0, 1.0
+# The eef frame of the Panda at its home pose: x forward, y left-negated, z pointing down.
+_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if math.sin(angle) < 1e-4:  # angle close to pi: take the axis from the diagonal
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        axis[1] = math.copysign(axis[1], r[0, 1] if axis[0] > 0 else r[1, 2])
+        axis[2] = math.copysign(axis[2], r[0, 2] if axis[0] > 0 else r[1, 2])
+        return axis * angle
+    return w / (2.0 * math.sin(angle)) * angle
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _yaw_of(mat: np.ndarray) -> float:
+    """Yaw of a body's x axis projected on the table."""
+    return math.atan2(mat[1, 0], mat[0, 0])
+
+
+@dataclass
+class ExpertConfig:
+    """Diversity settings for scripted demonstrations."""
+
+    action_noise: float = 0.0  # std of Gaussian noise added to executed position/rotation actions
+    jitter: float = 0.0  # scale (metres) of per-episode waypoint jitter
+
+
+class Expert:
+    """Base class: a waypoint follower with a phase machine implemented by subclasses."""
+
+    phases: tuple[str, ...] = ()
+
+    def __init__(self, config: ExpertConfig | None = None, rng: np.random.Generator | None = None):
+        self.config = config or ExpertConfig()
+        self.rng = rng or np.random.default_rng()
+        self.phase = ""
+
+    # --- to implement -----------------------------------------------------------------------------
+    def reset(self, env: TaskEnv) -> None:
+        raise NotImplementedError
+
+    def command(self, env: TaskEnv) -> np.ndarray:
+        """The clean action (7,) for the current state; advances the phase machine."""
+        raise NotImplementedError
+
+    # --- shared -----------------------------------------------------------------------------------
+    def act(self, env: TaskEnv) -> tuple[np.ndarray, np.ndarray]:
+        """Returns (clean action to record, noisy action to execute)."""
+        clean = self.command(env)
+        noisy = clean.copy()
+        if self.config.action_noise > 0:
+            noisy[:6] += self.rng.normal(0.0, self.config.action_noise, size=6)
+        return clean, np.clip(noisy, -1.0, 1.0)
+
+    def _jitter(self, n: int = 3) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=n) * self.config.jitter
+
+    @staticmethod
+    def eef(env: TaskEnv) -> tuple[np.ndarray, np.ndarray]:
+        """Grip-site position (3,) and rotation matrix (3, 3) of the end effector."""
+        sim, robot = env.raw.sim, env.raw.robots[0]
+        site = robot.eef_site_id["right"]
+        return np.array(sim.data.site_xpos[site]), np.array(sim.data.site_xmat[site]).reshape(3, 3)
+
+    def move(self, env: TaskEnv, target: np.ndarray, yaw: float, grip: float, speed: float = 1.0) -> np.ndarray:
+        """Action toward a grip-site position and a downward gripper turned by ``yaw``."""
+        pos, rot = self.eef(env)
+        dpos = np.clip(_POS_GAIN * (target - pos), -speed, speed)
+        drot = np.clip(_ROT_GAIN * _rotvec(_rot_z(yaw) @ _DOWN @ rot.T), -1.0, 1.0)
+        return np.concatenate([dpos, drot, [grip]])
+
+    @staticmethod
+    def reached(env: TaskEnv, target: np.ndarray, tol: float) -> bool:
+        return bool(np.linalg.norm(Expert.eef(env)[0] - target) < tol)
+
+    def _advance(self, nxt: str) -> None:
+        self.phase = nxt
+        self._phase_steps = 0
+
+
+def _nearest_grasp_yaw(object_yaw: float, symmetry: float, current: float = 0.0) -> float:
+    """Gripper yaw closest to ``current`` among object_yaw + n * symmetry."""
+    n = round((current - object_yaw) / symmetry)
+    return object_yaw + n * symmetry
+
+
+class LiftExpert(Expert):
+    """Grasp the cube across two faces and lift it 15 cm."""
+
+    phases = ("approach", "descend", "grasp", "lift")
+
+    def reset(self, env: TaskEnv) -> None:
+        self._advance("approach")
+        self.offset = self._jitter() * np.array([1.0, 1.0, 0.3])
+        self.lift_height = 0.15 + abs(self._jitter(1)[0])
+
+    def command(self, env: TaskEnv) -> np.ndarray:
+        sim = env.raw.sim
+        cube = np.array(sim.data.body_xpos[env.raw.cube_body_id])
+        yaw = _nearest_grasp_yaw(_yaw_of(sim.data.body_xmat[env.raw.cube_body_id].reshape(3, 3)), math.pi / 2)
+        self._phase_steps += 1
+        grasp = cube + self.offset + np.array([0.0, 0.0, -0.005])
+        if self.phase == "approach":
+            target = grasp + np.array([0.0, 0.0, 0.08])
+            if self.reached(env, target, 0.012):
+                self._advance("descend")
+            return self.move(env, target, yaw, _OPEN)
+        if self.phase == "descend":
+            if self.reached(env, grasp, 0.008) or self._phase_steps > 40:
+                self._advance("grasp")
+            return self.move(env, grasp, yaw, _OPEN, speed=0.5)
+        if self.phase == "grasp":
+            if self._phase_steps > 10:
+                self._advance("lift")
+            return self.move(env, grasp, yaw, _CLOSE)
+        target = grasp.copy()
+        target[2] = env.raw.model.mujoco_arena.table_offset[2] + self.lift_height
+        return self.move(env, target, yaw, _CLOSE, speed=0.6)
+
+
+class CanExpert(Expert):
+    """Pick the can from the left bin and drop it in its quadrant of the right bin."""
+
+    phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+
+    def reset(self, env: TaskEnv) -> None:
+        self._advance("approach")
+        raw = env.raw
+        self.offset = self._jitter() * np.array([0.5, 0.5, 0.3])
+        place = np.array(raw.target_bin_placements[raw.object_to_id["can"]], dtype=float)
+        # The quadrant's centre lies at the edge of the arm's reach: aim a few cm inside it.
+        centre = np.array(raw.bin2_pos, dtype=float)
+        inward = centre[:2] - place[:2]
+        place[:2] += 0.05 * inward / np.linalg.norm(inward) + self._jitter(2)
+        self.place = place
+        self.carry_height = 1.0 + abs(self._jitter(1)[0])
+
+    def command(self, env: TaskEnv) -> np.ndarray:
+        raw = env.raw
+        can = np.array(raw.sim.data.body_xpos[raw.obj_body_id["Can"]])
+        self._phase_steps += 1
+        yaw = 0.0
+        grasp = can + self.offset + np.array([0.0, 0.0, 0.01])
+        pos, _ = self.eef(env)
+        if self.phase == "approach":
+            target = grasp + np.array([0.0, 0.0, 0.10])
+            if self.reached(env, target, 0.015):
+                self._advance("descend")
+            return self.move(env, target, yaw, _OPEN)
+        if self.phase == "descend":
+            if self.reached(env, grasp, 0.008) or self._phase_steps > 40:
+                self._advance("grasp")
+            return self.move(env, grasp, yaw, _OPEN, speed=0.5)
+        if self.phase == "grasp":
+            if self._phase_steps > 10:
+                self._advance("lift")
+            return self.move(env, grasp, yaw, _CLOSE)
+        if self.phase == "lift":
+            target = np.array([pos[0], pos[1], self.carry_height])
+            if abs(pos[2] - self.carry_height) < 0.02:
+                self._advance("carry")
+            return self.move(env, target, yaw, _CLOSE)
+        if self.phase == "carry":
+            target = np.array([self.place[0], self.place[1], self.carry_height])
+            if np.linalg.norm(pos[:2] - target[:2]) < 0.02 or self._phase_steps > 80:
+                self._advance("lower")
+            return self.move(env, target, yaw, _CLOSE)
+        if self.phase == "lower":
+            target = np.array([self.place[0], self.place[1], self.place[2] + 0.14])
+            if self.reached(env, target, 0.015) or self._phase_steps > 40:
+                self._advance("release")
+            return self.move(env, target, yaw, _CLOSE, speed=0.6)
+        if self.phase == "release":
+            target = np.array([self.place[0], self.place[1], self.place[2] + 0.14])
+            if self._phase_steps > 8:
+                self._advance("retreat")
+            return self.move(env, target, yaw, _OPEN)
+        target = np.array([self.place[0], self.place[1], self.carry_height])
+        return self.move(env, target, yaw, _OPEN, speed=0.5)
+
+
+class SquareExpert(Expert):
+    """Grasp the square nut by its handle, turn it square to the peg, and drop it over the peg."""
+
+    phases = ("orient", "approach", "descend", "grasp", "lift", "carry", "insert", "release", "retreat")
+    handle_reach = 0.066  # grasp point along the handle, from the nut centre (m)
+    # Gripper yaws (rad) that OSC reaches without driving joint 7 or joint 6 into a limit: measured
+    # from the home pose, below about -0.5 rad joint 7 hits its limit.
+    yaw_range = (-0.4, 2.6)
+
+    def reset(self, env: TaskEnv) -> None:
+        self._advance("orient")
+        self.offset = self._jitter() * np.array([0.3, 0.3, 0.0])
+        self.carry_height = 1.02 + abs(self._jitter(1)[0])
+        self.place_yaw: float | None = None
+
+    def _nut(self, env: TaskEnv) -> tuple[np.ndarray, float]:
+        raw = env.raw
+        bid = raw.obj_body_id[raw.nuts[0].name]
+        return np.array(raw.sim.data.body_xpos[bid]), _yaw_of(raw.sim.data.body_xmat[bid].reshape(3, 3))
+
+    def command(self, env: TaskEnv) -> np.ndarray:
+        raw = env.raw
+        nut, nut_yaw = self._nut(env)
+        peg = np.array(raw.sim.data.body_xpos[raw.peg1_body_id])
+        self._phase_steps += 1
+        pos, rot = self.eef(env)
+        handle_dir = np.array([math.cos(nut_yaw), math.sin(nut_yaw), 0.0])
+        # Fingers close along the eef x axis: put the eef y axis along the handle.
+        # Of the two grasps (pi apart) take the one inside the wrist's comfortable range.
+        grasp_yaw = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, sum(self.yaw_range) / 2)
+        grasp = nut + self.handle_reach * handle_dir + self.offset
+        grasp[2] = nut[2] + 0.004
+        if self.phase == "orient":
+            # Turn the wrist first, high above the table, so the arm does not fold into a joint limit
+            # while it also translates.
+            if self._phase_steps == 1:
+                self.hold = pos.copy()
+            if abs(_wrap(_yaw_of(rot) - grasp_yaw)) < 0.05 or self._phase_steps > 40:
+                self._advance("approach")
+            return self.move(env, self.hold, grasp_yaw, _OPEN)
+        if self.phase == "approach":
+            target = grasp + np.array([0.0, 0.0, 0.08])
+            if self.reached(env, target, 0.01) or self._phase_steps > 80:
+                self._advance("descend")
+            return self.move(env, target, grasp_yaw, _OPEN)
+        if self.phase == "descend":
+            if self.reached(env, grasp, 0.006) or self._phase_steps > 40:
+                self._advance("grasp")
+            return self.move(env, grasp, grasp_yaw, _OPEN, speed=0.4)
+        if self.phase == "grasp":
+            if self._phase_steps > 10:
+                self._advance("lift")
+            return self.move(env, grasp, grasp_yaw, _CLOSE)
+        gripper_yaw = _yaw_of(rot)
+        if self.place_yaw is None:
+            # Choose once the nut is held: the nut's yaw must become a multiple of 90 degrees to slide
+            # over the square peg; never let the handle point away from the robot (+x, beyond reach),
+            # and keep the wrist within about +-90 degrees of its home yaw (joint 7 limit).
+            rel = _wrap(nut_yaw - gripper_yaw)
+            options = []
+            for nut_target in (math.pi / 2, math.pi, -math.pi / 2):
+                g = _wrap(nut_target - rel)
+                for cand in (g, g + 2 * math.pi, g - 2 * math.pi):
+                    if self.yaw_range[0] <= cand <= self.yaw_range[1]:
+                        options.append((abs(cand - gripper_yaw), cand))
+            self.place_yaw = min(options)[1] if options else gripper_yaw
+        if self.phase == "lift":
+            target = np.array([pos[0], pos[1], self.carry_height])
+            if abs(pos[2] - self.carry_height) < 0.02:
+                self._advance("carry")
+            return self.move(env, target, self.place_yaw, _CLOSE)
+        # Closed loop on the nut itself: move the gripper by the nut-to-peg error.
+        to_peg = peg - nut
+        if self.phase == "carry":
+            target = pos + np.array([to_peg[0], to_peg[1], 0.0])
+            target[2] = self.carry_height
+            aligned = np.linalg.norm(to_peg[:2]) < 0.01 and abs(_wrap(gripper_yaw - self.place_yaw)) < 0.04
+            if aligned or self._phase_steps > 150:
+                self._advance("insert")
+            return self.move(env, target, self.place_yaw, _CLOSE)
+        if self.phase == "insert":
+            target = pos + np.array([to_peg[0], to_peg[1], 0.0])
+            target[2] = pos[2] - 0.03
+            table_z = raw.table_offset[2]
+            if nut[2] < table_z + 0.035 or self._phase_steps > 60:
+                self._advance("release")
+            return self.move(env, target, self.place_yaw, _CLOSE, speed=0.5)
+        if self.phase == "release":
+            if self._phase_steps > 8:
+                self._advance("retreat")
+            return self.move(env, pos, self.place_yaw, _OPEN)
+        target = np.array([pos[0], pos[1], self.carry_height])
+        return self.move(env, target, self.place_yaw, _OPEN, speed=0.5)
+
+
+EXPERTS: dict[str, type[Expert]] = {"lift": LiftExpert, "can": CanExpert, "square": SquareExpert}
+
+
+def make_expert(task: str, config: ExpertConfig | None = None, seed: int | None = None) -> Expert:
+    """The scripted expert for a task."""
+    if task not in EXPERTS:
+        raise ValueError(f"no scripted expert for task {task!r}; known: {', '.join(EXPERTS)}")
+    return EXPERTS[task](config, np.random.default_rng(seed))
