@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -91,6 +92,7 @@ def main() -> None:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         meta = {
+            "command": " ".join(["python", *sys.argv]),
             "device": str(dev),
             "threads": args.threads,
             "repeats": args.repeats,

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -171,3 +176,29 @@ def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str])
         assert e.value.code == 0
         text = capsys.readouterr().out
         assert "--task" in text or "--checkpoint" in text
+
+
+def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "bc"
+    args = [sys.executable, "-m", "d3p_training.cli", "bc", "--task", "lift", "--dataset", str(lift_dataset), "--out", str(out)]
+    args += ["--batch-size", "16", "--hidden-dim", "32", "--checkpoint-every", "100", "--log-every", "10", "--ema-start", "10"]
+    proc = subprocess.Popen([*args, "--iterations", "1000000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if (out / "train_state.pt").exists() and read_manifest(out)["provenance"]["iterations"] >= 200:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("no checkpoint at 200 iterations within 120 s")
+        time.sleep(0.5)  # let it log past the checkpoint before it dies
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    saved = read_manifest(out)["provenance"]["iterations"]
+    done = subprocess.run([*args, "--iterations", str(saved + 30)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"resuming from iteration {saved}" in done.stdout
+    iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
+    assert iters == sorted(set(iters)) and iters[-1] == saved + 30  # no row from the lost stretch survives
+    assert read_manifest(out)["provenance"]["iterations"] == saved + 30

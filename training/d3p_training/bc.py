@@ -103,6 +103,8 @@ def train_bc(cfg: BCConfig) -> dict:
         print(f"resuming from iteration {step} ({state_path})", flush=True)
     log_path = cfg.out / "log.csv"
     new_log = not log_path.exists() or step == 0
+    if not new_log:
+        _truncate_log(log_path, step)  # drop rows logged after the state we resume from
     log_f = open(log_path, "w" if new_log else "a", newline="")
     log = csv.writer(log_f)
     if new_log:
@@ -166,6 +168,12 @@ def train_bc(cfg: BCConfig) -> dict:
         bar.close()
         log_f.close()
     return {"iterations": step, "loss": running, "wall_time_s": round(elapsed, 1), "out": str(cfg.out)}
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    lines = path.read_text().splitlines()
+    kept = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0].isdigit() and int(ln.split(",")[0]) <= step]
+    path.write_text("\n".join(kept) + "\n")
 
 
 def _jsonable(d: dict) -> dict:

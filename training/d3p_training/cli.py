@@ -150,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             horizon=args.horizon,
             device=args.device,
+            command=command,
         )
         result = evaluate(cfg)
         for name, s in result["samplers"].items():

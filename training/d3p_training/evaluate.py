@@ -39,6 +39,7 @@ class EvalConfig:
     seed: int = EVAL_SEED_BASE
     horizon: int | None = None  # default: the task's horizon
     device: str = "cpu"
+    command: list[str] = field(default_factory=list)  # recorded in summary.json
 
 
 def _init_worker(checkpoint: str, device: str) -> None:
@@ -194,6 +195,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         "task": manifest["task"],
         "checkpoint": str(cfg.checkpoint),
         "checkpoint_sha256": manifest["weights"]["sha256"],
+        "command": " ".join(cfg.command),
         "episodes_per_sampler": cfg.episodes,
         "seeds": [seeds[0], seeds[-1]],
         "workers": cfg.workers,
