@@ -4,13 +4,15 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint typecheck unit serve bench clean
+.PHONY: install test lint typecheck unit serve bench proto clean
 
-$(STAMP): policy/pyproject.toml training/pyproject.toml client/pyproject.toml requirements-dev.txt
+PACKAGES := proto policy client server training
+
+$(STAMP): $(foreach p,$(PACKAGES),$(p)/pyproject.toml) requirements-dev.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e ./policy -e ./training -e ./client -r requirements-dev.txt
+	$(BIN)/pip install --quiet $(foreach p,$(PACKAGES),-e ./$(p)) -r requirements-dev.txt
 	touch $(STAMP)
 
 install: $(STAMP)  ## create .venv and install every package, pinned
@@ -20,15 +22,18 @@ lint: $(STAMP)  ## ruff over the whole tree
 	$(BIN)/ruff format --check .
 
 typecheck: $(STAMP)  ## mypy over the math package
-	$(BIN)/mypy policy/d3p_policy
+	$(BIN)/mypy policy/d3p_policy server/d3p_server
 
 unit: $(STAMP)  ## the test suite
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
 test: lint typecheck unit  ## install, lint, type-check and test
 
-serve: $(STAMP)  ## the policy server arrives with the serving milestone (issue 3)
-	@echo "make serve: the policy server is not built yet (serving milestone, issue 3)." >&2; exit 2
+serve: $(STAMP)  ## the policy server with the bundled policy: gRPC :50051, HTTP :8000
+	$(BIN)/d3p-server
+
+proto: $(STAMP)  ## regenerate the committed gRPC stubs from proto/d3p/v1/policy.proto
+	PYTHON=$(BIN)/python proto/generate.sh
 
 bench: $(STAMP)  ## forward time of the base network and adaptor on this machine
 	$(BIN)/python benchmarks/forward.py

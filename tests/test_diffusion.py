@@ -15,6 +15,7 @@ from d3p_policy import (
     FixedSteps,
     NetworkConfig,
     NoiseSchedule,
+    bound_next_level,
     ddim_step,
     ddim_transition,
     gaussian_log_prob,
@@ -157,3 +158,31 @@ def test_adaptor_is_small_relative_to_base() -> None:
     n_base = sum(p.numel() for p in base.parameters())
     n_adaptor = sum(p.numel() for p in adaptor.parameters())
     assert n_adaptor * 15 < n_base
+
+
+def test_nfe_bounds(model: DiffusionMLP, schedule: NoiseSchedule) -> None:
+    obs = torch.randn(1, OBS)
+    capped = sample_chain(model, schedule, obs, FixedSteps(schedule, 10), generator=torch.Generator().manual_seed(0), max_nfe=3)
+    assert capped.nfe.tolist() == [3] and capped.levels[0] == [10, 9, 8, 0]
+    floored = sample_chain(model, schedule, obs, FixedSteps(schedule, 1), generator=torch.Generator().manual_seed(0), min_nfe=4)
+    assert floored.nfe.tolist() == [4] and floored.levels[0] == [10, 3, 2, 1, 0]
+    both = sample_chain(model, schedule, obs, FixedSteps(schedule, 2), generator=torch.Generator().manual_seed(0), min_nfe=3, max_nfe=3)
+    assert both.nfe.tolist() == [3]
+
+
+def test_bound_next_level_per_row() -> None:
+    level = torch.tensor([10, 10, 5, 2, 10])
+    proposed = torch.tensor([9, 0, 0, 1, 0])
+    done = torch.tensor([0, 0, 3, 1, 0])
+    min_nfe = torch.tensor([0, 6, 0, 5, 0])
+    max_nfe = torch.tensor([1, 0, 0, 0, 2])
+    out = bound_next_level(level, proposed, done, min_nfe, max_nfe)
+    # row 0: budget of 1 spent → 0; row 1: owes 5 more → 5; row 2: untouched; row 3: owes 3 but
+    # only one level below the next → stride 1; row 4: budget not spent yet → proposal kept.
+    assert out.tolist() == [0, 5, 0, 1, 0]
+
+
+def test_fixed_steps_off_grid_goes_to_next_grid_level(schedule: NoiseSchedule) -> None:
+    rule = FixedSteps(schedule, 3)  # grid 10, 7, 3, 0
+    nxt = rule(torch.zeros(4, OBS), torch.zeros(4, TP, DA), torch.tensor([10, 8, 7, 4]))
+    assert nxt.tolist() == [7, 7, 3, 3]

@@ -13,7 +13,7 @@ from .checkpoint import (
 from .diffusion import ddim_step, ddim_transition, gaussian_log_prob
 from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig, count_parameters, next_level
 from .policy import DiffusionPolicy, Normalizer, PolicySpec, parse_sampler
-from .sampling import AdaptorStrides, ChainResult, FixedSteps, sample_chain
+from .sampling import AdaptorStrides, ChainResult, FixedSteps, bound_next_level, sample_chain
 from .schedule import NoiseSchedule
 
 __all__ = [
@@ -33,6 +33,7 @@ __all__ = [
     "NoiseSchedule",
     "Normalizer",
     "PolicySpec",
+    "bound_next_level",
     "count_parameters",
     "ddim_step",
     "ddim_transition",

@@ -125,13 +125,16 @@ class DiffusionPolicy(nn.Module):
         obs: np.ndarray | torch.Tensor,
         sampler: str = "fixed:10",
         generator: torch.Generator | None = None,
+        min_nfe: int = 0,
+        max_nfe: int = 0,
     ) -> tuple[np.ndarray, ChainResult]:
         """Action chunks for raw observations (B, obs_dim). Returns (actions (B, Tp, Da) in env
-        units, the chain result with NFE and levels)."""
+        units, the chain result with NFE and levels). ``min_nfe`` / ``max_nfe``: 0 = no bound."""
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
         if o.dim() != 2 or o.shape[1] != self.spec.obs_dim:
             raise ValueError(f"obs must have shape (B, {self.spec.obs_dim}), got {tuple(o.shape)}")
         on = self.normalizer.normalize_obs(o)
-        chain = sample_chain(self.model, self.schedule, on, self.stride_rule(sampler, generator), eta=0.0, generator=generator)
+        rule = self.stride_rule(sampler, generator)
+        chain = sample_chain(self.model, self.schedule, on, rule, eta=0.0, generator=generator, min_nfe=min_nfe, max_nfe=max_nfe)
         actions = self.normalizer.unnormalize_action(chain.actions.clamp(-1, 1))
         return actions.cpu().numpy(), chain

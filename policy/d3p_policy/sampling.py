@@ -25,21 +25,21 @@ class StrideRule(Protocol):
 
 
 class FixedSteps:
-    """The fixed K-step sampler: rows move along round(linspace(N, 0, K + 1))."""
+    """The fixed K-step sampler: rows move along round(linspace(N, 0, K + 1)).
+
+    A row pushed off the grid (by an NFE bound) continues at the next grid level below it.
+    """
 
     def __init__(self, schedule: NoiseSchedule, steps: int):
         self.steps = steps
         grid = schedule.fixed_levels(steps)
-        table = torch.full((schedule.num_levels + 1,), -1, dtype=torch.int64)
-        for a, b in zip(grid[:-1], grid[1:]):
-            table[a] = b
+        table = torch.zeros(schedule.num_levels + 1, dtype=torch.int64)
+        for level in range(1, schedule.num_levels + 1):
+            table[level] = max(g for g in grid if g < level)
         self._next = table
 
     def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        nxt = self._next.to(level.device)[level]
-        if torch.any(nxt < 0):
-            raise ValueError(f"level not on the {self.steps}-step grid: {level[nxt < 0].tolist()}")
-        return nxt
+        return self._next.to(level.device)[level]
 
 
 class AdaptorStrides:
@@ -56,6 +56,25 @@ class AdaptorStrides:
         if not self.deterministic:
             k = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator).to(mean.device)
         return next_level(level, k)
+
+
+def bound_next_level(
+    level: torch.Tensor,
+    proposed: torch.Tensor,
+    nfe_done: torch.Tensor,
+    min_nfe: torch.Tensor,
+    max_nfe: torch.Tensor,
+) -> torch.Tensor:
+    """Apply per-row NFE bounds to the next levels a stride rule proposed. All (B,) int64.
+
+    ``nfe_done`` counts evaluations before this step; a bound of 0 means none. ``max_nfe`` wins
+    over ``min_nfe``: once a row's budget is spent it jumps to level 0. ``min_nfe`` keeps a row high
+    enough that it can still take the steps it owes (each step descends at least one level).
+    """
+    after = nfe_done + 1
+    owed = torch.clamp(min_nfe - after, min=0)  # steps still owed after this one
+    nxt = torch.where(min_nfe > 0, torch.maximum(proposed, torch.minimum(owed, level - 1)), proposed)
+    return torch.where((max_nfe > 0) & (after >= max_nfe), torch.zeros_like(nxt), nxt)
 
 
 @dataclass
@@ -97,10 +116,13 @@ def sample_chain(
     eta: float = 0.0,
     generator: torch.Generator | None = None,
     x_init: torch.Tensor | None = None,
+    min_nfe: int = 0,
+    max_nfe: int = 0,
 ) -> ChainResult:
     """Denoise a batch from the top level to level 0, each row on its own path.
 
-    obs: (B, obs_dim) normalised. Rows that reach level 0 drop out of later forwards.
+    obs: (B, obs_dim) normalised. Rows that reach level 0 drop out of later forwards. ``min_nfe`` /
+    ``max_nfe`` (0 = none) bound every row's chain as ``bound_next_level`` does.
     """
     cfg = model.config
     b = obs.shape[0]
@@ -116,6 +138,9 @@ def sample_chain(
             break
         xa, la, oa = x[active], level[active], obs[active]
         nxt = rule(oa, xa, la)
+        if min_nfe or max_nfe:
+            done = nfe[active.cpu()].to(device)
+            nxt = bound_next_level(la, nxt, done, torch.full_like(la, min_nfe), torch.full_like(la, max_nfe))
         x[active] = denoise_once(model, tables, oa, xa, la, nxt, eta, generator)
         level[active] = nxt
         nfe[active.cpu()] += 1

@@ -221,8 +221,12 @@ class SquareExpert(Expert):
     phases = ("orient", "approach", "descend", "grasp", "lift", "carry", "insert", "release", "retreat")
     handle_reach = 0.066  # grasp point along the handle, from the nut centre (m)
     # Gripper yaws (rad) that OSC reaches without driving joint 7 or joint 6 into a limit: measured
-    # from the home pose, below about -0.5 rad joint 7 hits its limit.
-    yaw_range = (-0.4, 2.6)
+    # from the home pose, joint 7 sits at about 2.33 - yaw, so below about -0.5 rad it hits its
+    # limit (2.9); the top stays under pi so yaw never wraps. Wider than pi: a grasp always fits.
+    yaw_range = (-0.35, 2.95)
+    # Of two grasps pi apart, the one nearer this yaw: small negative yaws fold the arm when it
+    # also reaches out, positive ones only turn joint 7.
+    preferred_yaw = 1.5
 
     def reset(self, env: TaskEnv) -> None:
         self._advance("orient")
@@ -244,7 +248,7 @@ class SquareExpert(Expert):
         handle_dir = np.array([math.cos(nut_yaw), math.sin(nut_yaw), 0.0])
         # Fingers close along the eef x axis: put the eef y axis along the handle.
         # Of the two grasps (pi apart) take the one inside the wrist's comfortable range.
-        grasp_yaw = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, sum(self.yaw_range) / 2)
+        grasp_yaw = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
         grasp = nut + self.handle_reach * handle_dir + self.offset
         grasp[2] = nut[2] + 0.004
         if self.phase == "orient":

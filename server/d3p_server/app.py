@@ -1,0 +1,212 @@
+"""``d3p-server``: gRPC and HTTP in one process over one engine.
+
+    d3p-server                                   # the bundled Lift policy on :50051 (gRPC) and :8000 (HTTP)
+    d3p-server --policy lift=checkpoints/lift-bc --policy square=checkpoints/square-bc --max-batch-size 32
+
+Start-up loads every checkpoint, warms the networks up, then reports ready (gRPC health SERVING,
+HTTP /readyz 200). SIGTERM (or SIGINT): readiness turns false, new requests get UNAVAILABLE / 503,
+in-flight requests finish (up to ``--drain-timeout-s``), then the process exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import grpc
+import uvicorn
+from d3p.v1 import policy_pb2, policy_pb2_grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from .auth import TokenInterceptor, token_middleware
+from .engine import Engine
+from .grpc_service import PolicyServicer
+from .http_app import create_app
+from .metrics import Metrics
+from .runner import PolicyRunner
+from .service import PolicyService
+from .settings import ServerSettings
+
+log = logging.getLogger("d3p.server")
+SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+class _HttpServer(uvicorn.Server):
+    """uvicorn without its own SIGINT/SIGTERM handling: the process drains both transports itself."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+@dataclass
+class Server:
+    """A running server: what tests and ``main`` hold on to."""
+
+    settings: ServerSettings
+    engine: Engine
+    service: PolicyService
+    grpc_server: grpc.aio.Server
+    http_server: uvicorn.Server
+    health: health.aio.HealthServicer
+    grpc_port: int = 0
+    http_port: int = 0
+    ready: bool = False
+    _http_task: asyncio.Task | None = None
+    _stopped: asyncio.Event = field(default_factory=asyncio.Event)
+
+    async def drain_and_stop(self) -> None:
+        """Readiness false, refuse new work, let in-flight requests finish, stop both transports."""
+        if self._stopped.is_set():
+            return
+        log.info("draining: %d requests in flight", self.engine.inflight)
+        self.ready = False
+        self.service.accepting = False
+        await self.health.set("", health_pb2.HealthCheckResponse.NOT_SERVING)
+        await self.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.NOT_SERVING)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.settings.drain_timeout_s
+        while self.engine.inflight and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        # Past the drain timeout the engine still finishes what it holds before it stops.
+        await asyncio.to_thread(self.engine.stop)
+        await asyncio.sleep(0.05)  # let answered calls flush to their sockets
+        self.http_server.should_exit = True
+        await self.grpc_server.stop(grace=1.0)
+        if self._http_task is not None:
+            await self._http_task
+        self._stopped.set()
+        log.info("stopped")
+
+    async def wait_stopped(self) -> None:
+        await self._stopped.wait()
+
+
+def _load_runners(settings: ServerSettings) -> dict[str, PolicyRunner]:
+    device = resolve_device(settings.device)
+    runners = {}
+    for name, path in settings.policy_map().items():
+        runners[name] = PolicyRunner(name, path, device=device)
+        log.info("loaded policy %s from %s on %s (sha256 %s…)", name, path, device, runners[name].digest[:12])
+    return runners
+
+
+async def start_server(settings: ServerSettings) -> Server:
+    """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones."""
+    import torch
+
+    torch.set_num_threads(settings.threads)
+    runners = await asyncio.to_thread(_load_runners, settings)
+    for r in runners.values():
+        await asyncio.to_thread(r.warmup)
+    metrics = Metrics()
+    engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics)
+    engine.start()
+    service = PolicyService(engine, settings.default_policy or next(iter(runners)))
+
+    interceptors = [TokenInterceptor(settings.token)] if settings.token else []
+    limit = settings.max_request_bytes * 4 + 1024  # our own check answers INVALID_ARGUMENT below this
+    grpc_server = grpc.aio.server(
+        interceptors=interceptors,
+        options=[("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit), ("grpc.so_reuseport", 0)],
+    )
+    policy_pb2_grpc.add_PolicyServiceServicer_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
+    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), grpc_server)
+    address = f"{settings.host}:{settings.grpc_port}"
+    if settings.tls_cert and settings.tls_key:
+        creds = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
+        grpc_port = grpc_server.add_secure_port(address, creds)
+    else:
+        grpc_port = grpc_server.add_insecure_port(address)
+    await grpc_server.start()
+
+    holder: dict = {}
+    app = create_app(
+        service, metrics.registry, settings.max_request_bytes, settings.default_timeout_s, ready=lambda: holder["server"].ready
+    )
+    if settings.token:
+        app.middleware("http")(token_middleware(settings.token))
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.http_port,
+        log_level="warning",
+        ssl_certfile=str(settings.tls_cert) if settings.tls_cert else None,
+        ssl_keyfile=str(settings.tls_key) if settings.tls_key else None,
+        lifespan="off",
+        timeout_graceful_shutdown=5,
+    )
+    http_server = _HttpServer(config)
+    server = Server(settings, engine, service, grpc_server, http_server, health_servicer, grpc_port=grpc_port)
+    holder["server"] = server
+    server._http_task = asyncio.create_task(http_server.serve())
+    while not http_server.started:
+        if server._http_task.done():
+            await server._http_task  # raises the bind error
+        await asyncio.sleep(0.01)
+    server.http_port = http_server.servers[0].sockets[0].getsockname()[1]
+    await health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
+    await health_servicer.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+    server.ready = True
+    log.info("ready: gRPC on %s:%d, HTTP on %s:%d, policies %s", settings.host, grpc_port, settings.host, server.http_port, sorted(runners))
+    return server
+
+
+def parse_args(argv: list[str] | None = None) -> ServerSettings:
+    defaults = ServerSettings()
+    p = argparse.ArgumentParser(prog="d3p-server", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--policy",
+        dest="policies",
+        action="append",
+        help=f"NAME=CHECKPOINT_DIR, repeatable (env D3P_POLICIES, comma-separated; default {defaults.policies})",
+    )
+    for name, f in ServerSettings.model_fields.items():
+        if name == "policies":
+            continue
+        flag = "--" + name.replace("_", "-")
+        p.add_argument(flag, dest=name, default=None, help=f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})")
+    args = p.parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if v is not None}
+    return ServerSettings.model_validate({**defaults.model_dump(), **overrides})
+
+
+async def serve(settings: ServerSettings) -> None:
+    server = await start_server(settings)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
+    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}", flush=True)
+    await server.wait_stopped()
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings = parse_args(argv)
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        asyncio.run(serve(settings))
+    except (ValueError, OSError) as e:
+        print(f"d3p-server: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

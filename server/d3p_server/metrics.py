@@ -1,0 +1,41 @@
+"""Prometheus metrics with stable names, labelled by policy and mode. One registry per server."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+NFE_BUCKETS = tuple(float(n) for n in range(1, 11)) + (15.0, 20.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512)
+
+
+class Metrics:
+    def __init__(self, registry: CollectorRegistry | None = None):
+        self.registry = registry or CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("d3p_requests_total", "Act requests answered, by outcome.", ["policy", "mode", "status"], registry=r)
+        self.latency = Histogram(
+            "d3p_request_latency_seconds", "Arrival to answer, per request.", ["policy", "mode"], buckets=LATENCY_BUCKETS, registry=r
+        )
+        self.queue = Histogram(
+            "d3p_queue_time_seconds", "Arrival to the first denoising step.", ["policy", "mode"], buckets=LATENCY_BUCKETS, registry=r
+        )
+        self.nfe = Histogram(
+            "d3p_request_nfe", "Base-network evaluations per answered request.", ["policy", "mode"], buckets=NFE_BUCKETS, registry=r
+        )
+        self.batch_rows = Histogram("d3p_batch_rows", "Rows in each engine step.", ["policy"], buckets=BATCH_BUCKETS, registry=r)
+        self.engine_step = Histogram(
+            "d3p_engine_step_seconds",
+            "Duration of one engine step (adaptor + forward + DDIM step).",
+            ["policy"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.inflight = Gauge("d3p_inflight_requests", "Requests admitted and not yet answered.", ["policy"], registry=r)
+        self.rejected = Counter("d3p_rejected_total", "Requests refused before admission, by reason.", ["policy", "reason"], registry=r)
+
+    def observe_done(self, policy: str, mode: str, nfe: int, queue_s: float, total_s: float) -> None:
+        self.requests.labels(policy=policy, mode=mode, status="ok").inc()
+        self.latency.labels(policy=policy, mode=mode).observe(total_s)
+        self.queue.labels(policy=policy, mode=mode).observe(queue_s)
+        self.nfe.labels(policy=policy, mode=mode).observe(nfe)

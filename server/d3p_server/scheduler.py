@@ -1,0 +1,181 @@
+"""Which rows run in the next denoising step. No tensors, no model: testable on its own.
+
+The engine runs denoising *steps*, not requests (DESIGN §4). Each ``Row`` is one request's
+denoising chain: its current level, the NFE it has spent and the levels it visited. One iteration
+is three verbs, as in vLLM's engine core:
+
+    plan = scheduler.schedule()           # which rows of which policy step now
+    result = runner.execute(plan)         # tensors: adaptor, one batched forward, per-row DDIM step
+    finished = scheduler.update(plan, result)
+
+Rows join the running set the moment they are added and leave it the step they reach level 0, so
+no row waits for a batch to fill or for another row's longer chain.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+
+class Status(StrEnum):
+    RUNNING = "running"
+    DONE = "ok"
+    EXPIRED = "deadline_exceeded"
+    CANCELLED = "cancelled"
+    FAILED = "error"
+
+
+@dataclass
+class Row:
+    """One request's chain as the scheduler sees it."""
+
+    request_id: str
+    policy: str
+    mode: str  # "d3p" | "fixed"
+    steps: int  # K for fixed mode
+    top_level: int  # N of the policy
+    min_nfe: int = 0
+    max_nfe: int = 0
+    deadline: float | None = None  # time.monotonic() after which the row is dropped
+    arrival: float = field(default_factory=time.monotonic)
+    seq: int = 0  # arrival order, set by the scheduler
+    level: int = -1  # set to top_level on admission
+    nfe: int = 0
+    levels: list[int] = field(default_factory=list)
+    first_step: float | None = None
+    finished_at: float | None = None
+    status: Status = Status.RUNNING
+    cancelled: bool = False
+    error: str | None = None
+    state: Any = None  # the runner's tensors for this row (observation, current chunk, generator)
+
+    def __post_init__(self) -> None:
+        if self.level < 0:
+            self.level = self.top_level
+        if not self.levels:
+            self.levels = [self.top_level]
+
+
+@dataclass
+class StepPlan:
+    """One engine iteration: the rows of one policy that take a denoising step together."""
+
+    policy: str | None
+    rows: list[Row]
+    dropped: list[Row]  # rows that expired or were cancelled; answered without a step
+
+
+@dataclass
+class StepOutcome:
+    """What the runner computed: each planned row's next level (same order as plan.rows)."""
+
+    next_levels: list[int]
+    error: str | None = None  # a failed forward fails the planned rows, not the engine
+
+
+class QueueFull(Exception):
+    """The server holds as many in-flight requests as it admits."""
+
+
+class Scheduler:
+    """In-flight rows per policy, and the choice of the next step's batch.
+
+    Invariant: every row in ``_running`` has 0 < level <= top_level and is answered exactly once,
+    either by ``update`` (reached level 0, or its step failed) or by ``schedule`` (deadline passed,
+    cancelled). Policies take turns, one step each, so one busy policy cannot starve another.
+    """
+
+    def __init__(self, max_batch_size: int = 64, max_inflight: int = 256):
+        if max_batch_size < 1 or max_inflight < 1:
+            raise ValueError("max_batch_size and max_inflight must be >= 1")
+        self.max_batch_size = max_batch_size
+        self.max_inflight = max_inflight
+        self._running: dict[str, OrderedDict[str, Row]] = {}
+        self._turn: list[str] = []
+        self._seq = itertools.count()
+
+    # --- admission --------------------------------------------------------------------------------
+    @property
+    def inflight(self) -> int:
+        return sum(len(rows) for rows in self._running.values())
+
+    def add(self, row: Row) -> None:
+        """Admit a row; raises QueueFull beyond ``max_inflight`` (never queues without bound)."""
+        if self.inflight >= self.max_inflight:
+            raise QueueFull(f"{self.inflight} requests in flight (limit {self.max_inflight})")
+        row.seq = next(self._seq)
+        rows = self._running.setdefault(row.policy, OrderedDict())
+        if row.request_id in rows:
+            raise ValueError(f"request id {row.request_id!r} is already in flight")
+        rows[row.request_id] = row
+        if row.policy not in self._turn:
+            self._turn.append(row.policy)
+
+    def cancel(self, policy: str, request_id: str) -> None:
+        """Mark a row cancelled; the next ``schedule`` frees it."""
+        rows = self._running.get(policy)
+        row = rows.get(request_id) if rows is not None else None
+        if row is not None:
+            row.cancelled = True
+
+    def has_work(self) -> bool:
+        return self.inflight > 0
+
+    # --- the three verbs --------------------------------------------------------------------------
+    def schedule(self, now: float | None = None) -> StepPlan:
+        """Pick the next policy in turn and up to ``max_batch_size`` of its rows, oldest first.
+
+        Rows past their deadline or cancelled are removed and returned as ``dropped``.
+        """
+        now = time.monotonic() if now is None else now
+        dropped: list[Row] = []
+        for rows in self._running.values():
+            for rid in [rid for rid, r in rows.items() if r.cancelled or (r.deadline is not None and now > r.deadline)]:
+                r = rows.pop(rid)
+                r.status = Status.CANCELLED if r.cancelled else Status.EXPIRED
+                r.finished_at = now
+                dropped.append(r)
+        for _ in range(len(self._turn)):
+            policy = self._turn.pop(0)
+            self._turn.append(policy)
+            waiting = self._running.get(policy)
+            if waiting:
+                # OrderedDict keeps arrival order: the oldest rows always get a seat.
+                batch = list(itertools.islice(waiting.values(), self.max_batch_size))
+                for r in batch:
+                    if r.first_step is None:
+                        r.first_step = now
+                return StepPlan(policy, batch, dropped)
+        return StepPlan(None, [], dropped)
+
+    def update(self, plan: StepPlan, outcome: StepOutcome, now: float | None = None) -> list[Row]:
+        """Advance the planned rows to their next levels; return the rows that are finished."""
+        now = time.monotonic() if now is None else now
+        finished: list[Row] = []
+        if plan.policy is None:
+            return finished
+        rows = self._running[plan.policy]
+        if outcome.error is not None:
+            for r in plan.rows:
+                rows.pop(r.request_id, None)
+                r.status, r.error, r.finished_at = Status.FAILED, outcome.error, now
+                finished.append(r)
+            return finished
+        if len(outcome.next_levels) != len(plan.rows):
+            raise ValueError("runner returned a different number of rows than planned")
+        for r, j in zip(plan.rows, outcome.next_levels):
+            if not 0 <= j < r.level:
+                raise ValueError(f"row {r.request_id}: next level {j} does not descend from {r.level}")
+            r.level = j
+            r.nfe += 1
+            r.levels.append(j)
+            if j == 0:
+                rows.pop(r.request_id, None)
+                r.status, r.finished_at = Status.DONE, now
+                finished.append(r)
+        return finished

@@ -1,0 +1,54 @@
+"""Server configuration: ``D3P_*`` environment variables, overridden by command-line flags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+BUNDLED_POLICY = f"lift={REPO_ROOT / 'checkpoints' / 'lift-bc'}"
+
+
+class ServerSettings(BaseSettings):
+    """Every knob of the server; each is also a flag (``--max-batch-size`` for ``max_batch_size``)."""
+
+    model_config = SettingsConfigDict(env_prefix="D3P_", env_nested_delimiter=None)
+
+    policies: list[str] = Field(default_factory=lambda: [BUNDLED_POLICY], description="NAME=CHECKPOINT_DIR, repeatable")
+    default_policy: str = Field("", description="policy answering requests that name none (default: the first)")
+    host: str = Field("0.0.0.0", description="address both transports bind")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0 = pick a free one)")
+    http_port: int = Field(8000, ge=0, le=65535, description="HTTP port (0 = pick a free one)")
+    max_batch_size: int = Field(64, ge=1, description="rows per engine step (1 = no batching)")
+    max_inflight: int = Field(256, ge=1, description="admitted requests beyond which new ones are rejected")
+    max_request_bytes: int = Field(1 << 20, ge=1024, description="largest accepted request body")
+    default_timeout_s: float = Field(10.0, gt=0, description="deadline for HTTP requests that set none")
+    device: str = Field("auto", description="'auto' (CUDA when available), 'cpu', 'cuda[:N]'")
+    threads: int = Field(1, ge=1, description="torch intra-op threads of the engine")
+    token: str | None = Field(None, description="bearer token required on both transports (unset = open)")
+    tls_cert: Path | None = Field(None, description="PEM certificate: serve TLS on both transports")
+    tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
+    drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
+    log_level: str = Field("info", description="debug | info | warning | error")
+
+    @field_validator("policies", mode="before")
+    @classmethod
+    def _split(cls, v):
+        if isinstance(v, str):
+            return [p for p in v.split(",") if p]
+        return v
+
+    def policy_map(self) -> dict[str, Path]:
+        out: dict[str, Path] = {}
+        for item in self.policies:
+            name, sep, path = item.partition("=")
+            if not sep or not name or not path:
+                raise ValueError(f"policy must be NAME=CHECKPOINT_DIR, got {item!r}")
+            if name in out:
+                raise ValueError(f"policy name {name!r} given twice")
+            out[name] = Path(path)
+        if not out:
+            raise ValueError("no policy to serve")
+        return out

@@ -1,0 +1,79 @@
+"""Shared fixtures: a small real checkpoint (with an adaptor) and a server on loopback ports."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from d3p_policy import AdaptorConfig, DiffusionPolicy, NetworkConfig, Normalizer, PolicySpec, save_checkpoint
+
+KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+SHAPES = {"object": [10], "robot0_eef_pos": [3], "robot0_eef_quat": [4], "robot0_gripper_qpos": [2]}
+
+
+def make_checkpoint(path: Path, adaptor: bool = True, seed: int = 0) -> Path:
+    """A Lift-shaped policy with random weights; the adaptor's head is randomised so strides vary."""
+    torch.manual_seed(seed)
+    spec = PolicySpec("lift", KEYS, SHAPES, 7, 4, 4)
+    lo = -np.ones(19, np.float32)
+    norm = Normalizer(lo, -lo, -np.ones(7, np.float32), np.ones(7, np.float32))
+    policy = DiffusionPolicy(
+        spec, NetworkConfig(19, 7, 4, hidden_dim=64), norm, adaptor=AdaptorConfig(19, 7, 4, init_stride=2.0) if adaptor else None
+    )
+    if policy.adaptor is not None:
+        with torch.no_grad():
+            policy.adaptor.head.weight.normal_(0.0, 2.0)
+    return save_checkpoint(policy, path, provenance={"note": "test policy with random weights"})
+
+
+def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {k: rng.uniform(-1, 1, size=SHAPES[k]).astype(np.float32) for k in KEYS}
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
+
+
+class ServerThread:
+    """A real d3p server (gRPC + HTTP on free loopback ports) on its own event loop thread."""
+
+    def __init__(self, **settings):
+        from d3p_server.app import start_server
+        from d3p_server.settings import ServerSettings
+
+        settings = {"grpc_port": 0, "http_port": 0, **settings}
+        self.settings = ServerSettings(host="127.0.0.1", **settings)
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        self.server = asyncio.run_coroutine_threadsafe(start_server(self.settings), self.loop).result(timeout=60)
+
+    @property
+    def grpc_url(self) -> str:
+        return f"grpc://127.0.0.1:{self.server.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        return f"http://127.0.0.1:{self.server.http_port}"
+
+    def drain(self) -> asyncio.Future:
+        return asyncio.run_coroutine_threadsafe(self.server.drain_and_stop(), self.loop)
+
+    def stop(self) -> None:
+        self.drain().result(timeout=60)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def server(tiny_checkpoint: Path) -> Iterator[ServerThread]:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], max_batch_size=16, max_inflight=64)
+    yield s
+    s.stop()

@@ -1,0 +1,422 @@
+"""The server over real loopback sockets: both transports, the client SDK, errors and operations."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import torch
+from conftest import ServerThread, random_obs
+from d3p.v1 import codec
+from d3p.v1 import policy_pb2 as pb
+from d3p.v1 import policy_pb2_grpc as pb_grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from prometheus_client.parser import text_string_to_metric_families
+
+from d3p_client import (
+    AsyncPolicyClient,
+    DeadlineExceeded,
+    InvalidInput,
+    Overloaded,
+    PolicyClient,
+    PolicyNotFound,
+    RetryPolicy,
+    Unauthenticated,
+    Unavailable,
+)
+from d3p_policy import load_checkpoint
+
+
+def flat(obs: dict) -> np.ndarray:
+    return np.concatenate([obs[k].ravel() for k in ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")])[None]
+
+
+@pytest.mark.parametrize("transport", ["grpc", "http"])
+@pytest.mark.parametrize(("mode", "steps", "sampler"), [("fixed", 10, "fixed:10"), ("fixed", 3, "fixed:3"), ("d3p", 0, "d3p")])
+def test_served_equals_in_process(server: ServerThread, tiny_checkpoint: Path, transport: str, mode: str, steps: int, sampler: str) -> None:
+    policy = load_checkpoint(tiny_checkpoint)
+    url = server.grpc_url if transport == "grpc" else server.http_url
+    rng = np.random.default_rng(0)
+    with PolicyClient(url) as client:
+        for seed in range(3):
+            obs = random_obs(rng)
+            served = client.act(obs, mode=mode, steps=steps, seed=seed)
+            local, chain = policy.sample(flat(obs), sampler, generator=torch.Generator().manual_seed(seed))
+            np.testing.assert_allclose(served.actions, local[0], rtol=0, atol=1e-5)
+            assert served.nfe == int(chain.nfe[0]) and list(served.levels) == chain.levels[0]
+            assert served.mode == mode and served.policy == "tiny" and served.act_steps == 4
+            assert served.timing.total_ms >= served.timing.compute_ms >= 0
+            assert served.latency_ms > 0
+
+
+def test_concurrent_requests_are_batched_and_each_correct(server: ServerThread, tiny_checkpoint: Path) -> None:
+    policy = load_checkpoint(tiny_checkpoint)
+    rng = np.random.default_rng(1)
+    observations = [random_obs(rng) for _ in range(24)]
+    modes = [("d3p", 0, "d3p"), ("fixed", 10, "fixed:10"), ("fixed", 2, "fixed:2")]
+
+    async def run() -> list:
+        clients = [AsyncPolicyClient(server.grpc_url), AsyncPolicyClient(server.http_url)]
+        try:
+            calls = [
+                clients[i % 2].act(o, mode=modes[i % 3][0], steps=modes[i % 3][1], seed=i, request_id=f"r{i}")
+                for i, o in enumerate(observations)
+            ]
+            return await asyncio.gather(*calls)
+        finally:
+            for c in clients:
+                await c.close()
+
+    results = asyncio.run(run())
+    for i, (o, r) in enumerate(zip(observations, results)):
+        local, chain = policy.sample(flat(o), modes[i % 3][2], generator=torch.Generator().manual_seed(i))
+        np.testing.assert_allclose(r.actions, local[0], atol=1e-5)
+        assert r.request_id == f"r{i}" and r.nfe == int(chain.nfe[0])
+    text = httpx.get(server.http_url + "/metrics").text
+    batch = {s.name: s.value for f in text_string_to_metric_families(text) if f.name == "d3p_batch_rows" for s in f.samples}
+    assert batch["d3p_batch_rows_sum"] > batch["d3p_batch_rows_count"]  # some steps held several rows
+
+
+def test_info_and_list(server: ServerThread) -> None:
+    for url in (server.grpc_url, server.http_url):
+        with PolicyClient(url) as c:
+            info = c.info()
+            assert info.name == "tiny" and info.is_default and info.has_adaptor and not info.adaptor_trained
+            assert [s.name for s in info.observation] == ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+            assert info.action.shape == (4, 7) and info.num_levels == 10
+            assert [p.name for p in c.list_policies()] == ["tiny"]
+            with pytest.raises(PolicyNotFound):
+                c.info("nope")
+
+
+def _raw_grpc_act(server: ServerThread, tensors: list, **opts):
+    with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
+        stub = pb_grpc.PolicyServiceStub(ch)
+        return stub.Act(pb.ActRequest(observation=tensors, options=pb.ActOptions(**opts)), timeout=5)
+
+
+def _good_tensors(rng) -> list:
+    return [codec.encode(k, v) for k, v in random_obs(rng).items()]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "field"),
+    [
+        (lambda t: t[:3], "observation['robot0_gripper_qpos']"),  # missing key
+        (lambda t: [*t, codec.encode("joint_pos", np.zeros(7))], "observation['joint_pos']"),  # unknown key
+        (lambda t: [codec.encode("object", np.zeros(9)), *t[1:]], "observation['object']"),  # shape
+        (
+            lambda t: [pb.Tensor(name="object", shape=[10], dtype=pb.DTYPE_UNSPECIFIED, data=b"\0" * 40), *t[1:]],
+            "observation['object']",
+        ),  # dtype
+        (
+            lambda t: [pb.Tensor(name="object", shape=[10], dtype=pb.DTYPE_FLOAT32, data=b"\0" * 39), *t[1:]],
+            "observation['object']",
+        ),  # bytes
+        (lambda t: [codec.encode("object", np.full(10, np.nan, np.float32)), *t[1:]], "observation['object']"),  # NaN
+        (lambda t: [codec.encode("object", np.full(10, np.inf, np.float32)), *t[1:]], "observation['object']"),  # Inf
+        (lambda t: [*t, codec.encode("object", np.zeros(10))], "observation['object']"),  # given twice
+    ],
+)
+def test_grpc_validation_errors_name_the_field(server: ServerThread, mutate, field: str) -> None:
+    rng = np.random.default_rng(2)
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_grpc_act(server, mutate(_good_tensors(rng)))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert field in e.value.details()
+    # Other requests are unaffected.
+    assert _raw_grpc_act(server, _good_tensors(rng)).nfe > 0
+
+
+@pytest.mark.parametrize(
+    ("opts", "field"),
+    [
+        ({"mode": pb.MODE_FIXED, "steps": 11}, "options.steps"),
+        ({"max_nfe": 11}, "options.max_nfe"),
+        ({"min_nfe": 5, "max_nfe": 3}, "options.min_nfe"),
+        ({"mode": 7}, "options.mode"),
+    ],
+)
+def test_grpc_option_errors(server: ServerThread, opts: dict, field: str) -> None:
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_grpc_act(server, _good_tensors(np.random.default_rng(3)), **opts)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and field in e.value.details()
+
+
+def test_oversize_request_is_invalid_argument(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], max_request_bytes=2048)
+    try:
+        big = [codec.encode("object", np.zeros(1000, np.float32))]
+        with pytest.raises(grpc.RpcError) as e:
+            _raw_grpc_act(s, big)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "exceeds the limit" in e.value.details()
+        r = httpx.post(s.http_url + "/v1/act", content=b"x" * 5000, headers={"content-type": "application/json"})
+        assert r.status_code == 422 and r.json()["error"]["field"] == "request"
+    finally:
+        s.stop()
+
+
+def test_http_json_errors(server: ServerThread) -> None:
+    obs = {k: v.tolist() for k, v in random_obs(np.random.default_rng(4)).items()}
+    ok = httpx.post(server.http_url + "/v1/act", json={"observation": obs, "options": {"mode": "fixed", "steps": 2}})
+    assert ok.status_code == 200 and ok.json()["nfe"] == 2
+    bad = httpx.post(server.http_url + "/v1/act", json={"observation": {**obs, "object": [0.0] * 9}})
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "observation['object']"
+    bad = httpx.post(server.http_url + "/v1/act", json={"observation": obs, "options": {"mode": "slow"}})
+    assert bad.status_code == 422 and "options.mode" in bad.json()["error"]["field"]
+    bad = httpx.post(server.http_url + "/v1/act", content=b"{not json", headers={"content-type": "application/json"})
+    assert bad.status_code == 422
+    bad = httpx.post(server.http_url + "/v1/act", content=b"\xff\x00garbage", headers={"content-type": "application/x-protobuf"})
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "request"
+    missing = httpx.post(server.http_url + "/v1/act", json={"observation": obs, "options": {"policy": "nope"}})
+    assert missing.status_code == 404
+    assert httpx.get(server.http_url + "/openapi.json").json()["paths"]["/v1/act"]
+
+
+def test_client_checks_inputs_before_sending(server: ServerThread) -> None:
+    obs = random_obs(np.random.default_rng(5))
+    with PolicyClient(server.grpc_url) as c:
+        with pytest.raises(InvalidInput) as e:
+            c.act({**obs, "object": np.zeros(3)})
+        assert e.value.field == "observation['object']"
+        with pytest.raises(InvalidInput):
+            c.act({k: v for k, v in obs.items() if k != "object"})
+
+
+def test_queue_full_is_rejected_at_once(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], max_inflight=2)
+    obs = random_obs(np.random.default_rng(6))
+    try:
+        s.server.engine.pause()
+
+        async def run():
+            async with AsyncPolicyClient(s.grpc_url, timeout=10) as c:
+                first = [asyncio.create_task(c.act(obs, seed=i)) for i in range(2)]
+                while s.server.engine.inflight < 2:
+                    await asyncio.sleep(0.01)
+                with pytest.raises(Overloaded) as e:
+                    await c.act(obs)
+                assert e.value.retry_after_s is not None
+                r = httpx.post(s.http_url + "/v1/act", json={"observation": {k: v.tolist() for k, v in obs.items()}})
+                assert r.status_code == 429 and "retry-after" in r.headers
+                s.server.engine.resume()
+                return await asyncio.gather(*first)
+
+        done = asyncio.run(run())
+        assert all(r.nfe > 0 for r in done)
+    finally:
+        s.stop()
+
+
+def _metric(url: str, name: str, **labels) -> float:
+    total = 0.0
+    for fam in text_string_to_metric_families(httpx.get(url + "/metrics").text):
+        for smp in fam.samples:
+            if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
+                total += smp.value
+    return total
+
+
+def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"])
+    obs = random_obs(np.random.default_rng(7))
+    try:
+        s.server.engine.pause()
+        with PolicyClient(s.grpc_url) as c:
+            with pytest.raises(DeadlineExceeded):
+                c.act(obs, timeout=0.2)
+        answers: list = []
+        body = {"observation": {k: v.tolist() for k, v in obs.items()}, "options": {"timeout_ms": 200}}
+        th = threading.Thread(target=lambda: answers.append(httpx.post(s.http_url + "/v1/act", json=body, timeout=5)))
+        th.start()
+        while s.server.engine.inflight < 2:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        s.server.engine.resume()
+        th.join(timeout=5)
+        r = answers[0]
+        deadline = time.time() + 5
+        while s.server.engine.inflight and time.time() < deadline:
+            time.sleep(0.01)
+        assert s.server.engine.inflight == 0
+        assert r.status_code == 504  # answered once the engine dropped the row
+        assert _metric(s.http_url, "d3p_requests_total", status="deadline_exceeded") >= 1
+
+        # A call cancelled by its client frees its row too.
+        s.server.engine.pause()
+        with grpc.insecure_channel(f"127.0.0.1:{s.server.grpc_port}") as ch:
+            fut = pb_grpc.PolicyServiceStub(ch).Act.future(
+                pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()]), timeout=10
+            )
+            while s.server.engine.inflight == 0:
+                time.sleep(0.01)
+            fut.cancel()
+            time.sleep(0.2)
+        s.server.engine.resume()
+        deadline = time.time() + 5
+        while s.server.engine.inflight and time.time() < deadline:
+            time.sleep(0.01)
+        assert s.server.engine.inflight == 0
+        assert _metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1
+    finally:
+        s.stop()
+
+
+def test_streaming_session(server: ServerThread) -> None:
+    rng = np.random.default_rng(8)
+    with PolicyClient(server.grpc_url) as c, c.stream() as session:
+        results = [session.act(random_obs(rng), mode="fixed", steps=k, seed=k) for k in (1, 5, 10)]
+    assert [r.nfe for r in results] == [1, 5, 10]
+
+
+def test_metrics_exposed_and_parseable(server: ServerThread) -> None:
+    with PolicyClient(server.http_url) as c:
+        c.act(random_obs(np.random.default_rng(9)), mode="fixed", steps=4)
+    families = {f.name for f in text_string_to_metric_families(httpx.get(server.http_url + "/metrics").text)}
+    for name in (
+        "d3p_request_latency_seconds",
+        "d3p_request_nfe",
+        "d3p_queue_time_seconds",
+        "d3p_batch_rows",
+        "d3p_engine_step_seconds",
+        "d3p_inflight_requests",
+        "d3p_requests",
+    ):
+        assert name in families, name
+    assert _metric(server.http_url, "d3p_request_nfe_count", policy="tiny", mode="fixed") >= 1
+
+
+def test_health_and_readiness(server: ServerThread) -> None:
+    assert httpx.get(server.http_url + "/healthz").status_code == 200
+    assert httpx.get(server.http_url + "/readyz").status_code == 200
+    with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
+        resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service="d3p.v1.PolicyService"), timeout=5)
+        assert resp.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_token_is_required_on_both_transports(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], token="s3cret")
+    obs = random_obs(np.random.default_rng(10))
+    try:
+        for url in (s.grpc_url, s.http_url):
+            for token in (None, "wrong"):
+                with PolicyClient(url, token=token) as c, pytest.raises(Unauthenticated):
+                    c.info()
+            with PolicyClient(url, token="s3cret") as c:
+                assert c.act(obs).nfe > 0
+        assert httpx.get(s.http_url + "/healthz").status_code == 200  # probes stay open
+    finally:
+        s.stop()
+
+
+def test_tls_round_trip(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
+         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], tls_cert=cert, tls_key=key)
+    obs = random_obs(np.random.default_rng(11))
+    try:
+        for url in (f"grpcs://localhost:{s.server.grpc_port}", f"https://localhost:{s.server.http_port}"):
+            with PolicyClient(url, root_certificates=cert.read_bytes()) as c:
+                assert c.act(obs, mode="fixed", steps=2).nfe == 2
+        with PolicyClient(f"https://localhost:{s.server.http_port}", retry=RetryPolicy(attempts=1)) as c, pytest.raises(Unavailable):
+            c.info()  # an untrusted certificate is refused
+    finally:
+        s.stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_client_retries_until_a_late_server_is_up(tiny_checkpoint: Path) -> None:
+    port, http_port = _free_port(), _free_port()
+    holder: dict = {}
+
+    def start_on_port() -> None:
+        time.sleep(1.0)
+        holder["s"] = ServerThread(policies=[f"tiny={tiny_checkpoint}"], grpc_port=port, http_port=http_port)
+
+    t = threading.Thread(target=start_on_port)
+    t.start()
+    try:
+        with PolicyClient(f"grpc://127.0.0.1:{port}", timeout=1.0, retry=RetryPolicy(attempts=30, backoff_s=0.1, max_backoff_s=0.3)) as c:
+            info = c.info()
+            assert info.name == "tiny"
+            assert c.act(random_obs(np.random.default_rng(12))).nfe > 0
+        with (
+            PolicyClient(f"grpc://127.0.0.1:{_free_port()}", timeout=0.5, retry=RetryPolicy(attempts=2, backoff_s=0.05)) as c,
+            pytest.raises(Unavailable),
+        ):
+            c.info()  # bounded: nobody listens there
+    finally:
+        t.join()
+        if "s" in holder:
+            holder["s"].stop()
+
+
+def test_drain_lets_in_flight_requests_finish(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"])
+    obs = random_obs(np.random.default_rng(13))
+    results: list = []
+    try:
+        s.server.engine.pause()
+        clients = [PolicyClient(s.grpc_url, timeout=10) for _ in range(3)]
+        threads = [threading.Thread(target=lambda c=c: results.append(c.act(obs, mode="fixed", steps=10))) for c in clients]
+        for th in threads:
+            th.start()
+        while s.server.engine.inflight < 3:
+            time.sleep(0.01)
+        stopping = s.drain()
+        time.sleep(0.2)
+        assert httpx.get(s.http_url + "/readyz").status_code == 503  # not ready while draining
+        with PolicyClient(s.grpc_url, retry=RetryPolicy(attempts=1)) as late, pytest.raises(Unavailable):
+            late.act(obs)
+        s.server.engine.resume()
+        for th in threads:
+            th.join(timeout=10)
+        stopping.result(timeout=10)
+        assert [r.nfe for r in results] == [10, 10, 10]
+        for c in clients:
+            c.close()
+    finally:
+        s.loop.call_soon_threadsafe(s.loop.stop)
+
+
+def test_sigterm_stops_the_process_cleanly(tiny_checkpoint: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "d3p_server.app", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert "ready" in line, proc.stderr.read()
+        http_port = int(line.rsplit(":", 1)[1])
+        assert httpx.get(f"http://127.0.0.1:{http_port}/readyz").status_code == 200
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_http_protobuf_body(server: ServerThread) -> None:
+    obs = random_obs(np.random.default_rng(14))
+    req = pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()], options=pb.ActOptions(mode=pb.MODE_FIXED, steps=3))
+    r = httpx.post(server.http_url + "/v1/act", content=req.SerializeToString(), headers={"content-type": "application/x-protobuf"})
+    assert r.status_code == 200 and r.json()["nfe"] == 3 and json.loads(r.text)["levels"] == [10, 7, 3, 0]
