@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from d3p_server.scheduler import QueueFull, Row, Scheduler, Status, StepOutcome
 
 

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 from conftest import ServerThread, random_obs
-from d3p.v1 import codec
-from d3p.v1 import policy_pb2 as pb
-from d3p.v1 import policy_pb2_grpc as pb_grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from prometheus_client.parser import text_string_to_metric_families
 
+from d3p.v1 import codec
+from d3p.v1 import policy_pb2 as pb
+from d3p.v1 import policy_pb2_grpc as pb_grpc
 from d3p_client import (
     AsyncPolicyClient,
     DeadlineExceeded,
@@ -420,3 +420,17 @@ def test_http_protobuf_body(server: ServerThread) -> None:
     req = pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()], options=pb.ActOptions(mode=pb.MODE_FIXED, steps=3))
     r = httpx.post(server.http_url + "/v1/act", content=req.SerializeToString(), headers={"content-type": "application/x-protobuf"})
     assert r.status_code == 200 and r.json()["nfe"] == 3 and json.loads(r.text)["levels"] == [10, 7, 3, 0]
+
+
+def test_grafana_dashboard_uses_only_exported_metrics(server: ServerThread) -> None:
+    import re
+
+    dash = json.loads((Path(__file__).resolve().parent.parent / "server" / "grafana" / "d3p-dashboard.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
+    used = {m for e in exprs for m in re.findall(r"\b(d3p_[a-z_]+)", e)}
+    with PolicyClient(server.http_url) as c:
+        c.act(random_obs(np.random.default_rng(15)))
+    families = list(text_string_to_metric_families(httpx.get(server.http_url + "/metrics").text))
+    exported = {s.name for f in families for s in f.samples} | {f.name for f in families} | {f.name + "_total" for f in families}
+    missing = sorted(m for m in used if m not in exported and m.removesuffix("_bucket") not in exported)
+    assert not missing, missing

@@ -25,6 +25,7 @@ from urllib.parse import urlparse
 import grpc
 import httpx
 import numpy as np
+
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1 import policy_pb2_grpc as pb_grpc

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 
 import grpc
 import uvicorn
-from d3p.v1 import policy_pb2, policy_pb2_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+
+from d3p.v1 import policy_pb2, policy_pb2_grpc
 
 from .auth import TokenInterceptor, token_middleware
 from .engine import Engine

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import grpc
+
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1 import policy_pb2_grpc as pb_grpc

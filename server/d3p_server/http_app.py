@@ -13,11 +13,12 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from d3p.v1 import policy_pb2 as pb
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, ValidationError
+
+from d3p.v1 import policy_pb2 as pb
 
 from .engine import ActResult, RequestFailed
 from .grpc_service import observation_from_pb, options_from_pb, response_to_pb

@@ -46,7 +46,8 @@ class PolicyRunner:
         self.manifest = read_manifest(self.checkpoint)
         self.policy: DiffusionPolicy = load_checkpoint(self.checkpoint, device=self.device)
         self.digest = self.manifest["weights"]["sha256"]
-        self.description = description or self.manifest.get("provenance", {}).get("note", "")
+        prov = self.manifest.get("provenance", {})
+        self.description = description or prov.get("note") or f"{self.manifest['task']} policy, {prov.get('stage', 'unknown stage')}"
         sched = self.policy.schedule
         self.num_levels = sched.num_levels
         self._tables = (sched.level_timesteps().to(self.device), sched.level_alpha_bars().to(self.device))

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-BUNDLED_POLICY = f"lift={REPO_ROOT / 'checkpoints' / 'lift-bc'}"
+# The bundled policies: the Lift BC policy (the default), and the same base with an untrained
+# adaptor so that d3p mode can be exercised until D3P training (issue 4) ships a trained one.
+BUNDLED_POLICIES = [
+    f"lift={REPO_ROOT / 'checkpoints' / 'lift-bc'}",
+    f"lift-untrained-adaptor={REPO_ROOT / 'checkpoints' / 'lift-bc-untrained-adaptor'}",
+]
 
 
 class ServerSettings(BaseSettings):
@@ -16,7 +22,10 @@ class ServerSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="D3P_", env_nested_delimiter=None)
 
-    policies: list[str] = Field(default_factory=lambda: [BUNDLED_POLICY], description="NAME=CHECKPOINT_DIR, repeatable")
+    # NoDecode: the env var is "name=dir,name=dir", split by the validator below, not JSON.
+    policies: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: list(BUNDLED_POLICIES), description="NAME=CHECKPOINT_DIR, repeatable"
+    )
     default_policy: str = Field("", description="policy answering requests that name none (default: the first)")
     host: str = Field("0.0.0.0", description="address both transports bind")
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0 = pick a free one)")

@@ -38,6 +38,16 @@ def _add_check_expert(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
 
+def _add_attach_adaptor(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("attach-adaptor", help="copy a checkpoint and give it a fresh, untrained stride adaptor")
+    p.add_argument("--checkpoint", type=Path, required=True, help="source checkpoint directory (its adaptor, if any, is replaced)")
+    p.add_argument("--out", type=Path, required=True, help="directory of the new checkpoint")
+    p.add_argument(
+        "--init-stride", type=float, default=1.5, help="initial mean stride; 1.5 keeps all 10 levels (NFE 10, the paper's c = 10)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the adaptor's initial weights")
+
+
 def _add_bc(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bc", help="behaviour cloning of the base diffusion policy (resumable)")
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="task the dataset is for")
@@ -90,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_collect(sub)
     _add_check_expert(sub)
+    _add_attach_adaptor(sub)
     _add_bc(sub)
     _add_evaluate(sub)
     args = parser.parse_args(argv)
@@ -114,6 +125,33 @@ def main(argv: list[str] | None = None) -> int:
         if args.out:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(text + "\n")
+    elif args.command == "attach-adaptor":
+        import torch
+
+        from d3p_policy import AdaptorConfig, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
+
+        from .provenance import provenance
+
+        torch.manual_seed(args.seed)
+        src = load_checkpoint(args.checkpoint)
+        spec, net = src.spec, src.model.config
+        policy = DiffusionPolicy(
+            spec,
+            net,
+            src.normalizer,
+            src.schedule,
+            AdaptorConfig(
+                spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=src.schedule.num_levels, init_stride=args.init_stride
+            ),
+        )
+        policy.model.load_state_dict(src.model.state_dict())
+        prov = provenance(command)
+        prov["note"] = (
+            f"UNTRAINED adaptor (initial stride {args.init_stride}) on the base policy of {args.checkpoint}: for exercising d3p mode, not a D3P result"
+        )
+        prov["base"] = read_manifest(args.checkpoint)["provenance"]
+        save_checkpoint(policy, args.out, provenance=prov, adaptor_trained=False)
+        print(f"wrote {args.out} (adaptor untrained)")
     elif args.command == "bc":
         from .bc import BCConfig, train_bc
 

@@ -1,0 +1,48 @@
+# d3p-server with the bundled Lift policies.
+#   docker build -t d3p-server .
+#   docker run -p 50051:50051 -p 8000:8000 d3p-server
+# Build arguments:
+#   BASE_IMAGE   a Debian bookworm image (default the public one; scripts/docker_smoke.sh can build a local one)
+#   TORCH_SPEC   the torch requirement; a wheel placed in docker/wheels/ is preferred over any index
+#   TORCH_INDEX  extra index for torch (default PyTorch's CPU wheels); empty to use only docker/wheels/ and PyPI
+# pip may need the machine's CA bundle to reach the registry: put it at docker/certs/ca.crt before
+# building (scripts/docker_smoke.sh does); it is a public certificate list, used only by pip.
+ARG BASE_IMAGE=debian:bookworm-slim
+FROM ${BASE_IMAGE}
+
+ARG TORCH_SPEC="torch==2.13.0"
+ARG TORCH_INDEX="https://download.pytorch.org/whl/cpu"
+
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --create-home --uid 10001 d3p
+
+WORKDIR /app
+COPY docker/wheels/ /tmp/wheels/
+COPY docker/certs/ /tmp/certs/
+COPY proto/ /app/proto/
+COPY policy/ /app/policy/
+COPY client/ /app/client/
+COPY server/ /app/server/
+RUN set -e; \
+    if [ -s /tmp/certs/ca.crt ]; then export PIP_CERT=/tmp/certs/ca.crt; fi; \
+    python3 -m venv /opt/venv; \
+    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels \
+        ${TORCH_INDEX:+--extra-index-url "$TORCH_INDEX"} "$TORCH_SPEC"; \
+    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels \
+        /app/proto /app/policy /app/client /app/server "$TORCH_SPEC"; \
+    rm -rf /tmp/wheels /tmp/certs
+
+COPY checkpoints/lift-bc/manifest.json checkpoints/lift-bc/model.safetensors /app/checkpoints/lift-bc/
+COPY checkpoints/lift-bc-untrained-adaptor/manifest.json checkpoints/lift-bc-untrained-adaptor/model.safetensors /app/checkpoints/lift-bc-untrained-adaptor/
+
+ENV D3P_POLICIES="lift=/app/checkpoints/lift-bc,lift-untrained-adaptor=/app/checkpoints/lift-bc-untrained-adaptor" \
+    D3P_HOST=0.0.0.0 \
+    PYTHONUNBUFFERED=1
+USER d3p
+EXPOSE 50051 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
+  CMD ["/opt/venv/bin/python", "-c", "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
+STOPSIGNAL SIGTERM
+CMD ["/opt/venv/bin/d3p-server"]

@@ -1,0 +1,236 @@
+"""Serving benchmarks: latency against the compute floor, batching throughput, overload.
+
+    .venv/bin/python benchmarks/serving.py --out results/serving            # all three
+    .venv/bin/python benchmarks/serving.py --only latency --repeats 5
+
+1. ``latency``: one client, ``act`` over gRPC and HTTP, d3p and fixed-10, against the compute floor
+   (NFE × the batch-1 forward + DDIM step time measured in-process). Median of ``--repeats`` runs.
+2. ``throughput``: closed-loop clients (back to back) at 1, 8, 32, 64, 128, against the same
+   server with continuous batching and with batching off (max batch 1: one request at a time).
+3. ``overload``: open-loop Poisson arrivals at 2× the sustainable rate measured in (2); admitted
+   requests' p99, the rejected share, and the server's resident memory before and after.
+
+Every server is a separate ``d3p-server`` process on loopback, with the bundled policies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from argparse import Namespace
+from pathlib import Path
+
+import httpx
+import numpy as np
+import torch
+
+from d3p_client import PolicyClient
+from d3p_loadtest.run import DEFAULT_OBS, closed_loop, load_observations, open_loop
+from d3p_policy import load_checkpoint
+from d3p_policy.sampling import denoise_once
+
+ROOT = Path(__file__).resolve().parent.parent
+LIFT = ROOT / "checkpoints" / "lift-bc-untrained-adaptor"
+
+
+class ServerProcess:
+    def __init__(self, grpc_port: int, http_port: int, max_batch_size: int = 64, max_inflight: int = 256):
+        self.grpc_port, self.http_port = grpc_port, http_port
+        cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
+               "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning"]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        line = self.proc.stdout.readline() if self.proc.stdout else ""
+        if "ready" not in line:
+            raise RuntimeError(f"server did not start: {line!r}")
+
+    def rss_mb(self) -> float:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return float("nan")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+
+
+def compute_floor_ms(repeats: int = 7, inner: int = 200) -> float:
+    """Median time of one batch-1 engine step in-process (forward + DDIM step), one thread."""
+    torch.set_num_threads(1)
+    policy = load_checkpoint(LIFT)
+    spec, sched = policy.spec, policy.schedule
+    tables = (sched.level_timesteps(), sched.level_alpha_bars())
+    x, o = torch.randn(1, spec.horizon_steps, spec.action_dim), torch.randn(1, spec.obs_dim)
+    lv = torch.tensor([10])
+    times = []
+    with torch.inference_mode():
+        for _ in range(50):
+            denoise_once(policy.model, tables, o, x, lv, lv - 1)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                denoise_once(policy.model, tables, o, x, lv, lv - 1)
+            times.append((time.perf_counter() - t0) / inner * 1e3)
+    return statistics.median(times)
+
+
+def bench_latency(repeats: int, calls: int) -> dict:
+    floor = compute_floor_ms()
+    obs = load_observations(DEFAULT_OBS)
+    srv = ServerProcess(50091, 8091)
+    rows = []
+    try:
+        for transport, url in (("grpc", "grpc://127.0.0.1:50091"), ("http", "http://127.0.0.1:8091")):
+            with PolicyClient(url, timeout=5) as c:
+                for label, opts in (
+                    ("d3p", {"policy": "lift-untrained-adaptor"}),
+                    ("fixed-10", {"policy": "lift", "mode": "fixed", "steps": 10}),
+                ):
+                    p50s, p99s, server50, nfe = [], [], [], []
+                    for _ in range(repeats):
+                        for i in range(20):
+                            c.act(obs[i], **opts)  # warm
+                        lat, srv_ms = [], []
+                        for i in range(calls):
+                            r = c.act(obs[i % len(obs)], **opts)
+                            lat.append(r.latency_ms)
+                            srv_ms.append(r.timing.total_ms)
+                            nfe.append(r.nfe)
+                        p50s.append(float(np.percentile(lat, 50)))
+                        p99s.append(float(np.percentile(lat, 99)))
+                        server50.append(float(np.percentile(srv_ms, 50)))
+                    mean_nfe = float(np.mean(nfe))
+                    rows.append({
+                        "transport": transport, "mode": label, "nfe_mean": mean_nfe,
+                        "latency_ms_p50": statistics.median(p50s), "latency_ms_p99": statistics.median(p99s),
+                        "server_ms_p50": statistics.median(server50), "compute_floor_ms": mean_nfe * floor,
+                        "overhead_ms_p50": statistics.median(p50s) - mean_nfe * floor,
+                        "transport_overhead_ms_p50": statistics.median(p50s) - statistics.median(server50),
+                    })  # fmt: skip
+    finally:
+        srv.stop()
+    return {"step_floor_ms": floor, "repeats": repeats, "calls_per_repeat": calls, "rows": rows}
+
+
+def _closed(url: str, clients: int, duration: float) -> dict:
+    args = Namespace(url=url, clients=clients, call_hz=0.0, duration=duration, max_requests=10_000_000, mode="fixed", steps=10, max_nfe=0,
+                     policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS)  # fmt: skip
+    return asyncio.run(closed_loop(args))
+
+
+def bench_throughput(duration: float, clients_list: list[int]) -> dict:
+    rows = []
+    for batching, max_batch in (("continuous", 128), ("off", 1)):
+        srv = ServerProcess(50092, 8092, max_batch_size=max_batch, max_inflight=1024)
+        try:
+            for n in clients_list:
+                r = _closed("grpc://127.0.0.1:50092", n, duration)
+                rows.append(
+                    {
+                        "batching": batching,
+                        "clients": n,
+                        **{k: r[k] for k in ("throughput_rps", "latency_ms_p50", "latency_ms_p99", "errors", "rejected")},
+                    }
+                )
+                print(
+                    f"  batching {batching:>10}, {n:>3} clients: {r['throughput_rps']:8.1f} req/s  p99 {r['latency_ms_p99']:8.1f} ms",
+                    flush=True,
+                )
+        finally:
+            srv.stop()
+    return {"duration_s": duration, "mode": "fixed-10", "rows": rows}
+
+
+def bench_overload(sustainable_rps: float, duration: float) -> dict:
+    srv = ServerProcess(50093, 8093, max_batch_size=128, max_inflight=128)
+    try:
+        warm = _closed("grpc://127.0.0.1:50093", 32, 3.0)  # noqa: F841 - warms the server
+        rss_before = srv.rss_mb()
+        reports = []
+        for _ in range(2):
+            args = Namespace(url="grpc://127.0.0.1:50093", rate=2 * sustainable_rps, duration=duration, max_requests=10_000_000, mode="fixed", steps=10,
+                             max_nfe=0, policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS, connections=16)  # fmt: skip
+            reports.append(asyncio.run(open_loop(args)))
+        rss_after = srv.rss_mb()
+        metrics = httpx.get("http://127.0.0.1:8093/metrics").text
+    finally:
+        srv.stop()
+    return {
+        "offered_rps": 2 * sustainable_rps,
+        "rounds": [
+            {
+                k: r[k]
+                for k in (
+                    "sent",
+                    "answered",
+                    "throughput_rps",
+                    "latency_ms_p50",
+                    "latency_ms_p99",
+                    "rejected",
+                    "deadline_exceeded",
+                    "errors",
+                )
+            }
+            for r in reports
+        ],
+        "server_rss_mb_before": rss_before,
+        "server_rss_mb_after": rss_after,
+        "rejected_metric_present": "d3p_rejected_total" in metrics,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "serving")
+    ap.add_argument("--only", choices=["latency", "throughput", "overload"], action="append")
+    ap.add_argument("--repeats", type=int, default=5, help="latency: runs whose medians are reported")
+    ap.add_argument("--calls", type=int, default=200, help="latency: calls per run")
+    ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
+    ap.add_argument("--clients", type=int, action="append", default=None, help="throughput: client counts (default 1 8 32 64 128)")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    only = set(args.only or ["latency", "throughput", "overload"])
+    meta = {
+        "command": " ".join(["python", *sys.argv]),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "machine": "2-core CPU, no GPU; client and server share the cores",
+    }
+    if "latency" in only:
+        r = bench_latency(args.repeats, args.calls)
+        (args.out / "latency.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
+        print(f"batch-1 step floor {r['step_floor_ms']:.3f} ms")
+        for row in r["rows"]:
+            print(f"  {row['transport']:>4} {row['mode']:>8}: p50 {row['latency_ms_p50']:.2f} ms  p99 {row['latency_ms_p99']:.2f} ms  floor {row['compute_floor_ms']:.2f} ms  "
+                  f"server p50 {row['server_ms_p50']:.2f} ms  transport overhead p50 {row['transport_overhead_ms_p50']:.2f} ms")  # fmt: skip
+    sustainable = None
+    if "throughput" in only:
+        r = bench_throughput(args.duration, args.clients or [1, 8, 32, 64, 128])
+        (args.out / "throughput.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
+        by = {(row["batching"], row["clients"]): row for row in r["rows"]}
+        if ("continuous", 64) in by and ("off", 64) in by:
+            print(
+                f"  64 clients: {by[('continuous', 64)]['throughput_rps'] / by[('off', 64)]['throughput_rps']:.2f}x the unbatched throughput"
+            )
+        sustainable = max(row["throughput_rps"] for row in r["rows"] if row["batching"] == "continuous")
+    if "overload" in only:
+        if sustainable is None:
+            prev = json.loads((args.out / "throughput.json").read_text())
+            sustainable = max(row["throughput_rps"] for row in prev["rows"] if row["batching"] == "continuous")
+        r = bench_overload(sustainable, args.duration)
+        (args.out / "overload.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
+        for rd in r["rounds"]:
+            print(
+                f"  offered {r['offered_rps']:.0f} req/s: answered {rd['answered']}/{rd['sent']}  rejected {rd['rejected']}  p99 {rd['latency_ms_p99']:.1f} ms"
+            )
+        print(f"  server RSS {r['server_rss_mb_before']:.1f} MB → {r['server_rss_mb_after']:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""One environment factory for the robosuite tasks D3P is trained, evaluated and served on.
+
+Needs the ``sim`` extra (``pip install d3p-client[sim]``: robosuite and mujoco, no torch).
+
+Every task runs a Panda arm under robosuite 1.5's default OSC_POSE delta controller at 20 Hz with a
+sparse reward: 1 on every step the task is in its success state, 0 otherwise. Episodes always run
+to the horizon (``ignore_done``), so the return counts the steps spent in success, as in the paper.
+Observations are flattened in robomimic's low-dim order (object state, eef pos, eef quat, gripper).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+# robomimic's observation keys; "object" is robosuite's "object-state".
+OBS_KEYS: tuple[str, ...] = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+_ROBOSUITE_KEY = {"object": "object-state"}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static facts about one task."""
+
+    name: str  # the project's name for it (CLI, checkpoints, server)
+    env_name: str  # robosuite's environment class
+    horizon: int  # episode length in env steps
+    obs_dim: int  # flattened low-dim observation size
+    action_dim: int
+    horizon_steps: int  # Tp, the action chunk length
+    act_steps: int  # Ta, the rows of a chunk that are executed
+
+
+TASKS: dict[str, TaskSpec] = {
+    "lift": TaskSpec("lift", "Lift", 300, 19, 7, 4, 4),
+    "can": TaskSpec("can", "PickPlaceCan", 300, 23, 7, 4, 4),
+    "square": TaskSpec("square", "NutAssemblySquare", 400, 23, 7, 4, 4),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    """Look a task up by name, with an error that lists the known ones."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+def _quiet_robosuite() -> Any:
+    """Import robosuite without its import-time warnings (private macros, optional models)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        logging.disable(logging.WARNING)
+        try:
+            import robosuite
+        finally:
+            logging.disable(logging.NOTSET)
+    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    for name in list(logging.root.manager.loggerDict):
+        if name.startswith("robosuite"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+    return robosuite
+
+
+def flatten_obs(obs: dict[str, np.ndarray], keys: tuple[str, ...] = OBS_KEYS) -> np.ndarray:
+    """Concatenate robosuite's observation dict in robomimic order. Returns (obs_dim,) float32."""
+    return np.concatenate([np.asarray(obs[_ROBOSUITE_KEY.get(k, k)], dtype=np.float32).ravel() for k in keys])
+
+
+class TaskEnv:
+    """A robosuite task with a flat observation, a sparse reward and per-episode seeding.
+
+    ``reset(seed)`` makes the initial object placement a function of the seed, so two policies can
+    be evaluated on the same initial states. Physics with ``hard_reset=False`` is not bit-exact
+    across runs, so success rates remain statistics.
+    """
+
+    def __init__(self, task: str, seed: int | None = None):
+        self.spec = get_task(task)
+        suite = _quiet_robosuite()
+        self.raw = suite.make(
+            self.spec.env_name,
+            robots="Panda",
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            use_object_obs=True,
+            reward_shaping=False,
+            control_freq=20,
+            horizon=self.spec.horizon,
+            ignore_done=True,
+            hard_reset=False,
+            seed=seed,
+        )
+        self.t = 0
+        self._obs: dict[str, np.ndarray] = {}
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start an episode; returns the flat observation (obs_dim,)."""
+        if seed is not None:
+            # The placement samplers hold a reference to env.rng: reseed it in place.
+            self.raw.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        self._obs = self.raw.reset()
+        self.t = 0
+        return flatten_obs(self._obs)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """Apply one action (action_dim,) in [-1, 1]. Returns (obs, reward, success)."""
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._obs, _, _, _ = self.raw.step(action)
+        self.t += 1
+        success = bool(self.raw._check_success())
+        return flatten_obs(self._obs), float(success), success
+
+    @property
+    def obs_dict(self) -> dict[str, np.ndarray]:
+        """The last raw observation dict (robosuite keys)."""
+        return self._obs
+
+    def obs_shapes(self) -> dict[str, list[int]]:
+        """Shapes of the observation keys, in order, as stored in checkpoints and datasets."""
+        return {k: list(np.asarray(self._obs[_ROBOSUITE_KEY.get(k, k)]).shape) for k in OBS_KEYS}
+
+    def env_args(self) -> dict[str, Any]:
+        """robomimic-style ``env_args`` describing how to rebuild this environment."""
+        return {
+            "env_name": self.spec.env_name,
+            "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+            "env_kwargs": {
+                "robots": ["Panda"],
+                "controller": "BASIC/OSC_POSE (robosuite 1.5 default)",
+                "control_freq": 20,
+                "reward_shaping": False,
+                "horizon": self.spec.horizon,
+                "use_object_obs": True,
+                "use_camera_obs": False,
+            },
+        }
+
+    def close(self) -> None:
+        self.raw.close()
