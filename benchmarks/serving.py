@@ -151,13 +151,13 @@ def bench_overload(sustainable_rps: float, duration: float) -> dict:
     srv = ServerProcess(50093, 8093, max_batch_size=128, max_inflight=128)
     try:
         warm = _closed("grpc://127.0.0.1:50093", 32, 3.0)  # noqa: F841 - warms the server
-        rss_before = srv.rss_mb()
+        rss = [srv.rss_mb()]
         reports = []
-        for _ in range(2):
+        for _ in range(3):
             args = Namespace(url="grpc://127.0.0.1:50093", rate=2 * sustainable_rps, duration=duration, max_requests=10_000_000, mode="fixed", steps=10,
                              max_nfe=0, policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS, connections=16)  # fmt: skip
             reports.append(asyncio.run(open_loop(args)))
-        rss_after = srv.rss_mb()
+            rss.append(srv.rss_mb())
         metrics = httpx.get("http://127.0.0.1:8093/metrics").text
     finally:
         srv.stop()
@@ -172,6 +172,7 @@ def bench_overload(sustainable_rps: float, duration: float) -> dict:
                     "throughput_rps",
                     "latency_ms_p50",
                     "latency_ms_p99",
+                    "server_ms_p99",
                     "rejected",
                     "deadline_exceeded",
                     "errors",
@@ -179,8 +180,7 @@ def bench_overload(sustainable_rps: float, duration: float) -> dict:
             }
             for r in reports
         ],
-        "server_rss_mb_before": rss_before,
-        "server_rss_mb_after": rss_after,
+        "server_rss_mb": rss,  # before the first round, then after each
         "rejected_metric_present": "d3p_rejected_total" in metrics,
     }
 
@@ -227,9 +227,9 @@ def main() -> None:
         (args.out / "overload.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
         for rd in r["rounds"]:
             print(
-                f"  offered {r['offered_rps']:.0f} req/s: answered {rd['answered']}/{rd['sent']}  rejected {rd['rejected']}  p99 {rd['latency_ms_p99']:.1f} ms"
+                f"  offered {r['offered_rps']:.0f} req/s: answered {rd['answered']}/{rd['sent']}  rejected {rd['rejected']}  p99 {rd['latency_ms_p99']:.1f} ms (server-side {rd['server_ms_p99']:.1f} ms)"
             )
-        print(f"  server RSS {r['server_rss_mb_before']:.1f} MB → {r['server_rss_mb_after']:.1f} MB")
+        print("  server RSS MB: " + " -> ".join(f"{m:.1f}" for m in r["server_rss_mb"]))
 
 
 if __name__ == "__main__":

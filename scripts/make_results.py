@@ -34,6 +34,19 @@ def main() -> None:
             )
     out.append("")
 
+    out += ["Demonstrations for behaviour cloning (action noise and waypoint jitter on, only successes kept):", ""]
+    out += [
+        "| task | demos kept | episodes run | expert success (noisy) | mean length | wall time | command |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for t in TASKS:
+        r = _load(ROOT / "results" / "collect" / f"{t}.json")
+        if r:
+            out.append(
+                f"| {t} | {r['demos']} | {r['attempts']} | {r['expert_success_rate']:.0%} | {r['mean_length']:.0f} steps | {r['wall_time_s']:.0f} s | `{r['command']}` |"
+            )
+    out += ["", "(Collection runs episodes in batches and stops at the 100th success; extra successes of the last batch are dropped.)", ""]
+
     out += ["## Behaviour cloning", "", "| task | demos | iterations | final loss | BC wall time | command |", "|---|---|---|---|---|---|"]
     for t in TASKS:
         m = _load(ROOT / "checkpoints" / f"{t}-bc" / "manifest.json")
@@ -95,6 +108,57 @@ def main() -> None:
                 f"| {r['net']} | {r['batch']} | {r['median_ms']:.3f} | {r['p10_ms']:.3f} | {r['p90_ms']:.3f} | {r['median_us_per_row']:.1f} |"
             )
         out += ["", f"Command: `{meta.get('command', 'python benchmarks/forward.py')}`", ""]
+
+    lat = _load(ROOT / "results" / "serving" / "latency.json")
+    thr = _load(ROOT / "results" / "serving" / "throughput.json")
+    ovl = _load(ROOT / "results" / "serving" / "overload.json")
+    if lat or thr or ovl:
+        out += [
+            "## Serving",
+            "",
+            "`benchmarks/serving.py`: a `d3p-server` process with the bundled policies on loopback; client and server share the 2 cores.",
+            "",
+        ]
+    if lat:
+        out += [
+            f"### One client: latency against the compute floor (median of {lat['repeats']} runs × {lat['calls_per_repeat']} calls)",
+            "",
+        ]
+        out += [f"Compute floor: NFE × {lat['step_floor_ms']:.3f} ms (one batch-1 forward + DDIM step, in-process, one thread).", ""]
+        out += [
+            "| transport | mode | NFE | p50 ms | p99 ms | server p50 ms | floor ms | transport overhead p50 ms |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in lat["rows"]:
+            out.append(
+                f"| {r['transport']} | {r['mode']} | {r['nfe_mean']:.1f} | {r['latency_ms_p50']:.2f} | {r['latency_ms_p99']:.2f} | "
+                f"{r['server_ms_p50']:.2f} | {r['compute_floor_ms']:.2f} | {r['transport_overhead_ms_p50']:.2f} |"
+            )
+        out += ["", f"Command: `{lat['meta']['command']}`", ""]
+    if thr:
+        out += [f"### Closed-loop clients, back to back, fixed-10 ({thr['duration_s']:.0f} s per point)", ""]
+        out += ["| clients | batched req/s | batched p99 ms | unbatched req/s | unbatched p99 ms | ratio |", "|---|---|---|---|---|---|"]
+        by = {(r["batching"], r["clients"]): r for r in thr["rows"]}
+        for n in sorted({r["clients"] for r in thr["rows"]}):
+            b, u = by.get(("continuous", n)), by.get(("off", n))
+            if b and u:
+                out.append(
+                    f"| {n} | {b['throughput_rps']:.0f} | {b['latency_ms_p99']:.1f} | {u['throughput_rps']:.0f} | {u['latency_ms_p99']:.1f} | {b['throughput_rps'] / u['throughput_rps']:.2f}× |"
+                )
+        out += ["", f"Command: `{thr['meta']['command']}`", ""]
+    if ovl:
+        out += [f"### Overload: Poisson arrivals at {ovl['offered_rps']:.0f} req/s (2× the best batched throughput)", ""]
+        out += [
+            "| round | sent | answered | rejected | deadline | admitted p50 ms | admitted p99 ms | server-side p99 ms |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for i, r in enumerate(ovl["rounds"]):
+            out.append(
+                f"| {i + 1} | {r['sent']} | {r['answered']} | {r['rejected']} | {r['deadline_exceeded']} | "
+                f"{r['latency_ms_p50']:.1f} | {r['latency_ms_p99']:.1f} | {r['server_ms_p99']:.1f} |"
+            )
+        rss = " → ".join(f"{m:.1f}" for m in ovl["server_rss_mb"])
+        out += ["", f"Server resident memory (MB), before the first round and after each: {rss}.", ""]
 
     notes = ROOT / "docs" / "results-notes.md"
     if notes.exists():

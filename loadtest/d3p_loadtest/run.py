@@ -78,6 +78,7 @@ class Tally:
             "latency_ms_p95": pct(95),
             "latency_ms_p99": pct(99),
             "server_ms_p50": float(np.percentile(self.server_ms, 50)) if self.server_ms else float("nan"),
+            "server_ms_p99": float(np.percentile(self.server_ms, 99)) if self.server_ms else float("nan"),
             "nfe_mean": float(np.mean(self.nfe)) if self.nfe else 0.0,
             "rejected": self.rejected,
             "deadline_exceeded": self.deadline,

@@ -114,7 +114,10 @@ def main(argv: list[str] | None = None) -> int:
                 args.task, args.num_demos, args.out, args.workers, args.action_noise, args.jitter, args.seed, args.post_success_steps
             )
         )
-        print(json.dumps(stats, indent=2))
+        stats["command"] = " ".join(command)
+        text = json.dumps(stats, indent=2)
+        args.out.with_suffix(".stats.json").write_text(text + "\n")
+        print(text)
     elif args.command == "check-expert":
         from .collect import check_expert
 

@@ -113,6 +113,34 @@ class Expert:
         self.phase = nxt
         self._phase_steps = 0
 
+    def _pick(
+        self,
+        env: TaskEnv,
+        grasp: np.ndarray,
+        yaw: float,
+        hover: float,
+        approach_tol: float,
+        descend_tol: float,
+        descend_speed: float = 0.5,
+        approach_timeout: int | None = None,
+    ) -> np.ndarray | None:
+        """The shared approach → descend → grasp phases; None once the object is grasped."""
+        if self.phase == "approach":
+            target = grasp + np.array([0.0, 0.0, hover])
+            timed_out = approach_timeout is not None and self._phase_steps > approach_timeout
+            if self.reached(env, target, approach_tol) or timed_out:
+                self._advance("descend")
+            return self.move(env, target, yaw, _OPEN)
+        if self.phase == "descend":
+            if self.reached(env, grasp, descend_tol) or self._phase_steps > 40:
+                self._advance("grasp")
+            return self.move(env, grasp, yaw, _OPEN, speed=descend_speed)
+        if self.phase == "grasp":
+            if self._phase_steps > 10:
+                self._advance("lift")
+            return self.move(env, grasp, yaw, _CLOSE)
+        return None
+
 
 def _nearest_grasp_yaw(object_yaw: float, symmetry: float, current: float = 0.0) -> float:
     """Gripper yaw closest to ``current`` among object_yaw + n * symmetry."""
@@ -136,19 +164,9 @@ class LiftExpert(Expert):
         yaw = _nearest_grasp_yaw(_yaw_of(sim.data.body_xmat[env.raw.cube_body_id].reshape(3, 3)), math.pi / 2)
         self._phase_steps += 1
         grasp = cube + self.offset + np.array([0.0, 0.0, -0.005])
-        if self.phase == "approach":
-            target = grasp + np.array([0.0, 0.0, 0.08])
-            if self.reached(env, target, 0.012):
-                self._advance("descend")
-            return self.move(env, target, yaw, _OPEN)
-        if self.phase == "descend":
-            if self.reached(env, grasp, 0.008) or self._phase_steps > 40:
-                self._advance("grasp")
-            return self.move(env, grasp, yaw, _OPEN, speed=0.5)
-        if self.phase == "grasp":
-            if self._phase_steps > 10:
-                self._advance("lift")
-            return self.move(env, grasp, yaw, _CLOSE)
+        picking = self._pick(env, grasp, yaw, hover=0.08, approach_tol=0.012, descend_tol=0.008)
+        if picking is not None:
+            return picking
         target = grasp.copy()
         target[2] = env.raw.model.mujoco_arena.table_offset[2] + self.lift_height
         return self.move(env, target, yaw, _CLOSE, speed=0.6)
@@ -178,19 +196,9 @@ class CanExpert(Expert):
         yaw = 0.0
         grasp = can + self.offset + np.array([0.0, 0.0, 0.01])
         pos, _ = self.eef(env)
-        if self.phase == "approach":
-            target = grasp + np.array([0.0, 0.0, 0.10])
-            if self.reached(env, target, 0.015):
-                self._advance("descend")
-            return self.move(env, target, yaw, _OPEN)
-        if self.phase == "descend":
-            if self.reached(env, grasp, 0.008) or self._phase_steps > 40:
-                self._advance("grasp")
-            return self.move(env, grasp, yaw, _OPEN, speed=0.5)
-        if self.phase == "grasp":
-            if self._phase_steps > 10:
-                self._advance("lift")
-            return self.move(env, grasp, yaw, _CLOSE)
+        picking = self._pick(env, grasp, yaw, hover=0.10, approach_tol=0.015, descend_tol=0.008)
+        if picking is not None:
+            return picking
         if self.phase == "lift":
             target = np.array([pos[0], pos[1], self.carry_height])
             if abs(pos[2] - self.carry_height) < 0.02:
@@ -259,19 +267,11 @@ class SquareExpert(Expert):
             if abs(_wrap(_yaw_of(rot) - grasp_yaw)) < 0.05 or self._phase_steps > 40:
                 self._advance("approach")
             return self.move(env, self.hold, grasp_yaw, _OPEN)
-        if self.phase == "approach":
-            target = grasp + np.array([0.0, 0.0, 0.08])
-            if self.reached(env, target, 0.01) or self._phase_steps > 80:
-                self._advance("descend")
-            return self.move(env, target, grasp_yaw, _OPEN)
-        if self.phase == "descend":
-            if self.reached(env, grasp, 0.006) or self._phase_steps > 40:
-                self._advance("grasp")
-            return self.move(env, grasp, grasp_yaw, _OPEN, speed=0.4)
-        if self.phase == "grasp":
-            if self._phase_steps > 10:
-                self._advance("lift")
-            return self.move(env, grasp, grasp_yaw, _CLOSE)
+        picking = self._pick(
+            env, grasp, grasp_yaw, hover=0.08, approach_tol=0.01, descend_tol=0.006, descend_speed=0.4, approach_timeout=80
+        )
+        if picking is not None:
+            return picking
         gripper_yaw = _yaw_of(rot)
         if self.place_yaw is None:
             # Choose once the nut is held: the nut's yaw must become a multiple of 90 degrees to slide
