@@ -142,9 +142,7 @@ async def open_loop(args) -> dict[str, Any]:
     pool = [
         AsyncPolicyClient(args.url, timeout=args.timeout, token=args.token, retry=RetryPolicy(attempts=1)) for _ in range(args.connections)
     ]
-    await pool[0].info(args.policy)
-    for c in pool[1:]:
-        c._info = pool[0]._info
+    await asyncio.gather(*(c.info(args.policy) for c in pool))  # observation specs, before the clock starts
     tasks = []
 
     async def one(i: int) -> None:

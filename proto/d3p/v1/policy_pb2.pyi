@@ -1,11 +1,9 @@
-from collections.abc import Iterable as _Iterable
-from collections.abc import Mapping as _Mapping
-from typing import ClassVar as _ClassVar
-
-from google.protobuf import descriptor as _descriptor
-from google.protobuf import message as _message
 from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -20,7 +18,6 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MODE_UNSPECIFIED: _ClassVar[Mode]
     MODE_D3P: _ClassVar[Mode]
     MODE_FIXED: _ClassVar[Mode]
-
 DTYPE_UNSPECIFIED: DType
 DTYPE_FLOAT32: DType
 DTYPE_FLOAT64: DType
@@ -38,9 +35,7 @@ class Tensor(_message.Message):
     shape: _containers.RepeatedScalarFieldContainer[int]
     dtype: DType
     data: bytes
-    def __init__(
-        self, name: str | None = ..., shape: _Iterable[int] | None = ..., dtype: DType | str | None = ..., data: bytes | None = ...
-    ) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class ActOptions(_message.Message):
     __slots__ = ("policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id")
@@ -58,16 +53,7 @@ class ActOptions(_message.Message):
     min_nfe: int
     seed: int
     request_id: str
-    def __init__(
-        self,
-        policy: str | None = ...,
-        mode: Mode | str | None = ...,
-        steps: int | None = ...,
-        max_nfe: int | None = ...,
-        min_nfe: int | None = ...,
-        seed: int | None = ...,
-        request_id: str | None = ...,
-    ) -> None: ...
+    def __init__(self, policy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., steps: _Optional[int] = ..., max_nfe: _Optional[int] = ..., min_nfe: _Optional[int] = ..., seed: _Optional[int] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("observation", "options")
@@ -75,7 +61,7 @@ class ActRequest(_message.Message):
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     observation: _containers.RepeatedCompositeFieldContainer[Tensor]
     options: ActOptions
-    def __init__(self, observation: _Iterable[Tensor | _Mapping] | None = ..., options: ActOptions | _Mapping | None = ...) -> None: ...
+    def __init__(self, observation: _Optional[_Iterable[_Union[Tensor, _Mapping]]] = ..., options: _Optional[_Union[ActOptions, _Mapping]] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue_ms", "compute_ms", "total_ms")
@@ -85,7 +71,7 @@ class Timing(_message.Message):
     queue_ms: float
     compute_ms: float
     total_ms: float
-    def __init__(self, queue_ms: float | None = ..., compute_ms: float | None = ..., total_ms: float | None = ...) -> None: ...
+    def __init__(self, queue_ms: _Optional[float] = ..., compute_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("actions", "nfe", "levels", "timing", "policy", "checkpoint_digest", "request_id", "act_steps", "mode")
@@ -107,18 +93,7 @@ class ActResponse(_message.Message):
     request_id: str
     act_steps: int
     mode: Mode
-    def __init__(
-        self,
-        actions: Tensor | _Mapping | None = ...,
-        nfe: int | None = ...,
-        levels: _Iterable[int] | None = ...,
-        timing: Timing | _Mapping | None = ...,
-        policy: str | None = ...,
-        checkpoint_digest: str | None = ...,
-        request_id: str | None = ...,
-        act_steps: int | None = ...,
-        mode: Mode | str | None = ...,
-    ) -> None: ...
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., levels: _Optional[_Iterable[int]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., policy: _Optional[str] = ..., checkpoint_digest: _Optional[str] = ..., request_id: _Optional[str] = ..., act_steps: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ...) -> None: ...
 
 class TensorSpec(_message.Message):
     __slots__ = ("name", "shape", "dtype")
@@ -128,23 +103,10 @@ class TensorSpec(_message.Message):
     name: str
     shape: _containers.RepeatedScalarFieldContainer[int]
     dtype: DType
-    def __init__(self, name: str | None = ..., shape: _Iterable[int] | None = ..., dtype: DType | str | None = ...) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = (
-        "name",
-        "task",
-        "observation",
-        "action",
-        "act_steps",
-        "num_levels",
-        "has_adaptor",
-        "adaptor_trained",
-        "default_mode",
-        "checkpoint_digest",
-        "description",
-        "is_default",
-    )
+    __slots__ = ("name", "task", "observation", "action", "act_steps", "num_levels", "has_adaptor", "adaptor_trained", "default_mode", "checkpoint_digest", "description", "is_default")
     NAME_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
@@ -169,27 +131,13 @@ class PolicyInfo(_message.Message):
     checkpoint_digest: str
     description: str
     is_default: bool
-    def __init__(
-        self,
-        name: str | None = ...,
-        task: str | None = ...,
-        observation: _Iterable[TensorSpec | _Mapping] | None = ...,
-        action: TensorSpec | _Mapping | None = ...,
-        act_steps: int | None = ...,
-        num_levels: int | None = ...,
-        has_adaptor: bool | None = ...,
-        adaptor_trained: bool | None = ...,
-        default_mode: Mode | str | None = ...,
-        checkpoint_digest: str | None = ...,
-        description: str | None = ...,
-        is_default: bool | None = ...,
-    ) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., action: _Optional[_Union[TensorSpec, _Mapping]] = ..., act_steps: _Optional[int] = ..., num_levels: _Optional[int] = ..., has_adaptor: _Optional[bool] = ..., adaptor_trained: _Optional[bool] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., checkpoint_digest: _Optional[str] = ..., description: _Optional[str] = ..., is_default: _Optional[bool] = ...) -> None: ...
 
 class GetPolicyInfoRequest(_message.Message):
     __slots__ = ("policy",)
     POLICY_FIELD_NUMBER: _ClassVar[int]
     policy: str
-    def __init__(self, policy: str | None = ...) -> None: ...
+    def __init__(self, policy: _Optional[str] = ...) -> None: ...
 
 class ListPoliciesRequest(_message.Message):
     __slots__ = ()
@@ -199,4 +147,4 @@ class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
     POLICIES_FIELD_NUMBER: _ClassVar[int]
     policies: _containers.RepeatedCompositeFieldContainer[PolicyInfo]
-    def __init__(self, policies: _Iterable[PolicyInfo | _Mapping] | None = ...) -> None: ...
+    def __init__(self, policies: _Optional[_Iterable[_Union[PolicyInfo, _Mapping]]] = ...) -> None: ...
