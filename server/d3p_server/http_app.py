@@ -82,6 +82,10 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         },
     )
     async def act(request: Request) -> Response:
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
+            # Refuse before reading: an oversize body never reaches memory.
+            return _error(422, "invalid_argument", f"{declared} bytes exceeds the limit of {max_request_bytes}", "request")
         body = await request.body()
         if len(body) > max_request_bytes:
             return _error(422, "invalid_argument", f"{len(body)} bytes exceeds the limit of {max_request_bytes}", "request")
