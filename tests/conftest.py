@@ -17,19 +17,23 @@ KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SHAPES = {"object": [10], "robot0_eef_pos": [3], "robot0_eef_quat": [4], "robot0_gripper_qpos": [2]}
 
 
-def make_checkpoint(path: Path, adaptor: bool = True, seed: int = 0) -> Path:
+def make_policy(adaptor: bool = True, hidden_dim: int = 64, seed: int = 0) -> DiffusionPolicy:
     """A Lift-shaped policy with random weights; the adaptor's head is randomised so strides vary."""
     torch.manual_seed(seed)
     spec = PolicySpec("lift", KEYS, SHAPES, 7, 4, 4)
-    lo = -np.ones(19, np.float32)
-    norm = Normalizer(lo, -lo, -np.ones(7, np.float32), np.ones(7, np.float32))
+    lo = np.random.default_rng(seed).normal(size=19).astype(np.float32) - 1.0
+    norm = Normalizer(lo, lo + 2.0, -np.ones(7, np.float32), np.ones(7, np.float32))
     policy = DiffusionPolicy(
-        spec, NetworkConfig(19, 7, 4, hidden_dim=64), norm, adaptor=AdaptorConfig(19, 7, 4, init_stride=2.0) if adaptor else None
+        spec, NetworkConfig(19, 7, 4, hidden_dim=hidden_dim), norm, adaptor=AdaptorConfig(19, 7, 4, init_stride=2.0) if adaptor else None
     )
     if policy.adaptor is not None:
         with torch.no_grad():
             policy.adaptor.head.weight.normal_(0.0, 2.0)
-    return save_checkpoint(policy, path, provenance={"note": "test policy with random weights"})
+    return policy
+
+
+def make_checkpoint(path: Path, adaptor: bool = True, seed: int = 0) -> Path:
+    return save_checkpoint(make_policy(adaptor, seed=seed), path, provenance={"note": "test policy with random weights"})
 
 
 def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:

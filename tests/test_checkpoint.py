@@ -8,37 +8,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import KEYS, make_policy
 
 from d3p_policy import (
-    AdaptorConfig,
     CheckpointIncompatibleError,
     CheckpointMissingError,
     CheckpointTamperedError,
     CheckpointTruncatedError,
     DiffusionPolicy,
-    NetworkConfig,
-    Normalizer,
-    PolicySpec,
     load_checkpoint,
     save_checkpoint,
 )
 
-KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
-SHAPES = {"object": [10], "robot0_eef_pos": [3], "robot0_eef_quat": [4], "robot0_gripper_qpos": [2]}
-
-
-def make_policy(adaptor: bool = True) -> DiffusionPolicy:
-    torch.manual_seed(0)
-    spec = PolicySpec("lift", KEYS, SHAPES, 7, 4, 4)
-    rng = np.random.default_rng(0)
-    lo = rng.normal(size=19).astype(np.float32)
-    norm = Normalizer(lo, lo + 2.0, -np.ones(7, np.float32), np.ones(7, np.float32))
-    return DiffusionPolicy(spec, NetworkConfig(19, 7, 4, hidden_dim=32), norm, adaptor=AdaptorConfig(19, 7, 4) if adaptor else None)
-
 
 @pytest.fixture()
 def saved(tmp_path: Path) -> tuple[DiffusionPolicy, Path]:
-    policy = make_policy()
+    policy = make_policy(hidden_dim=32)
     d = save_checkpoint(policy, tmp_path / "ckpt", provenance={"command": "test"})
     return policy, d
 
@@ -112,7 +97,7 @@ def test_truncated_manifest(saved: tuple[DiffusionPolicy, Path]) -> None:
 
 
 def test_d3p_sampler_needs_adaptor(tmp_path: Path) -> None:
-    policy = make_policy(adaptor=False)
+    policy = make_policy(adaptor=False, hidden_dim=32)
     d = save_checkpoint(policy, tmp_path / "noadaptor")
     loaded = load_checkpoint(d)
     with pytest.raises(ValueError, match="needs a checkpoint with an adaptor"):
