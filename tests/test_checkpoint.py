@@ -16,6 +16,7 @@ from d3p_policy import (
     CheckpointTamperedError,
     CheckpointTruncatedError,
     DiffusionPolicy,
+    Normalizer,
     load_checkpoint,
     save_checkpoint,
 )
@@ -104,3 +105,22 @@ def test_d3p_sampler_needs_adaptor(tmp_path: Path) -> None:
         loaded.sample(np.zeros((1, 19), np.float32), "d3p")
     with pytest.raises(ValueError, match="obs must have shape"):
         loaded.sample(np.zeros((1, 18), np.float32), "fixed:2")
+
+
+def test_quaternion_observations_get_one_sign_and_survive_the_round_trip(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(200, 19)).astype(np.float32)
+    q = np.array([1.0, 0.02, 0.0, 0.01], np.float32)
+    q /= np.linalg.norm(q)
+    flips = np.where(rng.random(200) < 0.5, -1.0, 1.0).astype(np.float32)[:, None]
+    obs[:, 3:7] = q * flips  # the same rotation, signed at random (as robosuite does near w = 0)
+    norm = Normalizer.fit(obs, rng.normal(size=(200, 7)).astype(np.float32), [(3, 7)])
+    canon = norm.canonicalize_obs(torch.as_tensor(obs)).numpy()
+    np.testing.assert_allclose(canon[:, 3:7], np.tile(q, (200, 1)), atol=1e-6)
+    np.testing.assert_array_equal(canon[:, :3], obs[:, :3])  # other dims untouched
+    restored = Normalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
+    x = torch.as_tensor(obs[:5])
+    torch.testing.assert_close(restored.normalize_obs(x), norm.normalize_obs(x))
+    # A manifest written before quaternion slices existed still loads, with no canonicalisation.
+    legacy = {k: v for k, v in norm.to_dict().items() if not k.startswith("obs_quat")}
+    assert Normalizer.from_dict(legacy).quat_slices == []

@@ -34,12 +34,15 @@ class TaskSpec:
     action_dim: int
     horizon_steps: int  # Tp, the action chunk length
     act_steps: int  # Ta, the rows of a chunk that are executed
+    quat_slices: tuple[tuple[int, int], ...] = ()  # quaternions in the flat observation (x, y, z, w)
 
 
 TASKS: dict[str, TaskSpec] = {
-    "lift": TaskSpec("lift", "Lift", 300, 19, 7, 4, 4),
-    "can": TaskSpec("can", "PickPlaceCan", 300, 23, 7, 4, 4),
-    "square": TaskSpec("square", "NutAssemblySquare", 400, 23, 7, 4, 4),
+    # Lift's object state: cube pos, cube quat, gripper-to-cube pos. Can's and Square's: object-to-eef
+    # pos, object-to-eef quat, object pos, object quat. Then eef pos, eef quat, gripper (robomimic order).
+    "lift": TaskSpec("lift", "Lift", 300, 19, 7, 4, 4, quat_slices=((3, 7), (13, 17))),
+    "can": TaskSpec("can", "PickPlaceCan", 300, 23, 7, 4, 4, quat_slices=((3, 7), (10, 14), (17, 21))),
+    "square": TaskSpec("square", "NutAssemblySquare", 400, 23, 7, 4, 4, quat_slices=((3, 7), (10, 14), (17, 21))),
 }
 
 

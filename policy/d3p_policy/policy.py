@@ -18,24 +18,57 @@ from .schedule import NoiseSchedule
 
 
 class Normalizer(nn.Module):
-    """Min/max scaling to [-1, 1] of observations and actions, with the dataset's statistics."""
+    """Min/max scaling to [-1, 1] of observations and actions, with the dataset's statistics.
+
+    Quaternion observations are sign-ambiguous (q and -q are one rotation) and simulators flip the
+    sign freely, e.g. for a relative rotation near 180° where w ≈ 0. ``quat_slices`` names the
+    quaternion slices of the flat observation; each is turned to the hemisphere of a reference
+    quaternion (the data's principal direction), so one physical state has one encoding.
+    """
 
     obs_min: torch.Tensor
     obs_max: torch.Tensor
     act_min: torch.Tensor
     act_max: torch.Tensor
+    quat_refs: torch.Tensor
 
-    def __init__(self, obs_min: np.ndarray, obs_max: np.ndarray, act_min: np.ndarray, act_max: np.ndarray):
+    def __init__(
+        self,
+        obs_min: np.ndarray,
+        obs_max: np.ndarray,
+        act_min: np.ndarray,
+        act_max: np.ndarray,
+        quat_slices: list[tuple[int, int]] | None = None,
+        quat_refs: np.ndarray | None = None,
+    ):
         super().__init__()
         for name, v in (("obs_min", obs_min), ("obs_max", obs_max), ("act_min", act_min), ("act_max", act_max)):
             self.register_buffer(name, torch.as_tensor(np.asarray(v, dtype=np.float32)))
+        self.quat_slices = [(int(a), int(b)) for a, b in (quat_slices or [])]
+        for a, b in self.quat_slices:
+            if b - a != 4:
+                raise ValueError(f"quaternion slice {a}:{b} is not 4 wide")
+        refs = np.zeros((len(self.quat_slices), 4), np.float32) if quat_refs is None else np.asarray(quat_refs, np.float32)
+        self.register_buffer("quat_refs", torch.as_tensor(refs.reshape(len(self.quat_slices), 4)))
 
     @staticmethod
     def _scale(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
         # A constant dimension maps to 0 instead of dividing by zero.
         return torch.where(hi - lo > 1e-6, hi - lo, torch.ones_like(hi))
 
+    def canonicalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs (B, obs_dim) with every quaternion slice on its reference's hemisphere."""
+        if not self.quat_slices:
+            return obs
+        obs = obs.clone()
+        for (a, b), ref in zip(self.quat_slices, self.quat_refs):
+            q = obs[:, a:b]
+            sign = torch.where((q * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+            obs[:, a:b] = q * sign
+        return obs
+
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        obs = self.canonicalize_obs(obs)
         return 2 * (obs - self.obs_min) / self._scale(self.obs_min, self.obs_max) - 1
 
     def normalize_action(self, act: torch.Tensor) -> torch.Tensor:
@@ -44,17 +77,33 @@ class Normalizer(nn.Module):
     def unnormalize_action(self, act: torch.Tensor) -> torch.Tensor:
         return (act + 1) / 2 * self._scale(self.act_min, self.act_max) + self.act_min
 
-    def to_dict(self) -> dict[str, list[float]]:
-        return {k: getattr(self, k).tolist() for k in ("obs_min", "obs_max", "act_min", "act_max")}
+    def to_dict(self) -> dict:
+        d: dict = {k: getattr(self, k).tolist() for k in ("obs_min", "obs_max", "act_min", "act_max")}
+        d["obs_quat_slices"] = [list(s) for s in self.quat_slices]
+        d["obs_quat_refs"] = self.quat_refs.tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> Normalizer:
-        return cls(*(np.asarray(d[k], dtype=np.float32) for k in ("obs_min", "obs_max", "act_min", "act_max")))
+        lo, hi, alo, ahi = (np.asarray(d[k], dtype=np.float32) for k in ("obs_min", "obs_max", "act_min", "act_max"))
+        slices = [(int(s[0]), int(s[1])) for s in d.get("obs_quat_slices", [])]
+        refs = np.asarray(d["obs_quat_refs"], np.float32) if slices else None
+        return cls(lo, hi, alo, ahi, quat_slices=slices, quat_refs=refs)
 
     @classmethod
-    def fit(cls, obs: np.ndarray, actions: np.ndarray) -> Normalizer:
-        """From a dataset: obs (n, obs_dim), actions (n, action_dim)."""
-        return cls(obs.min(0), obs.max(0), actions.min(0), actions.max(0))
+    def fit(cls, obs: np.ndarray, actions: np.ndarray, quat_slices: list[tuple[int, int]] | None = None) -> Normalizer:
+        """From a dataset: obs (n, obs_dim), actions (n, action_dim). Each quaternion slice's
+        reference is the principal eigenvector of its second moment (sign-invariant mean)."""
+        slices = list(quat_slices or [])
+        refs = []
+        for a, b in slices:
+            q = obs[:, a:b].astype(np.float64)
+            _, vecs = np.linalg.eigh(q.T @ q)
+            ref = vecs[:, -1]
+            refs.append(ref * (1.0 if ref[np.argmax(np.abs(ref))] > 0 else -1.0))
+        probe = cls(obs.min(0), obs.max(0), actions.min(0), actions.max(0), slices, np.asarray(refs) if slices else None)
+        canon = probe.canonicalize_obs(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        return cls(canon.min(0), canon.max(0), actions.min(0), actions.max(0), slices, np.asarray(refs) if slices else None)
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,7 @@ class BCConfig:
     checkpoint_every: int = 5_000
     log_every: int = 200
     seed: int = 0
+    canonical_quats: bool = True  # one sign per quaternion observation (see Normalizer)
     threads: int = 1  # torch intra-op threads
     device: str = "cpu"
     command: list[str] = field(default_factory=list)  # recorded in the manifest's provenance
@@ -79,7 +80,8 @@ def train_bc(cfg: BCConfig) -> dict:
     if obs_np.shape[1] != task.obs_dim:
         raise ValueError(f"dataset observations have {obs_np.shape[1]} dims, task {cfg.task} expects {task.obs_dim}")
     obs_shapes = {k: list(episodes[0].obs[k].shape[1:]) for k in OBS_KEYS}
-    normalizer = Normalizer.fit(obs_np, chunks_np.reshape(-1, task.action_dim))
+    quats = list(task.quat_slices) if cfg.canonical_quats else []
+    normalizer = Normalizer.fit(obs_np, chunks_np.reshape(-1, task.action_dim), quats)
     policy = _build_policy(cfg, normalizer, obs_shapes).to(cfg.device)
     obs_t = normalizer.normalize_obs(torch.as_tensor(obs_np)).to(cfg.device)
     act_t = normalizer.normalize_action(torch.as_tensor(chunks_np)).to(cfg.device)

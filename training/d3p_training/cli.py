@@ -66,6 +66,9 @@ def _add_bc(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-every", type=int, default=200, help="iterations between log.csv rows (default 200)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--raw-quats", action="store_true", help="keep quaternion observations as the simulator signs them (default: canonical sign)"
+    )
     p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
 
 
@@ -175,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             log_every=args.log_every,
             seed=args.seed,
             threads=args.threads,
+            canonical_quats=not args.raw_quats,
             device=resolve_device(args.device),
             command=command,
         )
