@@ -176,6 +176,7 @@ def bench_overload(sustainable_rps: float, duration: float) -> dict:
                     "rejected",
                     "deadline_exceeded",
                     "errors",
+                    "error_examples",
                 )
             }
             for r in reports

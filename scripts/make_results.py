@@ -47,15 +47,22 @@ def main() -> None:
             )
     out += ["", "(Collection runs episodes in batches and stops at the 100th success; extra successes of the last batch are dropped.)", ""]
 
-    out += ["## Behaviour cloning", "", "| task | demos | iterations | final loss | BC wall time | command |", "|---|---|---|---|---|---|"]
-    for t in TASKS:
-        m = _load(ROOT / "checkpoints" / f"{t}-bc" / "manifest.json")
-        if not m:
+    out += [
+        "## Behaviour cloning",
+        "",
+        "| checkpoint | demos | iterations | final loss | BC wall time | command |",
+        "|---|---|---|---|---|---|",
+    ]
+    for ckpt in sorted((ROOT / "checkpoints").iterdir()):
+        m = _load(ckpt / "manifest.json")
+        if not m or m["provenance"].get("stage") != "bc":
             continue
         p = m["provenance"]
-        log = (ROOT / "checkpoints" / f"{t}-bc" / "log.csv").read_text().splitlines()
+        log = (ckpt / "log.csv").read_text().splitlines()
         loss = log[-1].split(",")[1] if len(log) > 1 else "—"
-        out.append(f"| {t} | {p['dataset']['episodes']} | {p['iterations']} | {loss} | {_fmt_min(p['wall_time_s'])} | `{p['command']}` |")
+        out.append(
+            f"| {ckpt.name} | {p['dataset']['episodes']} | {p['iterations']} | {loss} | {_fmt_min(p['wall_time_s'])} | `{p['command']}` |"
+        )
     out.append("")
 
     out += ["## BC policies at fixed step counts", ""]
@@ -66,10 +73,12 @@ def main() -> None:
         "(seeds) for every K.",
         "",
     ]
-    for t in TASKS:
+    runs = [t for t in TASKS if (ROOT / "results" / "bc" / t).is_dir()]
+    runs += sorted(p.name for p in (ROOT / "results" / "bc").iterdir() if p.is_dir() and p.name not in TASKS)
+    for t in runs:
         s = _load(ROOT / "results" / "bc" / t / "summary.json")
         if not s:
-            out += [f"### {t}", "", "Not evaluated yet.", ""]
+            out += [f"### {t}", "", "No summary (evaluation not finished); see the episode files in the folder.", ""]
             continue
         out += [
             f"### {t}",
@@ -149,12 +158,12 @@ def main() -> None:
     if ovl:
         out += [f"### Overload: Poisson arrivals at {ovl['offered_rps']:.0f} req/s (2× the best batched throughput)", ""]
         out += [
-            "| round | sent | answered | rejected | deadline | admitted p50 ms | admitted p99 ms | server-side p99 ms |",
-            "|---|---|---|---|---|---|---|---|",
+            "| round | sent | answered | rejected | deadline | errors | admitted p50 ms | admitted p99 ms | server-side p99 ms |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for i, r in enumerate(ovl["rounds"]):
             out.append(
-                f"| {i + 1} | {r['sent']} | {r['answered']} | {r['rejected']} | {r['deadline_exceeded']} | "
+                f"| {i + 1} | {r['sent']} | {r['answered']} | {r['rejected']} | {r['deadline_exceeded']} | {r['errors']} | "
                 f"{r['latency_ms_p50']:.1f} | {r['latency_ms_p99']:.1f} | {r['server_ms_p99']:.1f} |"
             )
         rss = " → ".join(f"{m:.1f}" for m in ovl["server_rss_mb"])

@@ -434,3 +434,23 @@ def test_grafana_dashboard_uses_only_exported_metrics(server: ServerThread) -> N
     exported = {s.name for f in families for s in f.samples} | {f.name for f in families} | {f.name + "_total" for f in families}
     missing = sorted(m for m in used if m not in exported and m.removesuffix("_bucket") not in exported)
     assert not missing, missing
+
+
+def test_a_burst_beyond_grpc_cores_pending_limit_gets_answers_not_cancels(tiny_checkpoint: Path) -> None:
+    # gRPC core cancels calls waiting for a handler past 1000 (hard limit 3000) unless told otherwise;
+    # a burst must meet admission control instead: answered or RESOURCE_EXHAUSTED, never CANCELLED.
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], max_inflight=64)
+    obs = random_obs(np.random.default_rng(16))
+
+    async def run() -> list:
+        async with AsyncPolicyClient(s.grpc_url, timeout=60, retry=RetryPolicy(attempts=1)) as c:
+            await c.info()
+            return await asyncio.gather(*(c.act(obs, mode="fixed", steps=1) for _ in range(2500)), return_exceptions=True)
+
+    try:
+        results = asyncio.run(run())
+    finally:
+        s.stop()
+    kinds = {type(r).__name__ for r in results}
+    assert kinds <= {"ActResult", "Overloaded"}, [str(r) for r in results if type(r).__name__ not in ("ActResult", "Overloaded")][:3]
+    assert "ActResult" in kinds

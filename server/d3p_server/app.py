@@ -124,7 +124,15 @@ async def start_server(settings: ServerSettings) -> Server:
     limit = settings.max_request_bytes * 4 + 1024  # our own check answers INVALID_ARGUMENT below this
     grpc_server = grpc.aio.server(
         interceptors=interceptors,
-        options=[("grpc.max_receive_message_length", limit), ("grpc.max_send_message_length", limit), ("grpc.so_reuseport", 0)],
+        options=[
+            ("grpc.max_receive_message_length", limit),
+            ("grpc.max_send_message_length", limit),
+            ("grpc.so_reuseport", 0),
+            # gRPC core cancels calls that wait for a handler beyond these counts (defaults 1000 and
+            # 3000), answering CANCELLED before admission control can say RESOURCE_EXHAUSTED.
+            ("grpc.server.max_pending_requests", 100_000),
+            ("grpc.server.max_pending_requests_hard_limit", 100_000),
+        ],
     )
     policy_pb2_grpc.add_PolicyServiceServicer_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
     health_servicer = health.aio.HealthServicer()
