@@ -130,6 +130,17 @@ def build_request(
     return pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()], options=opts)
 
 
+def http_act_payload(req: pb.ActRequest, timeout_s: float) -> tuple[bytes, dict[str, str]]:
+    """The protobuf body and headers of POST /v1/act (the server drops the row past the timeout)."""
+    return req.SerializeToString(), {"content-type": PROTOBUF, "accept": PROTOBUF, "x-d3p-timeout-ms": str(timeout_s * 1000)}
+
+
+def parse_act_response(content: bytes) -> pb.ActResponse:
+    m = pb.ActResponse()
+    m.ParseFromString(content)
+    return m
+
+
 def result_from_pb(m: pb.ActResponse, latency_ms: float, attempts: int) -> ActResult:
     return ActResult(
         actions=np.array(codec.decode(m.actions, "actions"), dtype=np.float32),
@@ -348,14 +359,10 @@ class PolicyClient:
                     raise _grpc_error(e) from None
 
         else:
-            body = req.SerializeToString()
-            headers = {"content-type": PROTOBUF, "accept": PROTOBUF, "x-d3p-timeout-ms": str(t * 1000)}
+            body, headers = http_act_payload(req, t)
 
             def call():
-                r = self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t)
-                m = pb.ActResponse()
-                m.ParseFromString(r.content)
-                return m
+                return parse_act_response(self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t).content)
 
         t0 = time.perf_counter()
         msg, attempts = self._with_retries(call)
@@ -550,14 +557,10 @@ class AsyncPolicyClient:
                     raise _grpc_error(e) from None
 
         else:
-            body = req.SerializeToString()
-            headers = {"content-type": PROTOBUF, "accept": PROTOBUF, "x-d3p-timeout-ms": str(t * 1000)}
+            body, headers = http_act_payload(req, t)
 
             async def call():
-                r = await self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t)
-                m = pb.ActResponse()
-                m.ParseFromString(r.content)
-                return m
+                return parse_act_response((await self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t)).content)
 
         t0 = time.perf_counter()
         msg, attempts = await self._with_retries(call)
