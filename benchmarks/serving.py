@@ -80,6 +80,32 @@ def compute_floor_ms(repeats: int = 7, inner: int = 200) -> float:
     return statistics.median(times)
 
 
+def _empty_call_ms(c: PolicyClient, repeats: int, calls: int) -> float:
+    """Median round trip of the cheapest call on the same server and client (gRPC GetPolicyInfo,
+    HTTP GET /healthz): what the transport costs before any request handling."""
+    if c.kind == "grpc":
+        from d3p.v1 import policy_pb2 as pb
+
+        def call() -> None:
+            c._stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=5)
+    else:
+
+        def call() -> None:
+            c._http.get("/healthz").raise_for_status()
+
+    p50s = []
+    for _ in range(repeats):
+        for _ in range(20):
+            call()
+        lat = []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            call()
+            lat.append((time.perf_counter() - t0) * 1e3)
+        p50s.append(float(np.percentile(lat, 50)))
+    return statistics.median(p50s)
+
+
 def bench_latency(repeats: int, calls: int) -> dict:
     floor = compute_floor_ms()
     obs = load_observations(DEFAULT_OBS)
@@ -88,6 +114,7 @@ def bench_latency(repeats: int, calls: int) -> dict:
     try:
         for transport, url in (("grpc", "grpc://127.0.0.1:50091"), ("http", "http://127.0.0.1:8091")):
             with PolicyClient(url, timeout=5) as c:
+                empty = _empty_call_ms(c, repeats, calls)
                 for label, opts in (
                     ("d3p", {"policy": "lift-untrained-adaptor"}),
                     ("fixed-10", {"policy": "lift", "mode": "fixed", "steps": 10}),
@@ -112,6 +139,7 @@ def bench_latency(repeats: int, calls: int) -> dict:
                         "server_ms_p50": statistics.median(server50), "compute_floor_ms": mean_nfe * floor,
                         "overhead_ms_p50": statistics.median(p50s) - mean_nfe * floor,
                         "transport_overhead_ms_p50": statistics.median(p50s) - statistics.median(server50),
+                        "empty_call_ms_p50": empty,
                     })  # fmt: skip
     finally:
         srv.stop()
@@ -124,27 +152,46 @@ def _closed(url: str, clients: int, duration: float) -> dict:
     return asyncio.run(closed_loop(args))
 
 
-def bench_throughput(duration: float, clients_list: list[int]) -> dict:
-    rows = []
-    for batching, max_batch in (("continuous", 128), ("off", 1)):
-        srv = ServerProcess(50092, 8092, max_batch_size=max_batch, max_inflight=1024)
-        try:
-            for n in clients_list:
-                r = _closed("grpc://127.0.0.1:50092", n, duration)
-                rows.append(
-                    {
-                        "batching": batching,
-                        "clients": n,
-                        **{k: r[k] for k in ("throughput_rps", "latency_ms_p50", "latency_ms_p99", "errors", "rejected")},
-                    }
-                )
-                print(
-                    f"  batching {batching:>10}, {n:>3} clients: {r['throughput_rps']:8.1f} req/s  p99 {r['latency_ms_p99']:8.1f} ms",
-                    flush=True,
-                )
-        finally:
-            srv.stop()
-    return {"duration_s": duration, "mode": "fixed-10", "rows": rows}
+def bench_throughput(duration: float, clients_list: list[int], runs: int) -> dict:
+    """``runs`` sweeps; each sweep measures batched and unbatched at every client count back to back,
+    so each run's ratio is measured side by side. Rows report the median over runs."""
+    per_run: list[list[dict]] = []
+    for run in range(runs):
+        rows = []
+        for batching, max_batch in (("continuous", 128), ("off", 1)):
+            srv = ServerProcess(50092, 8092, max_batch_size=max_batch, max_inflight=1024)
+            try:
+                for n in clients_list:
+                    r = _closed("grpc://127.0.0.1:50092", n, duration)
+                    rows.append(
+                        {
+                            "batching": batching,
+                            "clients": n,
+                            **{k: r[k] for k in ("throughput_rps", "latency_ms_p50", "latency_ms_p99", "errors", "rejected")},
+                        }
+                    )
+                    print(
+                        f"  run {run + 1}/{runs} batching {batching:>10}, {n:>3} clients: {r['throughput_rps']:8.1f} req/s  p99 {r['latency_ms_p99']:8.1f} ms",
+                        flush=True,
+                    )
+            finally:
+                srv.stop()
+        per_run.append(rows)
+    summary = []
+    for batching in ("continuous", "off"):
+        for n in clients_list:
+            pts = [r for rows in per_run for r in rows if r["batching"] == batching and r["clients"] == n]
+            summary.append({"batching": batching, "clients": n, "runs": len(pts),
+                            **{k: statistics.median(p[k] for p in pts) for k in ("throughput_rps", "latency_ms_p50", "latency_ms_p99")},
+                            "errors": sum(p["errors"] for p in pts), "rejected": sum(p["rejected"] for p in pts)})  # fmt: skip
+    ratios = {}
+    for n in clients_list:
+        rs = []
+        for rows in per_run:
+            by = {(r["batching"], r["clients"]): r["throughput_rps"] for r in rows}
+            rs.append(by[("continuous", n)] / by[("off", n)])
+        ratios[str(n)] = {"median": statistics.median(rs), "per_run": rs}
+    return {"duration_s": duration, "mode": "fixed-10", "runs": runs, "rows": summary, "ratio_by_clients": ratios, "per_run": per_run}
 
 
 def bench_overload(sustainable_rps: float, duration: float) -> dict:
@@ -193,6 +240,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="latency: runs whose medians are reported")
     ap.add_argument("--calls", type=int, default=200, help="latency: calls per run")
     ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
+    ap.add_argument("--runs", type=int, default=3, help="throughput: full sweeps; rows report medians")
     ap.add_argument("--clients", type=int, action="append", default=None, help="throughput: client counts (default 1 8 32 64 128)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -209,10 +257,10 @@ def main() -> None:
         print(f"batch-1 step floor {r['step_floor_ms']:.3f} ms")
         for row in r["rows"]:
             print(f"  {row['transport']:>4} {row['mode']:>8}: p50 {row['latency_ms_p50']:.2f} ms  p99 {row['latency_ms_p99']:.2f} ms  floor {row['compute_floor_ms']:.2f} ms  "
-                  f"server p50 {row['server_ms_p50']:.2f} ms  transport overhead p50 {row['transport_overhead_ms_p50']:.2f} ms")  # fmt: skip
+                  f"server p50 {row['server_ms_p50']:.2f} ms  transport overhead p50 {row['transport_overhead_ms_p50']:.2f} ms  (empty call {row['empty_call_ms_p50']:.2f} ms)")  # fmt: skip
     sustainable = None
     if "throughput" in only:
-        r = bench_throughput(args.duration, args.clients or [1, 8, 32, 64, 128])
+        r = bench_throughput(args.duration, args.clients or [1, 8, 32, 64, 128], args.runs)
         (args.out / "throughput.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
         by = {(row["batching"], row["clients"]): row for row in r["rows"]}
         if ("continuous", 64) in by and ("off", 64) in by:

@@ -135,24 +135,33 @@ def main() -> None:
         ]
         out += [f"Compute floor: NFE × {lat['step_floor_ms']:.3f} ms (one batch-1 forward + DDIM step, in-process, one thread).", ""]
         out += [
-            "| transport | mode | NFE | p50 ms | p99 ms | server p50 ms | floor ms | transport overhead p50 ms |",
-            "|---|---|---|---|---|---|---|---|",
+            "| transport | mode | NFE | p50 ms | p99 ms | server p50 ms | floor ms | transport overhead p50 ms | empty call p50 ms |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in lat["rows"]:
+            empty = f"{r['empty_call_ms_p50']:.2f}" if "empty_call_ms_p50" in r else "—"
             out.append(
                 f"| {r['transport']} | {r['mode']} | {r['nfe_mean']:.1f} | {r['latency_ms_p50']:.2f} | {r['latency_ms_p99']:.2f} | "
-                f"{r['server_ms_p50']:.2f} | {r['compute_floor_ms']:.2f} | {r['transport_overhead_ms_p50']:.2f} |"
+                f"{r['server_ms_p50']:.2f} | {r['compute_floor_ms']:.2f} | {r['transport_overhead_ms_p50']:.2f} | {empty} |"
             )
         out += ["", f"Command: `{lat['meta']['command']}`", ""]
     if thr:
-        out += [f"### Closed-loop clients, back to back, fixed-10 ({thr['duration_s']:.0f} s per point)", ""]
+        runs = thr.get("runs", 1)
+        out += [f"### Closed-loop clients, back to back, fixed-10 ({thr['duration_s']:.0f} s per point, median of {runs} run(s))", ""]
         out += ["| clients | batched req/s | batched p99 ms | unbatched req/s | unbatched p99 ms | ratio |", "|---|---|---|---|---|---|"]
         by = {(r["batching"], r["clients"]): r for r in thr["rows"]}
+
+        def ratio(n: int, b: dict, u: dict) -> str:
+            per = thr.get("ratio_by_clients", {}).get(str(n))
+            if per is None:
+                return f"{b['throughput_rps'] / u['throughput_rps']:.2f}×"
+            return f"{per['median']:.2f}× (runs: {', '.join(f'{x:.2f}' for x in per['per_run'])})"
+
         for n in sorted({r["clients"] for r in thr["rows"]}):
             b, u = by.get(("continuous", n)), by.get(("off", n))
             if b and u:
                 out.append(
-                    f"| {n} | {b['throughput_rps']:.0f} | {b['latency_ms_p99']:.1f} | {u['throughput_rps']:.0f} | {u['latency_ms_p99']:.1f} | {b['throughput_rps'] / u['throughput_rps']:.2f}× |"
+                    f"| {n} | {b['throughput_rps']:.0f} | {b['latency_ms_p99']:.1f} | {u['throughput_rps']:.0f} | {u['latency_ms_p99']:.1f} | {ratio(n, b, u)} |"
                 )
         out += ["", f"Command: `{thr['meta']['command']}`", ""]
     if ovl:

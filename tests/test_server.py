@@ -454,3 +454,42 @@ def test_a_burst_beyond_grpc_cores_pending_limit_gets_answers_not_cancels(tiny_c
     kinds = {type(r).__name__ for r in results}
     assert kinds <= {"ActResult", "Overloaded"}, [str(r) for r in results if type(r).__name__ not in ("ActResult", "Overloaded")][:3]
     assert "ActResult" in kinds
+
+
+def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Path) -> None:
+    """Rows join mid-chain, finish at different steps, exceed the batch size and carry NFE bounds:
+    the runner's kept batch must still give every row the in-process chunk."""
+    from d3p_server.runner import PendingState, PolicyRunner
+    from d3p_server.scheduler import Row, Scheduler
+
+    runner = PolicyRunner("tiny", tiny_checkpoint)
+    sched = Scheduler(max_batch_size=3, max_inflight=64)
+    rng = np.random.default_rng(5)
+    kinds = [
+        ("d3p", 10, 0, 0, "d3p"),
+        ("fixed", 10, 0, 0, "fixed:10"),
+        ("fixed", 3, 0, 0, "fixed:3"),
+        ("d3p", 10, 4, 6, "d3p"),
+        ("fixed", 10, 0, 4, "fixed:10"),
+    ]
+    rows, expected = [], {}
+    for i in range(10):
+        mode, steps, lo, hi, sampler = kinds[i % len(kinds)]
+        obs = random_obs(rng)
+        local, chain = runner.policy.sample(flat(obs), sampler, generator=torch.Generator().manual_seed(i), min_nfe=lo, max_nfe=hi)
+        expected[f"r{i}"] = (local[0], chain.levels[0])
+        rows.append(Row(f"r{i}", "tiny", mode, steps, 10, min_nfe=lo, max_nfe=hi, state=PendingState(flat(obs)[0], i)))
+    done = {}
+    step = 0
+    while len(done) < len(rows):
+        if step < len(rows):  # one new row joins every step
+            sched.add(rows[step])
+        plan = sched.schedule()
+        outcome = runner.execute(plan)
+        assert outcome.error is None
+        for r in sched.update(plan, outcome):
+            done[r.request_id] = (runner.final_actions(r.state), list(r.levels))
+        step += 1
+    for rid, (actions, levels) in done.items():
+        np.testing.assert_allclose(actions, expected[rid][0], atol=1e-5, err_msg=rid)
+        assert levels == expected[rid][1], rid

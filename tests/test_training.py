@@ -170,7 +170,7 @@ def test_evaluate_refuses_d3p_without_adaptor(lift_dataset: Path, tmp_path: Path
 
 
 def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str]) -> None:
-    for sub in ("collect", "check-expert", "bc", "evaluate"):
+    for sub in ("collect", "check-expert", "bc", "evaluate", "rl", "trace"):
         with pytest.raises(SystemExit) as e:
             cli_main([sub, "--help"])
         assert e.value.code == 0

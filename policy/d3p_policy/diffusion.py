@@ -97,3 +97,24 @@ def gaussian_log_prob(x_next: torch.Tensor, mean: torch.Tensor, std: torch.Tenso
     """
     dist = torch.distributions.Normal(mean, _rows(std, mean).expand_as(mean))
     return dist.log_prob(x_next).flatten(1).sum(dim=1)
+
+
+def dppo_log_prob(
+    x_next: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    rows: int | None = None,
+    clamp: tuple[float, float] | None = (-5.0, 2.0),
+) -> torch.Tensor:
+    """DPPO's likelihood of a transition: the per-element Gaussian log density, clamped per element,
+    averaged over the first ``rows`` rows of the chunk (the executed actions). (B,)
+
+    Averaging instead of summing keeps PPO ratios of a 28-dimensional chunk in the range the clip
+    coefficients 0.001–0.01 were tuned for; the clamp bounds the contribution of one outlier.
+    """
+    if rows is not None:
+        x_next, mean = x_next[:, :rows], mean[:, :rows]
+    lp = torch.distributions.Normal(mean, _rows(std, mean).expand_as(mean)).log_prob(x_next)
+    if clamp is not None:
+        lp = lp.clamp(min=clamp[0], max=clamp[1])
+    return lp.flatten(1).mean(dim=1)

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import torch
 
-from .diffusion import ddim_step
+from .diffusion import ddim_step, ddim_transition
 from .networks import Adaptor, DiffusionMLP, next_level
 from .schedule import NoiseSchedule
 
@@ -147,3 +147,23 @@ def sample_chain(
         for r, j in zip(active.tolist(), nxt.tolist()):
             visited[r].append(j)
     return ChainResult(actions=x, nfe=nfe, levels=visited)
+
+
+def transition_distribution(
+    model: DiffusionMLP,
+    schedule_tables: tuple[torch.Tensor, torch.Tensor],
+    obs: torch.Tensor,
+    x: torch.Tensor,
+    level: torch.Tensor,
+    level_to: torch.Tensor,
+    eta: float,
+    std_min: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean (B, Tp, Da) and std (B,) of the Gaussian transition x_i → x_j for rows at mixed levels:
+    what RL rollouts sample from and what the policy update re-evaluates (with gradients)."""
+    level_t, level_ab = schedule_tables
+    ab = level_ab.to(x.device)
+    eps = model(x, level_t.to(level.device)[level], obs)
+    eta_t = torch.full((x.shape[0],), float(eta), dtype=x.dtype, device=x.device)
+    mean, std, _ = ddim_transition(x, eps, ab[level], ab[level_to], eta_t, std_min)
+    return mean, std

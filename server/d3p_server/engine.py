@@ -107,6 +107,11 @@ class Engine:
         with self._lock:
             return self.scheduler.inflight
 
+    def full(self) -> bool:
+        """Whether a request arriving now would be refused. Lock-free: a hint for shedding load
+        before decoding a request; ``submit`` remains the check that counts."""
+        return self._stop or self.scheduler.inflight >= self.scheduler.max_inflight
+
     # --- submission (any thread with a running event loop) ----------------------------------------
     def submit(self, req: ActRequest) -> tuple[str, asyncio.Future]:
         """Admit a request. Returns (engine key, future); the future resolves to an ActResult or

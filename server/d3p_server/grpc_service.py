@@ -83,6 +83,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
     async def _act(self, request: pb.ActRequest, context: grpc.aio.ServicerContext) -> pb.ActResponse:
         try:
+            self.service.shed(request.options.policy)
             size = request.ByteSize()
             if size > self.max_request_bytes:
                 raise InvalidArgument("request", f"{size} bytes exceeds the limit of {self.max_request_bytes}")

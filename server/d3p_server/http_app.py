@@ -64,6 +64,10 @@ def _error(status: int, code: str, message: str, field: str | None = None, heade
     return JSONResponse(body, status_code=status, headers=headers)
 
 
+def _overloaded(e: Overloaded) -> JSONResponse:
+    return _error(429, "resource_exhausted", str(e), headers={"Retry-After": str(max(1, round(e.retry_after_s)))})
+
+
 def create_app(service: PolicyService, metrics_registry, max_request_bytes: int, default_timeout_s: float | None, ready) -> FastAPI:
     """``ready()`` says whether /readyz answers 200 (warm, not draining)."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
@@ -82,6 +86,12 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         },
     )
     async def act(request: Request) -> Response:
+        try:
+            service.shed()  # before the body is read or parsed
+        except Overloaded as e:
+            return _overloaded(e)
+        except Unavailable as e:
+            return _error(503, "unavailable", str(e))
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
             # Refuse before reading: an oversize body never reaches memory.
@@ -127,7 +137,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         except NotFound as e:
             return _error(404, "not_found", str(e))
         except Overloaded as e:
-            return _error(429, "resource_exhausted", str(e), headers={"Retry-After": str(max(1, round(e.retry_after_s)))})
+            return _overloaded(e)
         except DeadlineExceeded as e:
             return _error(504, "deadline_exceeded", str(e))
         except Unavailable as e:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,10 +31,27 @@ class PendingState:
 
 @dataclass
 class RowState:
-    """A row's tensors, kept between steps."""
+    """A row's tensors while it is *not* in the runner's current batch."""
 
     obs: torch.Tensor  # (obs_dim,) normalised, on the runner's device
     x: torch.Tensor  # (Tp, Da) current chunk at the row's level
+    actions: np.ndarray | None = None  # (Tp, Da) in environment units, once the row reached level 0
+
+
+@dataclass
+class _Batch:
+    """The stacked tensors of the last step's rows, kept while the same rows step again.
+
+    A row's current chunk lives here while its id is in ``keys``, and in its ``RowState`` otherwise,
+    so a step whose rows are the previous step's (the common case) stacks and splits nothing.
+    """
+
+    keys: tuple[str, ...]
+    obs: torch.Tensor  # (B, obs_dim)
+    x: torch.Tensor  # (B, Tp, Da)
+    groups: list[tuple[Any, torch.Tensor | None]]  # (stride rule, row index or None = all rows)
+    min_nfe: torch.Tensor | None  # (B,) int64; None when no row has an NFE bound
+    max_nfe: torch.Tensor | None
 
 
 class PolicyRunner:
@@ -53,6 +71,8 @@ class PolicyRunner:
         self._tables = (sched.level_timesteps().to(self.device), sched.level_alpha_bars().to(self.device))
         self._fixed = {k: FixedSteps(sched, k) for k in range(1, sched.num_levels + 1)}
         self._adaptor = AdaptorStrides(self.policy.adaptor) if self.policy.adaptor is not None else None
+        self._batch: _Batch | None = None
+        self._members: dict[str, RowState] = {}  # the states of the rows in ``_batch``, by id
 
     # --- facts ------------------------------------------------------------------------------------
     @property
@@ -89,21 +109,27 @@ class PolicyRunner:
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
-    def init_state(self, obs: np.ndarray, seed: int | None) -> RowState:
-        """Normalise a flat observation (obs_dim,) and draw X^N from the request's seed."""
-        gen = torch.Generator()
-        if seed is None:
-            gen.seed()
-        else:
-            gen.manual_seed(int(seed))
+    def init_states(self, pending: list[PendingState]) -> list[RowState]:
+        """Normalise flat observations (obs_dim,) together and draw each X^N from its request's seed."""
         spec = self.policy.spec
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
-        x = initial_noise(1, spec.horizon_steps, spec.action_dim, gen)[0].to(self.device)
-        return RowState(obs=self.policy.normalizer.normalize_obs(o[None])[0], x=x)
+        raw = torch.as_tensor(np.stack([np.asarray(p.obs, dtype=np.float32) for p in pending])).to(self.device)
+        obs = self.policy.normalizer.normalize_obs(raw)
+        states = []
+        for i, p in enumerate(pending):
+            gen = torch.Generator()
+            if p.seed is None:
+                gen.seed()
+            else:
+                gen.manual_seed(int(p.seed))
+            x = initial_noise(1, spec.horizon_steps, spec.action_dim, gen)[0].to(self.device)
+            states.append(RowState(obs=obs[i], x=x))
+        return states
 
     @torch.inference_mode()
     def final_actions(self, state: RowState) -> np.ndarray:
         """The clean chunk (Tp, Da) in environment units."""
+        if state.actions is not None:
+            return state.actions
         return self.policy.normalizer.unnormalize_action(state.x.clamp(-1, 1)[None])[0].cpu().numpy()
 
     # --- one step ---------------------------------------------------------------------------------
@@ -112,33 +138,97 @@ class PolicyRunner:
         """Adaptor (d3p rows) → next levels → bounds → one batched forward → per-row DDIM step."""
         rows = plan.rows
         try:
-            for r in rows:
-                if isinstance(r.state, PendingState):
-                    r.state = self.init_state(r.state.obs, r.state.seed)
-            states: list[RowState] = [r.state for r in rows]
-            obs = torch.stack([s.obs for s in states])
-            x = torch.stack([s.x for s in states])
+            keys = tuple(r.request_id for r in rows)
+            batch = self._batch
+            if batch is None or batch.keys != keys:
+                batch = self._batch = self._assemble(rows)
             level = torch.tensor([r.level for r in rows], dtype=torch.int64, device=self.device)
-            nxt = torch.empty_like(level)
-            d3p = [i for i, r in enumerate(rows) if r.mode == "d3p"]
-            if d3p:
+            nxt = self._propose(batch, level)
+            if batch.min_nfe is not None and batch.max_nfe is not None:
+                nfe = torch.tensor([r.nfe for r in rows], dtype=torch.int64, device=self.device)
+                nxt = bound_next_level(level, nxt, nfe, batch.min_nfe, batch.max_nfe)
+            batch.x = denoise_once(self.policy.model, self._tables, batch.obs, batch.x, level, nxt, eta=0.0)
+            next_levels = nxt.tolist()
+            done = [i for i, j in enumerate(next_levels) if j == 0]
+            if done:  # finished rows leave with their chunks, unnormalised together
+                idx = torch.tensor(done, dtype=torch.int64, device=self.device)
+                actions = self.policy.normalizer.unnormalize_action(batch.x[idx].clamp(-1, 1)).cpu().numpy()
+                for n, i in enumerate(done):
+                    rows[i].state.actions = actions[n]
+            return StepOutcome(next_levels=next_levels)
+        except Exception as e:  # a bad batch fails its rows, never the engine
+            self._batch = None
+            return StepOutcome(next_levels=[], error=f"{type(e).__name__}: {e}")
+
+    def _propose(self, batch: _Batch, level: torch.Tensor) -> torch.Tensor:
+        """Each row's next level from its stride rule (the adaptor, or the fixed-K grid)."""
+        if len(batch.groups) == 1 and batch.groups[0][1] is None:
+            return batch.groups[0][0](batch.obs, batch.x, level)
+        nxt = torch.empty_like(level)
+        for rule, idx in batch.groups:
+            nxt[idx] = rule(batch.obs[idx], batch.x[idx], level[idx])
+        return nxt
+
+    def _assemble(self, rows: list) -> _Batch:
+        """Stack the planned rows' tensors: from the previous batch, a row's own state, or (new rows)
+        its observation and seed. Rows of the previous batch that are not planned take theirs back.
+
+        Kept rows are gathered from the previous batch with one index per tensor, so a step where
+        rows join and leave costs a few tensor ops, not a few per row.
+        """
+        old = self._batch
+        where = {k: i for i, k in enumerate(old.keys)} if old is not None else {}
+        planned = {r.request_id for r in rows}
+        if old is not None:
+            for k, i in where.items():
+                if k not in planned and k in self._members:
+                    self._members[k].x = old.x[i]  # leaves the batch unfinished (rare): keep its chunk
+        pending = [r for r in rows if isinstance(r.state, PendingState)]
+        if pending:
+            for r, st in zip(pending, self.init_states([r.state for r in pending])):
+                r.state = st
+        new_obs: list[torch.Tensor] = []
+        new_x: list[torch.Tensor] = []
+        index: list[int] = []
+        base = len(where)
+        for r in rows:
+            pos = where.get(r.request_id)
+            if pos is None:
+                index.append(base + len(new_obs))
+                new_obs.append(r.state.obs)
+                new_x.append(r.state.x)
+            else:
+                index.append(pos)
+        obs_parts = ([old.obs] if old is not None and where else []) + ([torch.stack(new_obs)] if new_obs else [])
+        x_parts = ([old.x] if old is not None and where else []) + ([torch.stack(new_x)] if new_x else [])
+        if len(obs_parts) == 1 and index == list(range(obs_parts[0].shape[0])):
+            obs, x = obs_parts[0], x_parts[0]  # the same rows in the same order
+        else:
+            idx = torch.tensor(index, dtype=torch.int64, device=self.device)
+            obs, x = torch.cat(obs_parts)[idx], torch.cat(x_parts)[idx]
+        self._members = {r.request_id: r.state for r in rows}
+        modes: dict[Any, list[int]] = {}
+        for i, r in enumerate(rows):
+            rule: Any
+            if r.mode == "d3p":
                 if self._adaptor is None:
                     raise RuntimeError(f"policy {self.name} has no adaptor")
-                idx = torch.tensor(d3p, device=self.device)
-                nxt[idx] = self._adaptor(obs[idx], x[idx], level[idx])
-            for k in sorted({r.steps for r in rows if r.mode == "fixed"}):
-                idx = torch.tensor([i for i, r in enumerate(rows) if r.mode == "fixed" and r.steps == k], device=self.device)
-                nxt[idx] = self._fixed[k](obs[idx], x[idx], level[idx])
-            nfe = torch.tensor([r.nfe for r in rows], dtype=torch.int64, device=self.device)
-            mins = torch.tensor([r.min_nfe for r in rows], dtype=torch.int64, device=self.device)
-            maxs = torch.tensor([r.max_nfe for r in rows], dtype=torch.int64, device=self.device)
-            nxt = bound_next_level(level, nxt, nfe, mins, maxs)
-            x_next = denoise_once(self.policy.model, self._tables, obs, x, level, nxt, eta=0.0)
-            for i, s in enumerate(states):
-                s.x = x_next[i]
-            return StepOutcome(next_levels=nxt.tolist())
-        except Exception as e:  # a bad batch fails its rows, never the engine
-            return StepOutcome(next_levels=[], error=f"{type(e).__name__}: {e}")
+                rule = self._adaptor
+            else:
+                rule = self._fixed[r.steps]
+            modes.setdefault(rule, []).append(i)
+        groups: list[tuple[Any, torch.Tensor | None]] = [
+            (rule, None if len(ix) == len(rows) else torch.tensor(ix, device=self.device)) for rule, ix in modes.items()
+        ]
+        bounded = any(r.min_nfe or r.max_nfe for r in rows)
+        return _Batch(
+            keys=tuple(r.request_id for r in rows),
+            obs=obs,
+            x=x,
+            groups=groups,
+            min_nfe=torch.tensor([r.min_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
+            max_nfe=torch.tensor([r.max_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
+        )
 
     def warmup(self, batch_sizes: tuple[int, ...] = (1, 8, 64)) -> None:
         """Run the forward once per batch size so the first request pays no start-up cost."""

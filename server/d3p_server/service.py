@@ -130,6 +130,20 @@ class PolicyService:
         )
 
     # --- the call ---------------------------------------------------------------------------------
+    def shed(self, policy: str = "") -> None:
+        """Refuse at once, before the request is decoded, when the server is draining or full.
+
+        Under overload this keeps the cost of a refusal to a few attribute reads, so the engine
+        thread keeps its share of the CPU and admitted requests keep their latency.
+        """
+        if not self.accepting:
+            raise Unavailable("server is shutting down")
+        if self.engine.full():
+            name = policy if policy in self.engine.runners else self.default_policy
+            self.engine.metrics.rejected.labels(policy=name, reason="queue_full").inc()
+            raise Overloaded(f"server at its limit of {self.engine.scheduler.max_inflight} requests in flight")
+
+    # --- the call -------------------------------------------------------------------------------
     async def act(self, obs: dict[str, np.ndarray], opts: Options, timeout_s: float | None = None) -> ActResult:
         """Validate, admit and await one chunk. Raises InvalidArgument, NotFound, Overloaded,
         DeadlineExceeded or Unavailable; a cancelled await frees the row."""

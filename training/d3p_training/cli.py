@@ -3,6 +3,8 @@
 d3p-train collect  --task lift --num-demos 100 --out data/lift.hdf5
 d3p-train bc       --task lift --dataset data/lift.hdf5 --out checkpoints/lift-bc
 d3p-train evaluate --checkpoint checkpoints/lift-bc --sampler fixed:10 --sampler fixed:1
+d3p-train rl       --task lift --checkpoint checkpoints/lift-bc --out checkpoints/lift-d3p
+d3p-train rl       --task lift --checkpoint checkpoints/lift-bc --out checkpoints/lift-dppo --mode dppo
 """
 
 from __future__ import annotations
@@ -89,6 +91,65 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="device for the policy in each worker (default cpu)")
 
 
+def _add_rl(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "rl",
+        help="DPPO fine-tuning and D3P joint training from a BC checkpoint (resumable)",
+        description="Runs the paper's three stages (mode d3p) or fixed-step DPPO (mode dppo) with the task's preset. "
+        "Rerunning the same command after an interruption continues from the last checkpoint.",
+    )
+    p.add_argument("--task", choices=sorted(TASKS), required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="the base policy (a BC checkpoint)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory to write (and resume from)")
+    p.add_argument("--mode", choices=["d3p", "dppo"], default="d3p")
+    p.add_argument("--iterations", type=int, default=None, help="total iterations (default: the preset's)")
+    p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default 16)")
+    p.add_argument("--env-workers", type=int, default=None, help="environment processes (default 2)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
+    p.add_argument("--horizon", type=int, default=None, help="episode length in env steps (default: the task's)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="any RLConfig field, e.g. --set beta=0.1 --set adaptor_clip=0.02 (JSON values)",
+    )
+
+
+def _add_trace(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("trace", help="one episode: NFE of every chunk with the task phase marked (JSON + PNG)")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="directory for trace.json and nfe_along_episode.png")
+    p.add_argument("--sampler", default="d3p", help="'d3p' or 'fixed:K' (default d3p)")
+    p.add_argument("--seed", type=int, default=100_000, help="episode seed (default 100000, the first evaluation episode)")
+    p.add_argument("--horizon", type=int, default=None)
+
+
+def rl_config_from_args(args: argparse.Namespace):
+    from .rl.config import RLConfig, preset
+
+    overrides: dict = {"mode": args.mode}
+    for name in ("iterations", "n_envs", "env_workers", "seed", "horizon"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    fields = RLConfig.__dataclass_fields__
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields or key in ("task", "mode"):
+            raise SystemExit(
+                f"d3p-train rl: --set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(set(fields) - {'task', 'mode'}))}"
+            )
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    try:
+        return preset(args.task, **overrides)
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"d3p-train rl: {e}") from None
+
+
 def resolve_device(name: str) -> str:
     import torch
 
@@ -106,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     _add_attach_adaptor(sub)
     _add_bc(sub)
     _add_evaluate(sub)
+    _add_rl(sub)
+    _add_trace(sub)
     args = parser.parse_args(argv)
     command = ["d3p-train", *argv]
 
@@ -204,6 +267,20 @@ def main(argv: list[str] | None = None) -> int:
                 f"return {s['return_mean']:.1f}±{s['return_std']:.1f}  NFE {s['nfe_mean']:.2f}±{s['nfe_std']:.2f}"
             )
         print(f"wrote {cfg.out / 'summary.json'} and {cfg.out / 'plot.png'}")
+    elif args.command == "rl":
+        from .rl.trainer import Trainer
+
+        cfg = rl_config_from_args(args)
+        result = Trainer(cfg, args.checkpoint, args.out, command=command).run()
+        print(json.dumps(result))
+        print(f"wrote {args.out} (log: {args.out / 'log.csv'})")
+    elif args.command == "trace":
+        from .trace import write_trace
+
+        tr = write_trace(args.checkpoint, args.out, args.sampler, args.seed, args.horizon)
+        phases = ", ".join(f"{p} {v:.2f}" for p, v in tr["nfe_by_phase"].items())
+        print(f"{tr['task']} {tr['sampler']} seed {tr['seed']}: success {tr['success']}, NFE {tr['nfe_mean']:.2f} (by phase: {phases})")
+        print(f"wrote {args.out / 'trace.json'} and {args.out / 'nfe_along_episode.png'}")
     return 0
 
 

@@ -1,0 +1,286 @@
+"""D3P / DPPO training: the RL arithmetic against hand-computed values, the rollout's bookkeeping,
+stage switching, and short real runs on Lift (end to end, and killed then resumed)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ServerThread, make_checkpoint, make_policy, random_obs
+
+from d3p_policy import load_checkpoint, read_manifest
+from d3p_policy.networks import next_level
+from d3p_training.rl.config import RLConfig, clip_coefficient, preset
+from d3p_training.rl.ppo import (
+    RunningRewardScaler,
+    adaptor_reward,
+    clipped_pg_loss,
+    denoise_discount,
+    dppo_policy_loss,
+    gae,
+)
+from d3p_training.rl.rollout import Transitions, chain_log_prob, sample_chains
+from d3p_training.rl.trainer import StageState, epochs_for, next_stage
+
+# --- GAE ---------------------------------------------------------------------------------------
+
+
+def test_gae_matches_hand_computation() -> None:
+    r = np.array([1.0, 0.0, 2.0])
+    v = np.array([0.5, 0.2, 0.1])
+    nv = np.array([0.2, 0.1, 0.3])
+    done = np.array([0, 0, 1])
+    adv, ret = gae(r, v, nv, done, gamma=0.9, lam=0.8)
+    # t=2 (terminal): 2 - 0.1 = 1.9; t=1: 0 + 0.9*0.1 - 0.2 + 0.72*1.9; t=0: 1 + 0.9*0.2 - 0.5 + 0.72*A1
+    a2 = 1.9
+    a1 = -0.11 + 0.72 * a2
+    a0 = 0.68 + 0.72 * a1
+    np.testing.assert_allclose(adv, [a0, a1, a2], rtol=1e-12)
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_gae_time_limit_bootstraps_but_does_not_carry() -> None:
+    r = np.array([1.0, 1.0])
+    v = np.array([0.0, 0.0])
+    nv = np.array([5.0, 7.0])
+    adv, _ = gae(r, v, nv, dones=np.array([1, 1]), gamma=0.5, lam=1.0, terminals=np.array([0, 0]))
+    np.testing.assert_allclose(adv, [1 + 0.5 * 5, 1 + 0.5 * 7])  # bootstrapped, nothing flows across the end
+    adv_t, _ = gae(r, v, nv, dones=np.array([1, 1]), gamma=0.5, lam=1.0)
+    np.testing.assert_allclose(adv_t, [1.0, 1.0])  # terminal: no bootstrap
+
+
+def test_gae_works_per_env_column() -> None:
+    r = np.array([[1.0, 0.0], [0.0, 1.0]])
+    v = np.zeros((2, 2))
+    nv = np.zeros((2, 2))
+    done = np.array([[0, 0], [1, 1]])
+    adv, _ = gae(r, v, nv, done, gamma=0.5, lam=0.5)
+    np.testing.assert_allclose(adv, [[1.0, 0.25], [0.0, 1.0]])
+
+
+def test_running_reward_scaler_divides_by_return_std() -> None:
+    s = RunningRewardScaler(num_envs=1, gamma=0.5)
+    rewards = np.array([[1.0], [1.0], [1.0]])
+    firsts = np.array([[True], [False], [False]])
+    out = s(rewards, firsts)
+    rets = np.array([1.0, 1.5, 1.75])  # discounted returns so far
+    np.testing.assert_allclose(out, rewards / np.sqrt(rets.var() + 1e-8))
+
+
+# --- PPO losses ------------------------------------------------------------------------------------
+
+
+def test_clipped_pg_loss_hand_values() -> None:
+    logp_old = torch.zeros(2)
+    logp_new = torch.log(torch.tensor([1.5, 0.5]))
+    adv = torch.tensor([1.0, -1.0])
+    loss, st = clipped_pg_loss(logp_new, logp_old, adv, 0.2)
+    # sample 1: min(1.5, 1.2) = 1.2 → −1.2; sample 2: min(−0.5, −0.8) = −0.8 → +0.8
+    assert loss.item() == pytest.approx((-1.2 + 0.8) / 2)
+    assert st.clipfrac == 1.0 and st.ratio == pytest.approx(1.0)
+
+
+def test_dppo_loss_normalises_then_discounts() -> None:
+    env_adv = torch.tensor([1.0, 3.0])
+    disc = torch.tensor([0.99, 1.0])
+    lp = torch.zeros(2, requires_grad=True)
+    loss, _ = dppo_policy_loss(lp, lp.detach(), env_adv, disc, torch.tensor([0.01, 0.01]))
+    a = np.array([-1.0, 1.0]) / math.sqrt(2)  # (x − mean) / std with Bessel's correction
+    assert loss.item() == pytest.approx(-(a[0] * 0.99 + a[1]) / 2, rel=1e-5)
+    loss.backward()
+    np.testing.assert_allclose(lp.grad.numpy(), [-a[0] * 0.99 / 2, -a[1] / 2], rtol=1e-5)
+
+
+def test_denoise_discount_counts_steps_left() -> None:
+    d = denoise_discount(torch.tensor([3, 3, 3, 1]), torch.tensor([0, 1, 2, 0]), 0.9)
+    np.testing.assert_allclose(d.numpy(), [0.81, 0.9, 1.0, 1.0])
+
+
+def test_clip_schedule_grows_from_base_to_coef() -> None:
+    n = 10
+    assert clip_coefficient(10, n, 0.001, 0.01, 3.0) == pytest.approx(0.001)
+    assert clip_coefficient(1, n, 0.001, 0.01, 3.0) == pytest.approx(0.01)
+    u = 5 / 9
+    assert clip_coefficient(5, n, 0.001, 0.01, 3.0) == pytest.approx(0.001 + 0.009 * (math.exp(3 * u) - 1) / (math.exp(3) - 1))
+    vals = clip_coefficient(torch.arange(10, 0, -1).float(), n, 0.001, 0.01, 3.0)
+    assert torch.all(vals[1:] > vals[:-1])
+
+
+# --- the adaptor's reward (eq. 5) ----------------------------------------------------------------
+
+
+def test_adaptor_reward_for_each_sign_of_the_advantage() -> None:
+    a, b, g = 1.0, 0.2, 0.95
+    pos = adaptor_reward(np.array([0.5]), np.array([1]), np.array([4]), a, b, g)[0]
+    assert pos == pytest.approx(0.5 * g**4 + 0.2 * g**4)
+    neg = adaptor_reward(np.array([-0.5]), np.array([0]), np.array([4]), a, b, g)[0]
+    assert neg == pytest.approx(-0.5 * g**-4)
+    zero = adaptor_reward(np.array([0.0]), np.array([1]), np.array([4]), a, b, g)[0]
+    assert zero == pytest.approx(0.2 * g**4)
+    # Whatever the sign, fewer steps earn more (or lose less).
+    for adv in (-0.5, 0.5):
+        short, long_ = adaptor_reward(np.array([adv, adv]), np.array([1, 1]), np.array([3, 10]), a, b, g)
+        assert short > long_
+
+
+# --- rollout bookkeeping --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("stride", [-3.0, 0.0, 0.4, 0.99, 1.0, 1.7, 2.0, 3.5, 9.9, 10.0, 50.0])
+def test_level_update_never_stalls(stride: float) -> None:
+    level = torch.arange(1, 11)
+    j = next_level(level, torch.full((10,), stride))
+    assert torch.all(j < level) and torch.all(j >= 0)
+    assert torch.equal(j, torch.clamp(level - max(math.floor(stride), 1), min=0))
+
+
+def _rollout_chains(adaptive: bool, seed: int = 0):
+    policy = make_policy(adaptor=True, seed=seed)
+    from d3p_policy import FixedSteps
+    from d3p_training.rl.critics import AdaptorCritic
+
+    cfg = RLConfig(task="lift")
+    sched = policy.schedule
+    tables = (sched.level_timesteps(), sched.level_alpha_bars())
+    rng = np.random.default_rng(seed)
+    obs = policy.normalizer.normalize_obs(torch.as_tensor(np.stack([np.concatenate(list(random_obs(rng).values())) for _ in range(6)])))
+    critic = AdaptorCritic(19, 4, 7, 10)
+    x0, nfe, records = sample_chains(
+        policy, tables, obs, cfg, torch.Generator().manual_seed(seed), critic, None if adaptive else FixedSteps(sched, 10)
+    )
+    return policy, cfg, tables, obs, nfe, records
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_chain_log_prob_is_the_sum_over_its_transitions(adaptive: bool) -> None:
+    policy, cfg, tables, obs, nfe, records = _rollout_chains(adaptive)
+    env = torch.cat([r["env"] for r in records])
+    cat = {k: torch.cat([r[k] for r in records]) for k in records[0]}
+    t = Transitions(step=torch.zeros_like(env), env=env, pos=cat["pos"], length=nfe[env], x_from=cat["x_from"], x_to=cat["x_to"],
+                    level_from=cat["level_from"], level_to=cat["level_to"], logp=cat["logp"], stride=cat["stride"],
+                    logp_stride=cat["logp_stride"], value_stride=cat["value_stride"])  # fmt: skip
+    with torch.no_grad():
+        chain = chain_log_prob(policy, tables, obs[env], t, env, obs.shape[0], cfg)
+    recorded = torch.zeros(obs.shape[0]).index_add_(0, env, t.logp)
+    torch.testing.assert_close(chain, recorded, atol=1e-5, rtol=1e-5)
+    # Each chain runs from the top level to 0, one recorded transition per NFE, always descending.
+    assert torch.all(t.level_to < t.level_from)
+    for e in range(obs.shape[0]):
+        mine = t.level_from[env == e].tolist() + [t.level_to[env == e][-1].item()]
+        assert mine[0] == 10 and mine[-1] == 0 and len(mine) - 1 == nfe[e].item()
+    if not adaptive:
+        assert torch.all(nfe == 10)
+    else:
+        assert nfe.float().std() > 0 or nfe.min() < 10  # the randomised adaptor takes strides > 1
+
+
+# --- stages ---------------------------------------------------------------------------------------
+
+
+def test_stage_switching_on_synthetic_statistics() -> None:
+    cfg = preset("lift", critic_warmup_iterations=2)  # ζ1 = 100, ζ2 = 4.0
+    st = StageState()
+    st = next_stage(st, cfg, iteration=0, return_mean=250.0, nfe_mean=10.0)
+    assert st.stage == 1  # the critic is still warming up
+    st = next_stage(st, cfg, iteration=1, return_mean=90.0, nfe_mean=10.0)
+    assert st.stage == 1  # return below ζ1
+    st = next_stage(st, cfg, iteration=2, return_mean=150.0, nfe_mean=10.0)
+    assert st.stage == 2 and st.stage2_iteration == 3
+    st = next_stage(st, cfg, iteration=3, return_mean=150.0, nfe_mean=4.5)
+    assert st.stage == 2
+    st = next_stage(st, cfg, iteration=4, return_mean=10.0, nfe_mean=3.9)
+    assert st.stage == 3 and st.stage3_iteration == 5
+    st = next_stage(st, cfg, iteration=5, return_mean=10.0, nfe_mean=9.0)
+    assert st.stage == 3  # switches are one-way
+    assert [s["to"] for s in st.switches] == [2, 3]
+    assert epochs_for(2, cfg) == cfg.update_epochs and epochs_for(3, cfg) == cfg.slow_epochs
+    dppo = preset("lift", mode="dppo")
+    assert next_stage(StageState(), dppo, iteration=10, return_mean=1e6, nfe_mean=1.0).stage == 1
+
+
+def test_presets_carry_the_papers_task_numbers() -> None:
+    assert (preset("can").zeta1, preset("can").zeta2, preset("can").beta) == (170.0, 4.0, 0.2)
+    assert (preset("square").zeta1, preset("square").zeta2, preset("square").beta) == (210.0, 5.0, 0.06)
+    with pytest.raises(ValueError, match="no RL preset"):
+        preset("transport")
+    with pytest.raises(ValueError, match="unknown RL config fields"):
+        RLConfig.from_dict({"task": "lift", "zeta3": 1})
+
+
+# --- real runs on Lift ----------------------------------------------------------------------------
+
+
+def _rl_args(base: Path, out: Path, iterations: int) -> list[str]:
+    return [sys.executable, "-m", "d3p_training.cli", "rl", "--task", "lift", "--checkpoint", str(base), "--out", str(out),
+            "--iterations", str(iterations), "--n-envs", "2", "--env-workers", "2", "--horizon", "12",
+            "--set", "critic_warmup_iterations=1", "--set", "zeta1=-1", "--set", "save_every=1",
+            "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "threads=1"]  # fmt: skip
+
+
+def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> None:
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    out = tmp_path / "d3p"
+    done = subprocess.run(_rl_args(base, out, 2), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = (out / "log.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("iteration,stage")
+    m = read_manifest(out)
+    assert m["adaptor"]["trained"] is True and m["provenance"]["stage"] == "d3p"
+    assert m["provenance"]["stages"]["switches"][0]["to"] == 2
+    policy = load_checkpoint(out)
+    assert policy.adaptor is not None
+
+    from d3p_training.evaluate import EvalConfig, evaluate
+
+    res = evaluate(EvalConfig(checkpoint=out, out=tmp_path / "eval", samplers=["d3p"], episodes=1, workers=1, horizon=8))
+    assert res["samplers"]["d3p"]["episodes"] == 1
+
+    from d3p_client import PolicyClient
+
+    s = ServerThread(policies=[f"lift-d3p={out}"])
+    try:
+        with PolicyClient(s.grpc_url) as c:
+            info = c.info()
+            assert info.has_adaptor and info.adaptor_trained and info.default_mode == "d3p"
+            r = c.act(random_obs(np.random.default_rng(0)), seed=3)
+            assert 1 <= r.nfe <= 10 and r.mode == "d3p"
+    finally:
+        s.stop()
+
+
+def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    out = tmp_path / "rl"
+    proc = subprocess.Popen(_rl_args(base, out, 1000), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            if (out / "train_state.pt").exists() and read_manifest(out)["provenance"]["iterations"] >= 3:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("no checkpoint at 3 iterations within 180 s")
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    saved = read_manifest(out)["provenance"]["iterations"]
+    done = subprocess.run(_rl_args(base, out, saved + 2), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"resuming from iteration {saved}" in done.stdout
+    iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
+    assert iters == list(range(saved + 2))  # every iteration once; nothing from the lost stretch
+    assert read_manifest(out)["provenance"]["iterations"] == saved + 2
+    cfg = json.loads((out / "rl_config.json").read_text())
+    assert cfg["n_envs"] == 2 and cfg["iterations"] == saved + 2
+    # A changed config is refused rather than silently mixed into the run.
+    bad = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "beta=0.5"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "different config" in bad.stderr

@@ -1,0 +1,151 @@
+"""Every number of the RL stages, named: DPPO for the base policy, PPO for the adaptor, the stages.
+
+Defaults are the paper's (appendix tables "Shared hyperparameters of D3P" and "Task-specific
+hyperparameters", DESIGN §2) except the scale of a rollout, which is sized for 2 CPU cores: the
+paper runs 40 envs × 400 chunk steps per iteration on 45 cores; here ``n_envs`` × one episode. The
+same code runs the paper's scale by changing ``n_envs``, ``episodes_per_iteration``,
+``env_workers`` and the batch sizes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+Mode = Literal["d3p", "dppo"]
+
+
+@dataclass
+class RLConfig:
+    task: str
+    mode: Mode = "d3p"  # "dppo": the fixed-step baseline (stage 1 for the whole run)
+    iterations: int = 60
+    seed: int = 0
+
+    # --- rollouts -------------------------------------------------------------------------------
+    n_envs: int = 16  # environments stepped in parallel (paper: 40)
+    env_workers: int = 2  # processes holding them (one env per process is not required)
+    episodes_per_iteration: int = 1  # per env; every episode runs to the task's horizon
+    env_seed_base: int = 10_000_000  # training episodes never reuse demonstration or evaluation seeds
+    horizon: int | None = None  # env steps per episode; None = the task's (300 Lift/Can, 400 Square)
+
+    # --- base policy: DPPO ------------------------------------------------------------------------
+    fixed_steps: int = 10  # c: the stage-1 (and baseline) number of denoising steps
+    gamma_env: float = 0.999  # γ_ENV, per chunk step
+    gae_lambda: float = 0.95
+    gamma_denoise: float = 0.99  # γ_DENOISE: a transition's advantage × γ^(steps left in its chain)
+    eta: float = 1.0  # DDIM η in rollouts (0 at inference)
+    std_min: float = 0.1  # floor on the transition std, for sampling and likelihoods
+    logprob_clamp: tuple[float, float] = (-5.0, 2.0)  # per-element log-density clamp (DPPO)
+    clip_base: float = 0.001  # ε_base: clip at the noisiest transition
+    clip_coef: float = 0.01  # ε_coef: clip at the last transition
+    clip_rate: float = 3.0  # ε_rate: exponential interpolation between them (paper eq. 12)
+    actor_lr: float = 1e-4
+    actor_weight_decay: float = 0.0
+    critic_lr: float = 1e-3
+    critic_weight_decay: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 10.0
+    update_epochs: int = 10  # e
+    batch_size: int = 1000  # denoising transitions per minibatch (paper: 10000 of ~160k per iteration)
+    reward_scale_running: bool = True  # divide rewards by the running std of the discounted return (DPPO)
+    critic_warmup_iterations: int = 2  # first iterations update only the critic
+    critic_hidden: tuple[int, ...] = (256, 256, 256)
+    bootstrap_at_horizon: bool = False  # False: the horizon ends the return (it counts steps in success)
+
+    # --- adaptor: PPO -----------------------------------------------------------------------------
+    adaptor_lr: float = 1e-4
+    adaptor_weight_decay: float = 1e-3
+    adaptor_gamma: float = 0.99  # GAE over denoising steps
+    adaptor_lambda: float = 0.95
+    adaptor_clip: float = 0.01
+    adaptor_ent_coef: float = 0.01
+    adaptor_vf_coef: float = 1.0
+    adaptor_max_grad_norm: float = 10.0
+    adaptor_batch_size: int = 3000  # adaptor transitions per minibatch (paper: 40000)
+    adaptor_critic_hidden: tuple[int, ...] = (128, 128)
+    adaptor_critic_warmup_iterations: int = 1  # first stage-2 iterations update only its critic
+    adaptor_init_log_std: float = -1.0  # exploration over strides when stage 2 starts
+    gamma_s: float = 0.95  # γ_s: per-denoising-step discount of the adaptor reward (eq. 5)
+    alpha: float = 1.0  # weight of the advantage term of eq. 5
+    beta: float = 0.2  # weight of the success term of eq. 5
+
+    # --- stages -----------------------------------------------------------------------------------
+    zeta1: float = 100.0  # stage 1 → 2 when the mean episodic return exceeds it
+    zeta2: float = 4.0  # stage 2 → 3 when the mean NFE per action falls below it
+    slow_epochs: int = 3  # e_slow: update epochs in stage 3 (the paper does not give it)
+
+    # --- bookkeeping ------------------------------------------------------------------------------
+    save_every: int = 5  # iterations between checkpoints
+    threads: int = 2  # torch threads of the learner
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("d3p", "dppo"):
+            raise ValueError(f"mode must be 'd3p' or 'dppo', got {self.mode!r}")
+        for name in (
+            "iterations",
+            "n_envs",
+            "env_workers",
+            "episodes_per_iteration",
+            "update_epochs",
+            "batch_size",
+            "adaptor_batch_size",
+            "fixed_steps",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.env_workers > self.n_envs:
+            raise ValueError(f"env_workers ({self.env_workers}) cannot exceed n_envs ({self.n_envs})")
+        if not 0 < self.clip_base <= self.clip_coef:
+            raise ValueError("need 0 < clip_base <= clip_coef")
+        self.logprob_clamp = tuple(self.logprob_clamp)  # type: ignore[assignment]
+        self.critic_hidden = tuple(self.critic_hidden)
+        self.adaptor_critic_hidden = tuple(self.adaptor_critic_hidden)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RLConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown RL config fields: {unknown}")
+        return cls(**d)
+
+
+# Per-task values of the paper's "Task-specific hyperparameters" table: update epochs, adaptor
+# learning rate, ζ1, ζ2 and β.
+PRESETS: dict[str, dict[str, Any]] = {
+    "lift": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 100.0, "zeta2": 4.0, "beta": 0.2},
+    "can": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 170.0, "zeta2": 4.0, "beta": 0.2},
+    "square": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 210.0, "zeta2": 5.0, "beta": 0.06},
+}
+
+
+def preset(task: str, **overrides: Any) -> RLConfig:
+    """The config of a task: the paper's per-task numbers, then ``overrides``."""
+    if task not in PRESETS:
+        raise ValueError(f"no RL preset for task {task!r}; presets: {', '.join(PRESETS)}")
+    return RLConfig(task=task, **{**PRESETS[task], **overrides})
+
+
+def clip_coefficient(level_from: Any, num_levels: int, base: float, coef: float, rate: float) -> Any:
+    """ε_clip of a transition leaving ``level_from`` (paper eq. 12, DPPO's schedule).
+
+    Progress u = (N − i) / (N − 1) is 0 for the noisiest transition (i = N) and 1 for one leaving
+    level 1, so ε grows from ``base`` to ``coef``: ε = base + (coef − base)(e^{rate·u} − 1)/(e^{rate} − 1).
+    Works on floats and tensors.
+    """
+    u = (num_levels - level_from) / max(num_levels - 1, 1)
+    if hasattr(u, "exp"):
+        growth = (u * rate).exp() - 1
+    else:
+        growth = math.exp(rate * u) - 1
+    return base + (coef - base) * growth / (math.exp(rate) - 1)

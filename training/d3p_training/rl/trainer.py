@@ -1,0 +1,446 @@
+"""D3P training (paper Algorithm 1): DPPO on the base policy, PPO on the stride adaptor, three stages.
+
+    stage 1  DPPO with c fixed denoising steps, until the mean episodic return exceeds ζ1
+    stage 2  joint training: strides sampled from the adaptor; DPPO on the base policy over the
+             variable chains; PPO on the adaptor with the reward of eq. 5
+    stage 3  as stage 2 with ``slow_epochs`` update epochs, once the mean NFE is below ζ2
+
+``mode="dppo"`` stays in stage 1 for the whole run: the fixed-step DPPO baseline.
+
+Every iteration appends a row to ``log.csv`` (and TensorBoard under ``tb/``); every
+``save_every`` iterations the policy is written as a checkpoint the server and ``evaluate`` load,
+and ``train_state.pt`` (critics, optimisers, scaler, stage) is replaced atomically, so a killed run
+resumes from its last checkpoint when the same command runs again.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from d3p_policy import AdaptorConfig, AdaptorStrides, DiffusionPolicy, load_checkpoint, save_checkpoint
+from d3p_policy.networks import count_parameters
+from d3p_policy.sampling import sample_chain
+
+from ..provenance import provenance
+from .config import RLConfig, clip_coefficient
+from .critics import AdaptorCritic, ObsCritic
+from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, gaussian_entropy, normalize
+from .rollout import Rollout, collect, transition_log_prob
+from .vecenv import VecEnv
+
+STATE = "train_state.pt"
+LOG_FIELDS = [
+    "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
+    "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "approx_kl", "clipfrac", "ratio",
+    "adaptor_pg_loss", "adaptor_v_loss", "adaptor_kl", "adaptor_clipfrac", "adaptor_entropy", "adaptor_reward_mean", "env_adv_abs_mean",
+    "transitions", "env_steps", "rollout_s", "update_s", "wall_s",
+]  # fmt: skip
+
+
+@dataclass
+class StageState:
+    stage: int = 1
+    stage2_iteration: int | None = None  # the first iteration of stage 2
+    stage3_iteration: int | None = None
+    switches: list[dict[str, Any]] = field(default_factory=list)
+
+
+def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: float, nfe_mean: float) -> StageState:
+    """Advance the stage after ``iteration`` given its rollout statistics (one-way switches).
+
+    Stage 1 → 2 once the critic has warmed up and the mean episodic return exceeds ζ1 (never in
+    DPPO mode); stage 2 → 3 once the mean NFE per action is below ζ2.
+    """
+    if cfg.mode == "dppo":
+        return state
+    if state.stage == 1 and iteration + 1 >= cfg.critic_warmup_iterations and return_mean > cfg.zeta1:
+        state.stage, state.stage2_iteration = 2, iteration + 1
+        state.switches.append({"iteration": iteration + 1, "to": 2, "return_mean": return_mean, "zeta1": cfg.zeta1})
+    elif state.stage == 2 and nfe_mean < cfg.zeta2:
+        state.stage, state.stage3_iteration = 3, iteration + 1
+        state.switches.append({"iteration": iteration + 1, "to": 3, "nfe_mean": nfe_mean, "zeta2": cfg.zeta2})
+    return state
+
+
+def epochs_for(stage: int, cfg: RLConfig) -> int:
+    return cfg.slow_epochs if stage == 3 else cfg.update_epochs
+
+
+class Trainer:
+    def __init__(self, cfg: RLConfig, base_checkpoint: str | Path, out: str | Path, command: list[str] | None = None):
+        self.cfg, self.out = cfg, Path(out)
+        self.base_checkpoint = Path(base_checkpoint)
+        self.command = command
+        torch.manual_seed(cfg.seed)
+        src = load_checkpoint(self.base_checkpoint)
+        if src.spec.task != cfg.task:
+            raise ValueError(f"checkpoint {base_checkpoint} is a {src.spec.task} policy, the config is for {cfg.task}")
+        spec = src.spec
+        adaptor = None
+        if cfg.mode == "d3p":
+            adaptor = AdaptorConfig(
+                spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=src.schedule.num_levels, init_log_std=cfg.adaptor_init_log_std
+            )
+        self.policy = DiffusionPolicy(spec, src.model.config, src.normalizer, src.schedule, adaptor)
+        self.policy.model.load_state_dict(src.model.state_dict())
+        n = self.policy.schedule.num_levels
+        self.critic = ObsCritic(spec.obs_dim, cfg.critic_hidden)
+        self.adaptor_critic = (
+            AdaptorCritic(spec.obs_dim, spec.horizon_steps, spec.action_dim, n, cfg.adaptor_critic_hidden) if adaptor else None
+        )
+        self.actor_opt = torch.optim.AdamW(self.policy.model.parameters(), lr=cfg.actor_lr, weight_decay=cfg.actor_weight_decay)
+        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.critic_weight_decay)
+        self.adaptor_opt = None
+        if self.policy.adaptor is not None and self.adaptor_critic is not None:
+            params = list(self.policy.adaptor.parameters()) + list(self.adaptor_critic.parameters())
+            self.adaptor_opt = torch.optim.AdamW(params, lr=cfg.adaptor_lr, weight_decay=cfg.adaptor_weight_decay)
+        self.scaler = RunningRewardScaler(cfg.n_envs, cfg.gamma_env)
+        self.stage = StageState()
+        self.iteration = 0
+        self.wall_s = 0.0
+        self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
+
+    # --- persistence ------------------------------------------------------------------------------
+    def _state(self) -> dict[str, Any]:
+        return {
+            "config": self.cfg.to_dict(),
+            "iteration": self.iteration,
+            "wall_s": self.wall_s,
+            "stage": self.stage.__dict__,
+            "model": self.policy.model.state_dict(),
+            "adaptor": None if self.policy.adaptor is None else self.policy.adaptor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "adaptor_critic": None if self.adaptor_critic is None else self.adaptor_critic.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "adaptor_opt": None if self.adaptor_opt is None else self.adaptor_opt.state_dict(),
+            "scaler": self.scaler.state_dict(),
+        }
+
+    def _resume(self) -> bool:
+        path = self.out / STATE
+        if not path.exists():
+            return False
+        s = torch.load(path, map_location="cpu", weights_only=True)
+        saved = RLConfig.from_dict(s["config"]).to_dict()
+        mine = self.cfg.to_dict()
+        changed = sorted(k for k in mine if k != "iterations" and mine[k] != saved[k])
+        if changed:
+            raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
+        self.iteration, self.wall_s = int(s["iteration"]), float(s["wall_s"])
+        self.stage = StageState(**s["stage"])
+        self.policy.model.load_state_dict(s["model"])
+        if self.policy.adaptor is not None:
+            self.policy.adaptor.load_state_dict(s["adaptor"])
+        self.critic.load_state_dict(s["critic"])
+        if self.adaptor_critic is not None:
+            self.adaptor_critic.load_state_dict(s["adaptor_critic"])
+        self.actor_opt.load_state_dict(s["actor_opt"])
+        self.critic_opt.load_state_dict(s["critic_opt"])
+        if self.adaptor_opt is not None:
+            self.adaptor_opt.load_state_dict(s["adaptor_opt"])
+        self.scaler.load_state_dict(s["scaler"])
+        _truncate_log(self.out / "log.csv", self.iteration)
+        return True
+
+    def save(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        prov = provenance(self.command, self.wall_s)
+        prov.update(
+            {
+                "stage": "d3p" if self.cfg.mode == "d3p" else "dppo",
+                "note": self._note(),
+                "iterations": self.iteration,
+                "rl_config": self.cfg.to_dict(),
+                "stages": self.stage.__dict__,
+                "base": {"checkpoint": str(self.base_checkpoint), **_manifest_provenance(self.base_checkpoint)},
+                "parameters": {
+                    "base": count_parameters(self.policy.model),
+                    "adaptor": None if self.policy.adaptor is None else count_parameters(self.policy.adaptor),
+                },
+            }
+        )
+        save_checkpoint(self.policy, self.out, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
+        tmp = self.out / (STATE + ".tmp")
+        torch.save(self._state(), tmp)
+        os.replace(tmp, self.out / STATE)
+
+    def _note(self) -> str:
+        task = self.cfg.task
+        if self.cfg.mode == "dppo":
+            return f"{task}: DPPO fine-tuned with {self.cfg.fixed_steps} fixed denoising steps ({self.iteration} iterations)"
+        return f"{task}: D3P (base policy + trained stride adaptor), stage {self.stage.stage} after {self.iteration} iterations"
+
+    # --- the loop ---------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        torch.set_num_threads(cfg.threads)
+        resumed = self._resume()
+        if resumed:
+            print(f"resuming from iteration {self.iteration} (stage {self.stage.stage})", flush=True)
+        if self.iteration >= cfg.iterations:
+            return {"iterations": self.iteration, "resumed": resumed, "stage": self.stage.stage}
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "rl_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        tb = _tensorboard(self.out / "tb")
+        log_path = self.out / "log.csv"
+        new_log = not log_path.exists()
+        with VecEnv(cfg.task, cfg.n_envs, cfg.env_workers) as vec, open(log_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            if new_log:
+                writer.writeheader()
+            bar = tqdm(total=cfg.iterations, initial=self.iteration, desc=f"{cfg.mode} {cfg.task}", unit="it")
+            while self.iteration < cfg.iterations:
+                t0 = time.time()
+                row = self.iteration_step(vec)
+                self.wall_s += time.time() - t0
+                row["wall_s"] = round(self.wall_s, 1)
+                writer.writerow(row)
+                f.flush()
+                if tb is not None:
+                    for k, v in row.items():
+                        if k != "iteration" and v != "" and v is not None:
+                            tb.add_scalar(f"{cfg.mode}/{k}", float(v), row["iteration"])
+                    tb.flush()
+                self.iteration += 1
+                bar.update(1)
+                bar.set_postfix(
+                    stage=row["stage"], succ=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.0f}", nfe=f"{row['nfe_mean']:.2f}"
+                )
+                if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations:
+                    self.save()
+            bar.close()
+        if tb is not None:
+            tb.close()
+        return {
+            "iterations": self.iteration,
+            "resumed": resumed,
+            "stage": self.stage.stage,
+            "switches": self.stage.switches,
+            "wall_s": self.wall_s,
+        }
+
+    def iteration_step(self, vec: VecEnv) -> dict[str, Any]:
+        cfg = self.cfg
+        it = self.iteration
+        stage = self.stage.stage
+        adaptive = stage >= 2
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
+        self.policy.model.eval()
+        ro = collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
+        t1 = time.time()
+        epochs = epochs_for(stage, cfg)
+        stats = self.update(ro, stage, epochs, np.random.default_rng(cfg.seed * 7_919 + it))
+        returns = np.array([e["return"] for e in ro.episodes])
+        succ = np.array([e["success"] for e in ro.episodes])
+        row: dict[str, Any] = {
+            "iteration": it,
+            "stage": stage,
+            "epochs": epochs,
+            "episodes": len(ro.episodes),
+            "success_rate": float(succ.mean()),
+            "return_mean": float(returns.mean()),
+            "nfe_mean": float(ro.nfe.mean()),
+            "nfe_std": float(ro.nfe.std()),
+            "nfe_deterministic": self.deterministic_nfe(ro) if self.policy.adaptor is not None else float(cfg.fixed_steps),
+            "transitions": len(ro.transitions),
+            "env_steps": int(ro.rewards.size),
+            "rollout_s": round(ro.wall_s, 2),
+            "update_s": round(time.time() - t1, 2),
+            **stats,
+        }
+        self.stage = next_stage(self.stage, cfg, it, row["return_mean"], row["nfe_mean"])
+        if self.stage.stage != stage:
+            tqdm.write(f"iteration {it}: stage {stage} → {self.stage.stage} ({self.stage.switches[-1]})")
+        return row
+
+    @torch.no_grad()
+    def deterministic_nfe(self, ro: Rollout) -> float:
+        """Mean NFE the adaptor gives at inference (k = mean, η = 0) on this iteration's observations."""
+        assert self.policy.adaptor is not None
+        obs = ro.obs.reshape(-1, ro.obs.shape[-1])
+        chain = sample_chain(
+            self.policy.model, self.policy.schedule, obs, AdaptorStrides(self.policy.adaptor), generator=torch.Generator().manual_seed(0)
+        )
+        return float(chain.nfe.float().mean())
+
+    # --- updates ----------------------------------------------------------------------------------
+    def update(self, ro: Rollout, stage: int, epochs: int, rng: np.random.Generator) -> dict[str, Any]:
+        cfg = self.cfg
+        t = ro.transitions
+        s_len, n_env = ro.rewards.shape
+        with torch.no_grad():
+            values = self.critic(ro.obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy()
+            last_values = self.critic(ro.next_obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy()
+        rewards = self.scaler(ro.rewards, ro.firsts) if cfg.reward_scale_running else ro.rewards
+        next_values = np.concatenate([values[1:], values[-1:]], axis=0)
+        next_values = np.where(ro.dones, last_values, next_values)
+        terminals = np.zeros_like(ro.dones) if cfg.bootstrap_at_horizon else ro.dones
+        adv, ret = gae(rewards, values, next_values, ro.dones, cfg.gamma_env, cfg.gae_lambda, terminals)
+
+        flat = t.step * n_env + t.env
+        obs_t = ro.obs.reshape(-1, ro.obs.shape[-1])[flat]
+        env_adv = torch.as_tensor(adv.reshape(-1), dtype=torch.float32)[flat]
+        ret_t = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)[flat]
+        discount = denoise_discount(t.length, t.pos, cfg.gamma_denoise).float()
+        clip = clip_coefficient(t.level_from.float(), self.policy.schedule.num_levels, cfg.clip_base, cfg.clip_coef, cfg.clip_rate)
+        train_actor = self.iteration >= cfg.critic_warmup_iterations
+
+        ad = None
+        if stage >= 2 and self.policy.adaptor is not None:
+            ad = self._adaptor_targets(ro, adv)
+        train_adaptor_policy = (
+            stage >= 2
+            and self.stage.stage2_iteration is not None
+            and self.iteration >= self.stage.stage2_iteration + cfg.adaptor_critic_warmup_iterations
+        )
+
+        m = len(t)
+        acc: dict[str, list[float]] = {}
+        self.policy.model.train()
+        for _ in range(epochs):
+            for idx in _minibatches(m, cfg.batch_size, rng):
+                logp = transition_log_prob(
+                    self.policy, self.tables, obs_t[idx], t.x_from[idx], t.x_to[idx], t.level_from[idx], t.level_to[idx], cfg
+                )
+                pg, st = dppo_policy_loss(logp, t.logp[idx], env_adv[idx], discount[idx], clip[idx])
+                v_loss = 0.5 * ((self.critic(obs_t[idx]) - ret_t[idx]) ** 2).mean()
+                loss = (pg if train_actor else pg.detach()) + cfg.vf_coef * v_loss
+                self.actor_opt.zero_grad()
+                self.critic_opt.zero_grad()
+                loss.backward()
+                if train_actor:
+                    torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), cfg.max_grad_norm)
+                    self.actor_opt.step()
+                self.critic_opt.step()
+                for k, v in (
+                    ("pg_loss", st.pg_loss),
+                    ("v_loss", v_loss.item()),
+                    ("approx_kl", st.approx_kl),
+                    ("clipfrac", st.clipfrac),
+                    ("ratio", st.ratio),
+                ):
+                    acc.setdefault(k, []).append(v)
+            if ad is not None:
+                self._adaptor_epoch(ro, obs_t, ad, train_adaptor_policy, rng, acc)
+        self.policy.model.eval()
+        out: dict[str, Any] = {k: float(np.mean(v)) for k, v in acc.items()}
+        out["env_adv_abs_mean"] = float(np.abs(adv).mean())
+        if ad is not None:
+            out["adaptor_reward_mean"] = float(ad["reward_sum"] / max(ad["chains"], 1))
+        if self.policy.adaptor is not None:
+            out["adaptor_std"] = float(self.policy.adaptor.log_std.detach().exp())
+            if ro.adaptive:
+                out["adaptor_stride_mean"] = float(t.stride.mean())
+        return out
+
+    def _adaptor_targets(self, ro: Rollout, env_adv: np.ndarray) -> dict[str, Any]:
+        """The adaptor's reward (eq. 5) at each chain's last transition, then GAE over the denoising
+        steps of each env in time order; an episode's end is terminal."""
+        cfg = self.cfg
+        t = ro.transitions
+        s_idx, e_idx = t.step.numpy(), t.env.numpy()
+        last = (t.pos == t.length - 1).numpy()
+        r_chain = adaptor_reward(
+            env_adv[s_idx, e_idx], ro.episode_success[s_idx, e_idx], ro.nfe[s_idx, e_idx], cfg.alpha, cfg.beta, cfg.gamma_s
+        )
+        reward = np.where(last, r_chain, 0.0)
+        done = last & ro.dones[s_idx, e_idx]
+        order = np.lexsort((t.pos.numpy(), s_idx, e_idx))  # env, then step, then position
+        v = t.value_stride.numpy().astype(np.float64)[order]
+        d = done[order]
+        nv = np.concatenate([v[1:], [0.0]])
+        adv, ret = gae(reward[order], v, nv, d, cfg.adaptor_gamma, cfg.adaptor_lambda)
+        inv = np.empty_like(order)
+        inv[order] = np.arange(order.size)
+        return {
+            "adv": torch.as_tensor(adv[inv], dtype=torch.float32),
+            "ret": torch.as_tensor(ret[inv], dtype=torch.float32),
+            "reward_sum": float(r_chain[last].sum()),
+            "chains": int(last.sum()),
+        }
+
+    def _adaptor_epoch(
+        self,
+        ro: Rollout,
+        obs_t: torch.Tensor,
+        ad: dict[str, Any],
+        train_policy: bool,
+        rng: np.random.Generator,
+        acc: dict[str, list[float]],
+    ) -> None:
+        cfg = self.cfg
+        t = ro.transitions
+        assert self.policy.adaptor is not None and self.adaptor_critic is not None and self.adaptor_opt is not None
+        for idx in _minibatches(len(t), cfg.adaptor_batch_size, rng):
+            mean, log_std = self.policy.adaptor(obs_t[idx], t.x_from[idx], t.level_from[idx])
+            logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(t.stride[idx])
+            pg, st = clipped_pg_loss(logp, t.logp_stride[idx], normalize(ad["adv"][idx]), cfg.adaptor_clip)
+            v_loss = ((self.adaptor_critic(obs_t[idx], t.x_from[idx], t.level_from[idx]) - ad["ret"][idx]) ** 2).mean()
+            ent = gaussian_entropy(log_std).mean()
+            policy_loss = pg - cfg.adaptor_ent_coef * ent
+            loss = (policy_loss if train_policy else policy_loss.detach()) + cfg.adaptor_vf_coef * v_loss
+            self.adaptor_opt.zero_grad()
+            loss.backward()
+            if not train_policy:
+                for p in self.policy.adaptor.parameters():
+                    p.grad = None
+            torch.nn.utils.clip_grad_norm_([p for g in self.adaptor_opt.param_groups for p in g["params"]], cfg.adaptor_max_grad_norm)
+            self.adaptor_opt.step()
+            for k, v in (
+                ("adaptor_pg_loss", st.pg_loss),
+                ("adaptor_v_loss", v_loss.item()),
+                ("adaptor_kl", st.approx_kl),
+                ("adaptor_clipfrac", st.clipfrac),
+                ("adaptor_entropy", ent.item()),
+            ):
+                acc.setdefault(k, []).append(v)
+
+
+def _minibatches(m: int, size: int, rng: np.random.Generator) -> list[torch.Tensor]:
+    perm = torch.from_numpy(rng.permutation(m))
+    n = max(1, m // size)
+    return [perm[i * size : (i + 1) * size] if i < n - 1 else perm[i * size :] for i in range(n)]
+
+
+def _tensorboard(path: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is a dependency of d3p-training; stay usable without it
+        return None
+    return SummaryWriter(str(path))
+
+
+def _truncate_log(path: Path, iteration: int) -> None:
+    """Drop log rows of iterations after the resumed checkpoint (they will run again)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        for r in rows:
+            if int(r["iteration"]) < iteration:
+                w.writerow({k: r.get(k, "") for k in LOG_FIELDS})
+
+
+def _manifest_provenance(checkpoint: Path) -> dict[str, Any]:
+    from d3p_policy import read_manifest
+
+    m = read_manifest(checkpoint)
+    p = m.get("provenance", {})
+    return {"sha256": m["weights"]["sha256"], "stage": p.get("stage"), "command": p.get("command")}
+
+
+__all__ = ["LOG_FIELDS", "StageState", "Trainer", "epochs_for", "next_stage"]
