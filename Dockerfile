@@ -34,10 +34,10 @@ RUN set -e; \
         /app/proto /app/policy /app/client /app/server "$TORCH_SPEC"; \
     rm -rf /tmp/wheels /tmp/certs
 
+COPY checkpoints/lift-d3p/manifest.json checkpoints/lift-d3p/model.safetensors /app/checkpoints/lift-d3p/
 COPY checkpoints/lift-bc/manifest.json checkpoints/lift-bc/model.safetensors /app/checkpoints/lift-bc/
-COPY checkpoints/lift-bc-untrained-adaptor/manifest.json checkpoints/lift-bc-untrained-adaptor/model.safetensors /app/checkpoints/lift-bc-untrained-adaptor/
 
-ENV D3P_POLICIES="lift=/app/checkpoints/lift-bc,lift-untrained-adaptor=/app/checkpoints/lift-bc-untrained-adaptor" \
+ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-bc" \
     D3P_HOST=0.0.0.0 \
     PYTHONUNBUFFERED=1
 USER d3p

@@ -36,7 +36,7 @@ from d3p_policy import load_checkpoint
 from d3p_policy.sampling import denoise_once
 
 ROOT = Path(__file__).resolve().parent.parent
-LIFT = ROOT / "checkpoints" / "lift-bc-untrained-adaptor"
+LIFT = ROOT / "checkpoints" / "lift-d3p"
 
 
 class ServerProcess:
@@ -116,8 +116,8 @@ def bench_latency(repeats: int, calls: int) -> dict:
             with PolicyClient(url, timeout=5) as c:
                 empty = _empty_call_ms(c, repeats, calls)
                 for label, opts in (
-                    ("d3p", {"policy": "lift-untrained-adaptor"}),
-                    ("fixed-10", {"policy": "lift", "mode": "fixed", "steps": 10}),
+                    ("d3p", {"policy": "lift"}),
+                    ("fixed-10", {"policy": "lift-bc", "mode": "fixed", "steps": 10}),
                 ):
                     p50s, p99s, server50, nfe = [], [], [], []
                     for _ in range(repeats):

@@ -79,8 +79,9 @@ for url in (f"grpc://127.0.0.1:{grpc_port}", f"http://127.0.0.1:{http_port}"):
         info = c.info()
         obs = {s.name: np.zeros(s.shape, np.float32) for s in info.observation}
         r = c.act(obs, mode="fixed", steps=5, seed=0)
-        d = c.act(obs, policy="lift-untrained-adaptor", seed=0)
-        assert r.nfe == 5 and r.actions.shape == (4, 7) and d.mode == "d3p", (r, d)
+        d = c.act(obs, seed=0)  # the default policy (Lift D3P) in its default mode
+        b = c.act(obs, policy="lift-bc", seed=0)
+        assert r.nfe == 5 and r.actions.shape == (4, 7) and d.mode == "d3p" and b.mode == "fixed" and b.nfe == 10, (r, d, b)
         print(f"[docker-smoke] {url}: policy {info.name}, nfe {r.nfe}, latency {r.latency_ms:.1f} ms, d3p nfe {d.nfe}")
 PYEOF
 log "stopping (SIGTERM)"

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,6 +19,85 @@ def _load(path: Path) -> dict | None:
 
 def _fmt_min(seconds: float | None) -> str:
     return "—" if seconds is None else f"{seconds / 60:.1f} min"
+
+
+RL_ROWS = (("D3P", "d3p", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
+           ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"))  # fmt: skip
+
+
+def _rl_section() -> list[str]:
+    """The paper's comparison per task: D3P against DPPO and BC at fixed K, same episodes."""
+    out: list[str] = []
+    tasks = [t for t in TASKS if (ROOT / "results" / "rl" / t).exists()]
+    if not tasks:
+        return out
+    out += ["## D3P against fixed-step DPPO and BC", ""]
+    out += [
+        "Every cell runs the same episodes (seeds from 100000, full horizon). NFE is per action chunk;",
+        "r_acc = Σ NFE of DPPO at K = 10 / Σ NFE of the row's policy over the same episodes (paper eq. 15).",
+        "",
+    ]
+    for t in tasks:
+        base = ROOT / "results" / "rl" / t
+        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "dppo", "bc")}
+        ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
+        out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
+        points: dict[str, list[tuple[float, float, float]]] = {}
+        for label, key, sampler in RL_ROWS:
+            s = (sums.get(key) or {}).get("samplers", {}).get(sampler)
+            if not s:
+                continue
+            racc = f"{ref['nfe_total'] / s['nfe_total']:.2f}" if ref and s["nfe_total"] and s["episodes"] == ref["episodes"] else "—"
+            out.append(
+                f"| {label} | {sampler} | {s['episodes']} | {s['nfe_mean']:.2f} ± {s['nfe_std']:.2f} | {s['success_rate']:.0%} | "
+                f"{s['return_mean']:.1f} ± {s['return_std']:.1f} | {racc} |"
+            )
+            points.setdefault(label, []).append((s["nfe_mean"], s["success_rate"], s["return_mean"]))
+        out.append("")
+        runs = []
+        for name in (f"{t}-d3p", f"{t}-dppo"):
+            m = _load(ROOT / "checkpoints" / name / "manifest.json")
+            if m:
+                p = m["provenance"]
+                sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
+                runs.append(f"| {name} | {p.get('iterations')} | {_fmt_min(p.get('wall_time_s'))} | {sw} | `{p.get('command', '')}` |")
+        if runs:
+            out += ["| run | iterations | wall time | stage switches | command |", "|---|---|---|---|---|", *runs, ""]
+        if points:
+            png = base / "comparison.png"
+            _plot_rl(t, points, png)
+            out += [f"![{t}: success and return against NFE]({os.path.relpath(png, ROOT / 'docs')})", ""]
+        trace = base / "trace" / "nfe_along_episode.png"
+        if trace.exists():
+            tr = _load(base / "trace" / "trace.json") or {}
+            phases = ", ".join(f"{k} {v:.2f}" for k, v in tr.get("nfe_by_phase", {}).items())
+            out += [f"NFE along one episode (seed {tr.get('seed')}; mean NFE by phase: {phases}):", ""]
+            out += [f"![{t}: NFE along one episode]({os.path.relpath(trace, ROOT / 'docs')})", ""]
+    return out
+
+
+def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*")}
+    for ax, col, name in ((axes[0], 1, "success rate"), (axes[1], 2, "return")):
+        for label, pts in points.items():
+            pts = sorted(pts)
+            color, marker = style.get(label, ("k", "o-"))
+            xs, ys = [p[0] for p in pts], [p[col] for p in pts]
+            ax.plot(xs, ys, marker, color=color, ms=14 if label == "D3P" else 5, label=label)
+        ax.set_xlabel("NFE per action")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{task}: D3P against fixed-step DPPO and BC", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -102,6 +182,7 @@ def main() -> None:
         ]
         out += [f"![{t}](../results/bc/{t}/plot.png)", ""]
 
+    out += _rl_section()
     b = _load(ROOT / "results" / "bench" / "forward.json")
     if b:
         meta = b["meta"]

@@ -284,3 +284,20 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     # A changed config is refused rather than silently mixed into the run.
     bad = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "beta=0.5"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "different config" in bad.stderr
+
+
+def test_d3p_trainer_starts_the_adaptor_at_c_steps(tmp_path: Path) -> None:
+    from d3p_policy import AdaptorStrides, sample_chain
+    from d3p_training.rl.trainer import Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    for stride in (1.5, 1.9):
+        tr = Trainer(preset("lift", adaptor_init_stride=stride, adaptor_init_log_std=-0.5), base, tmp_path / f"out{stride}")
+        assert tr.policy.adaptor is not None
+        assert tr.policy.adaptor.head.bias.item() == pytest.approx(stride)
+        assert tr.policy.adaptor.log_std.item() == pytest.approx(-0.5)
+        obs = torch.randn(32, 19)
+        chain = sample_chain(tr.policy.model, tr.policy.schedule, obs, AdaptorStrides(tr.policy.adaptor))
+        assert torch.all(chain.nfe == 10)  # deterministic strides: all N levels, whatever the mean in [1, 2)
+    dppo = Trainer(preset("lift", mode="dppo"), base, tmp_path / "dppo")
+    assert dppo.policy.adaptor is None and dppo.adaptor_critic is None

@@ -9,11 +9,11 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-# The bundled policies: the Lift BC policy (the default), and the same base with an untrained
-# adaptor so that d3p mode can be exercised until D3P training (issue 4) ships a trained one.
+# The bundled policies: the Lift D3P policy (base policy + trained stride adaptor; the default,
+# d3p mode unless a request asks for fixed steps) and the behaviour-cloning policy it started from.
 BUNDLED_POLICIES = [
-    f"lift={REPO_ROOT / 'checkpoints' / 'lift-bc'}",
-    f"lift-untrained-adaptor={REPO_ROOT / 'checkpoints' / 'lift-bc-untrained-adaptor'}",
+    f"lift={REPO_ROOT / 'checkpoints' / 'lift-d3p'}",
+    f"lift-bc={REPO_ROOT / 'checkpoints' / 'lift-bc'}",
 ]
 
 

@@ -68,6 +68,7 @@ class RLConfig:
     adaptor_critic_hidden: tuple[int, ...] = (128, 128)
     adaptor_critic_warmup_iterations: int = 1  # first stage-2 iterations update only its critic
     adaptor_init_log_std: float = -1.0  # exploration over strides when stage 2 starts
+    adaptor_init_stride: float = 1.5  # initial mean stride; anywhere in [1, 2) starts at NFE = c = N
     gamma_s: float = 0.95  # γ_s: per-denoising-step discount of the adaptor reward (eq. 5)
     alpha: float = 1.0  # weight of the advantage term of eq. 5
     beta: float = 0.2  # weight of the success term of eq. 5

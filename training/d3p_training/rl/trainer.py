@@ -89,7 +89,12 @@ class Trainer:
         adaptor = None
         if cfg.mode == "d3p":
             adaptor = AdaptorConfig(
-                spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=src.schedule.num_levels, init_log_std=cfg.adaptor_init_log_std
+                spec.obs_dim,
+                spec.action_dim,
+                spec.horizon_steps,
+                num_levels=src.schedule.num_levels,
+                init_stride=cfg.adaptor_init_stride,
+                init_log_std=cfg.adaptor_init_log_std,
             )
         self.policy = DiffusionPolicy(spec, src.model.config, src.normalizer, src.schedule, adaptor)
         self.policy.model.load_state_dict(src.model.state_dict())
