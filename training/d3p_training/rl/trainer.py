@@ -184,6 +184,8 @@ class Trainer:
         task = self.cfg.task
         if self.cfg.mode == "dppo":
             return f"{task}: DPPO fine-tuned with {self.cfg.fixed_steps} fixed denoising steps ({self.iteration} iterations)"
+        if self.stage.stage == 1:
+            return f"{task}: D3P run in stage 1 (DPPO warm-up with {self.cfg.fixed_steps} steps; adaptor not trained yet) after {self.iteration} iterations"
         return f"{task}: D3P (base policy + trained stride adaptor), stage {self.stage.stage} after {self.iteration} iterations"
 
     # --- the loop ---------------------------------------------------------------------------------
