@@ -201,8 +201,8 @@ class Trainer:
         (self.out / "rl_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
         tb = _tensorboard(self.out / "tb")
         log_path = self.out / "log.csv"
-        new_log = not log_path.exists()
-        with VecEnv(cfg.task, cfg.n_envs, cfg.env_workers) as vec, open(log_path, "a", newline="") as f:
+        new_log = not resumed or not log_path.exists()  # no saved state: the run starts over, so does its log
+        with VecEnv(cfg.task, cfg.n_envs, cfg.env_workers) as vec, open(log_path, "w" if new_log else "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
             if new_log:
                 writer.writeheader()
