@@ -22,7 +22,8 @@ def _fmt_min(seconds: float | None) -> str:
 
 
 RL_ROWS = (("D3P", "d3p", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
-           ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"))  # fmt: skip
+           ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"),
+           ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"))  # fmt: skip
 
 
 def _rl_section() -> list[str]:
@@ -35,11 +36,12 @@ def _rl_section() -> list[str]:
     out += [
         "Every cell runs the same episodes (seeds from 100000, full horizon). NFE is per action chunk;",
         "r_acc = Σ NFE of DPPO at K = 10 / Σ NFE of the row's policy over the same episodes (paper eq. 15).",
+        "\"D3P base\" is the D3P checkpoint's own base policy at fixed K (its adaptor off), where evaluated.",
         "",
     ]
     for t in tasks:
         base = ROOT / "results" / "rl" / t
-        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "dppo", "bc")}
+        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "dppo", "bc", "d3p-base")}
         ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
         out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
         points: dict[str, list[tuple[float, float, float]]] = {}
@@ -55,7 +57,7 @@ def _rl_section() -> list[str]:
             points.setdefault(label, []).append((s["nfe_mean"], s["success_rate"], s["return_mean"]))
         out.append("")
         runs = []
-        for name in (f"{t}-d3p", f"{t}-dppo"):
+        for name in (f"{t}-d3p", f"{t}-d3p/stage1", f"{t}-dppo"):
             m = _load(ROOT / "checkpoints" / name / "manifest.json")
             if m:
                 p = m["provenance"]
@@ -83,7 +85,7 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*")}
+    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*"), "D3P base": ("C1", "^:")}
     for ax, col, name in ((axes[0], 1, "success rate"), (axes[1], 2, "return")):
         for label, pts in points.items():
             pts = sorted(pts)

@@ -207,6 +207,24 @@ def test_stage_switching_on_synthetic_statistics() -> None:
     assert next_stage(StageState(), dppo, iteration=10, return_mean=1e6, nfe_mean=1.0).stage == 1
 
 
+def test_stage1_budget_starts_stage2_below_zeta1() -> None:
+    cfg = preset("square", stage1_max_iterations=4)  # ζ1 = 210
+    st = StageState()
+    for it in range(3):
+        st = next_stage(st, cfg, iteration=it, return_mean=150.0, nfe_mean=10.0)
+        assert st.stage == 1
+    st = next_stage(st, cfg, iteration=3, return_mean=150.0, nfe_mean=10.0)
+    assert st.stage == 2 and st.stage2_iteration == 4
+    assert "stage1_max_iterations" in st.switches[-1]["reason"]
+    # Without the budget the paper's rule alone holds: the same statistics never leave stage 1.
+    plain = StageState()
+    for it in range(50):
+        plain = next_stage(plain, preset("square"), iteration=it, return_mean=150.0, nfe_mean=10.0)
+    assert plain.stage == 1
+    with pytest.raises(ValueError, match="stage1_max_iterations"):
+        preset("square", stage1_max_iterations=0)
+
+
 def test_presets_carry_the_papers_task_numbers() -> None:
     assert (preset("can").zeta1, preset("can").zeta2, preset("can").beta) == (170.0, 4.0, 0.2)
     assert (preset("square").zeta1, preset("square").zeta2, preset("square").beta) == (210.0, 5.0, 0.06)
@@ -238,6 +256,11 @@ def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> N
     assert m["provenance"]["stages"]["switches"][0]["to"] == 2
     policy = load_checkpoint(out)
     assert policy.adaptor is not None
+    # The policy at the stage switch is kept as the run's paired fixed-step (DPPO) baseline.
+    s1 = read_manifest(out / "stage1")
+    assert s1["adaptor"]["trained"] is False and s1["provenance"]["stage"] == "dppo"
+    assert s1["provenance"]["iterations"] == m["provenance"]["stages"]["switches"][0]["iteration"]
+    assert load_checkpoint(out / "stage1").spec == policy.spec
 
     from d3p_training.evaluate import EvalConfig, evaluate
 
@@ -284,6 +307,10 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     # A changed config is refused rather than silently mixed into the run.
     bad = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "beta=0.5"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "different config" in bad.stderr
+    # How long it runs may change on resume: the iteration count and the stage-1 budget.
+    longer = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "stage1_max_iterations=1"], capture_output=True, text=True, timeout=300)
+    assert longer.returncode == 0, longer.stderr[-3000:]
+    assert json.loads((out / "rl_config.json").read_text())["stage1_max_iterations"] == 1
 
 
 def test_d3p_trainer_starts_the_adaptor_at_c_steps(tmp_path: Path) -> None:

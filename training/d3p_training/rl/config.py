@@ -77,6 +77,10 @@ class RLConfig:
     zeta1: float = 100.0  # stage 1 → 2 when the mean episodic return exceeds it
     zeta2: float = 4.0  # stage 2 → 3 when the mean NFE per action falls below it
     slow_epochs: int = 3  # e_slow: update epochs in stage 3 (the paper does not give it)
+    # Compute budget for stage 1: after this many iterations stage 2 starts even if the return has
+    # not reached ζ1 (None: the paper's rule only). For runs far below the paper's samples per
+    # iteration, where DPPO alone does not lift the return to ζ1 within the hour.
+    stage1_max_iterations: int | None = None
 
     # --- bookkeeping ------------------------------------------------------------------------------
     save_every: int = 5  # iterations between checkpoints
@@ -97,6 +101,8 @@ class RLConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.stage1_max_iterations is not None and self.stage1_max_iterations < 1:
+            raise ValueError(f"stage1_max_iterations must be >= 1 or null, got {self.stage1_max_iterations}")
         if self.env_workers > self.n_envs:
             raise ValueError(f"env_workers ({self.env_workers}) cannot exceed n_envs ({self.n_envs})")
         if not 0 < self.clip_base <= self.clip_coef:
@@ -119,6 +125,10 @@ class RLConfig:
         if unknown:
             raise ValueError(f"unknown RL config fields: {unknown}")
         return cls(**d)
+
+
+# Fields a resumed run may change: how long it runs, not how it learns.
+RESUMABLE_FIELDS = ("iterations", "stage1_max_iterations")
 
 
 # Per-task values of the paper's "Task-specific hyperparameters" table: update epochs, adaptor

@@ -32,13 +32,14 @@ from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
 from ..provenance import provenance
-from .config import RLConfig, clip_coefficient
+from .config import RESUMABLE_FIELDS, RLConfig, clip_coefficient
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, gaussian_entropy, normalize
 from .rollout import Rollout, collect, transition_log_prob
 from .vecenv import VecEnv
 
 STATE = "train_state.pt"
+STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
     "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "approx_kl", "clipfrac", "ratio",
@@ -58,14 +59,26 @@ class StageState:
 def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: float, nfe_mean: float) -> StageState:
     """Advance the stage after ``iteration`` given its rollout statistics (one-way switches).
 
-    Stage 1 → 2 once the critic has warmed up and the mean episodic return exceeds ζ1 (never in
-    DPPO mode); stage 2 → 3 once the mean NFE per action is below ζ2.
+    Stage 1 → 2 once the critic has warmed up and the mean episodic return exceeds ζ1, or once
+    ``stage1_max_iterations`` iterations have run when that budget is set (never in DPPO mode);
+    stage 2 → 3 once the mean NFE per action is below ζ2.
     """
     if cfg.mode == "dppo":
         return state
     if state.stage == 1 and iteration + 1 >= cfg.critic_warmup_iterations and return_mean > cfg.zeta1:
         state.stage, state.stage2_iteration = 2, iteration + 1
         state.switches.append({"iteration": iteration + 1, "to": 2, "return_mean": return_mean, "zeta1": cfg.zeta1})
+    elif state.stage == 1 and cfg.stage1_max_iterations is not None and iteration + 1 >= cfg.stage1_max_iterations:
+        state.stage, state.stage2_iteration = 2, iteration + 1
+        state.switches.append(
+            {
+                "iteration": iteration + 1,
+                "to": 2,
+                "return_mean": return_mean,
+                "zeta1": cfg.zeta1,
+                "reason": f"stage1_max_iterations = {cfg.stage1_max_iterations} reached below zeta1",
+            }
+        )
     elif state.stage == 2 and nfe_mean < cfg.zeta2:
         state.stage, state.stage3_iteration = 3, iteration + 1
         state.switches.append({"iteration": iteration + 1, "to": 3, "nfe_mean": nfe_mean, "zeta2": cfg.zeta2})
@@ -139,7 +152,7 @@ class Trainer:
         s = torch.load(path, map_location="cpu", weights_only=True)
         saved = RLConfig.from_dict(s["config"]).to_dict()
         mine = self.cfg.to_dict()
-        changed = sorted(k for k in mine if k != "iterations" and mine[k] != saved[k])
+        changed = sorted(k for k in mine if k not in RESUMABLE_FIELDS and mine[k] != saved[k])
         if changed:
             raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
         self.iteration, self.wall_s = int(s["iteration"]), float(s["wall_s"])
@@ -179,6 +192,22 @@ class Trainer:
         tmp = self.out / (STATE + ".tmp")
         torch.save(self._state(), tmp)
         os.replace(tmp, self.out / STATE)
+
+    def save_stage1(self) -> None:
+        """Keep the policy at the end of stage 1 in ``out/stage1``: DPPO with the fixed grid for the
+        same iterations and samples, the paired fixed-step baseline of this run."""
+        prov = provenance(self.command, self.wall_s)
+        prov.update(
+            {
+                "stage": "dppo",
+                "note": f"{self.cfg.task}: the D3P run's stage 1 (DPPO with {self.cfg.fixed_steps} fixed denoising steps) after {self.iteration} iterations",
+                "iterations": self.iteration,
+                "rl_config": self.cfg.to_dict(),
+                "stages": self.stage.__dict__,
+                "base": {"checkpoint": str(self.base_checkpoint), **_manifest_provenance(self.base_checkpoint)},
+            }
+        )
+        save_checkpoint(self.policy, self.out / STAGE1_DIR, provenance=prov, adaptor_trained=False)
 
     def _note(self) -> str:
         task = self.cfg.task
@@ -220,6 +249,8 @@ class Trainer:
                             tb.add_scalar(f"{cfg.mode}/{k}", float(v), row["iteration"])
                     tb.flush()
                 self.iteration += 1
+                if row["stage"] == 1 and self.stage.stage == 2:
+                    self.save_stage1()
                 bar.update(1)
                 bar.set_postfix(
                     stage=row["stage"], succ=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.0f}", nfe=f"{row['nfe_mean']:.2f}"
