@@ -36,7 +36,7 @@ def _rl_section() -> list[str]:
     out += [
         "Every cell runs the same episodes (seeds from 100000, full horizon). NFE is per action chunk;",
         "r_acc = Σ NFE of DPPO at K = 10 / Σ NFE of the row's policy over the same episodes (paper eq. 15).",
-        "\"D3P base\" is the D3P checkpoint's own base policy at fixed K (its adaptor off), where evaluated.",
+        '"D3P base" is the D3P checkpoint\'s own base policy at fixed K (its adaptor off), where evaluated.',
         "",
     ]
     for t in tasks:

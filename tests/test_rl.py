@@ -308,7 +308,9 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     bad = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "beta=0.5"], capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "different config" in bad.stderr
     # How long it runs may change on resume: the iteration count and the stage-1 budget.
-    longer = subprocess.run([*_rl_args(base, out, saved + 3), "--set", "stage1_max_iterations=1"], capture_output=True, text=True, timeout=300)
+    longer = subprocess.run(
+        [*_rl_args(base, out, saved + 3), "--set", "stage1_max_iterations=1"], capture_output=True, text=True, timeout=300
+    )
     assert longer.returncode == 0, longer.stderr[-3000:]
     assert json.loads((out / "rl_config.json").read_text())["stage1_max_iterations"] == 1
 
