@@ -11,6 +11,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("lift", "can", "square")
+PHASES = ("approach", "grasp", "lift", "place")  # d3p_training.trace.PHASES (kept import-free)
 
 
 def _load(path: Path) -> dict | None:
@@ -61,7 +62,14 @@ def _rl_section() -> list[str]:
             m = _load(ROOT / "checkpoints" / name / "manifest.json")
             if m:
                 p = m["provenance"]
-                sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
+                sw = (
+                    "; ".join(
+                        f"stage {x['to']} from iteration {x['iteration']}"
+                        + (" (stage-1 budget, return below ζ1)" if x.get("reason") else "")
+                        for x in p.get("stages", {}).get("switches", [])
+                    )
+                    or "—"
+                )
                 runs.append(f"| {name} | {p.get('iterations')} | {_fmt_min(p.get('wall_time_s'))} | {sw} | `{p.get('command', '')}` |")
         if runs:
             out += ["| run | iterations | wall time | stage switches | command |", "|---|---|---|---|---|", *runs, ""]
@@ -75,6 +83,15 @@ def _rl_section() -> list[str]:
             phases = ", ".join(f"{k} {v:.2f}" for k, v in tr.get("nfe_by_phase", {}).items())
             out += [f"NFE along one episode (seed {tr.get('seed')}; mean NFE by phase: {phases}):", ""]
             out += [f"![{t}: NFE along one episode]({os.path.relpath(trace, ROOT / 'docs')})", ""]
+            more = [tr, *(_load(p) for p in sorted((base / "trace" / "seeds").glob("*/trace.json")))]
+            if len(more) > 1:
+                out += ["Mean NFE by phase over the traced episodes (`d3p-train trace --seed S`):", ""]
+                out += ["| seed | success | " + " | ".join(PHASES) + " | all |", "|---|---|" + "---|" * (len(PHASES) + 1)]
+                for x in more:
+                    ph = x.get("nfe_by_phase", {})
+                    cells = " | ".join(f"{ph[k]:.2f}" if k in ph else "—" for k in PHASES)
+                    out.append(f"| {x.get('seed')} | {'yes' if x.get('success') else 'no'} | {cells} | {x.get('nfe_mean', 0):.2f} |")
+                out.append("")
     return out
 
 
