@@ -22,7 +22,7 @@ def _fmt_min(seconds: float | None) -> str:
     return "—" if seconds is None else f"{seconds / 60:.1f} min"
 
 
-RL_ROWS = (("D3P", "d3p", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
+RL_ROWS = (("D3P", "d3p", "d3p"), ("D3P, longer run", "d3p-long", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
            ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"),
            ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"))  # fmt: skip
 
@@ -42,7 +42,7 @@ def _rl_section() -> list[str]:
     ]
     for t in tasks:
         base = ROOT / "results" / "rl" / t
-        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "dppo", "bc", "d3p-base")}
+        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-long", "dppo", "bc", "d3p-base")}
         ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
         out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
         points: dict[str, list[tuple[float, float, float]]] = {}
@@ -58,12 +58,14 @@ def _rl_section() -> list[str]:
             points.setdefault(label, []).append((s["nfe_mean"], s["success_rate"], s["return_mean"]))
         out.append("")
         runs = []
-        for name in (f"{t}-d3p", f"{t}-d3p/stage1", f"{t}-dppo"):
+        for name in (f"{t}-d3p", f"{t}-d3p-long", f"{t}-d3p/stage1", f"{t}-dppo"):
             m = _load(ROOT / "checkpoints" / name / "manifest.json")
             if m:
                 p = m["provenance"]
                 sw = (
-                    "; ".join(
+                    "stage 1 only: the run's policy at its first switch"
+                    if name.endswith("/stage1")
+                    else "; ".join(
                         f"stage {x['to']} from iteration {x['iteration']}"
                         + (" (stage-1 budget, return below ζ1)" if x.get("reason") else "")
                         for x in p.get("stages", {}).get("switches", [])
@@ -102,13 +104,13 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*"), "D3P base": ("C1", "^:")}
+    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*"), "D3P base": ("C1", "^:"), "D3P, longer run": ("C5", "P")}
     for ax, col, name in ((axes[0], 1, "success rate"), (axes[1], 2, "return")):
         for label, pts in points.items():
             pts = sorted(pts)
             color, marker = style.get(label, ("k", "o-"))
             xs, ys = [p[0] for p in pts], [p[col] for p in pts]
-            ax.plot(xs, ys, marker, color=color, ms=14 if label == "D3P" else 5, label=label)
+            ax.plot(xs, ys, marker, color=color, ms=14 if label.startswith("D3P,") or label == "D3P" else 5, label=label)
         ax.set_xlabel("NFE per action")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
