@@ -24,7 +24,8 @@ def _fmt_min(seconds: float | None) -> str:
 
 RL_ROWS = (("D3P", "d3p", "d3p"), ("D3P, longer run", "d3p-long", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
            ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"),
-           ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"))  # fmt: skip
+           ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"),
+           ("D3P longer run, base", "d3p-long-base", "fixed:10"), ("D3P longer run, base", "d3p-long-base", "fixed:7"))  # fmt: skip
 
 
 def _rl_section() -> list[str]:
@@ -42,7 +43,7 @@ def _rl_section() -> list[str]:
     ]
     for t in tasks:
         base = ROOT / "results" / "rl" / t
-        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-long", "dppo", "bc", "d3p-base")}
+        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-long", "dppo", "bc", "d3p-base", "d3p-long-base")}
         ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
         out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
         points: dict[str, list[tuple[float, float, float]]] = {}
@@ -104,7 +105,14 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
-    style = {"DPPO": ("C0", "o-"), "BC": ("C7", "s--"), "D3P": ("C3", "*"), "D3P base": ("C1", "^:"), "D3P, longer run": ("C5", "P")}
+    style = {
+        "DPPO": ("C0", "o-"),
+        "BC": ("C7", "s--"),
+        "D3P": ("C3", "*"),
+        "D3P base": ("C1", "^:"),
+        "D3P, longer run": ("C5", "P"),
+        "D3P longer run, base": ("C5", "v:"),
+    }
     for ax, col, name in ((axes[0], 1, "success rate"), (axes[1], 2, "return")):
         for label, pts in points.items():
             pts = sorted(pts)
