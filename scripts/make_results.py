@@ -22,7 +22,7 @@ def _fmt_min(seconds: float | None) -> str:
     return "—" if seconds is None else f"{seconds / 60:.1f} min"
 
 
-RL_ROWS = (("D3P", "d3p", "d3p"), ("D3P, longer run", "d3p-long", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
+RL_ROWS = (("D3P", "d3p", "d3p"), ("D3P, seed 1", "d3p-seed1", "d3p"), ("D3P, longer run", "d3p-long", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
            ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"),
            ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"),
            ("D3P longer run, base", "d3p-long-base", "fixed:10"), ("D3P longer run, base", "d3p-long-base", "fixed:7"))  # fmt: skip
@@ -43,7 +43,7 @@ def _rl_section() -> list[str]:
     ]
     for t in tasks:
         base = ROOT / "results" / "rl" / t
-        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-long", "dppo", "bc", "d3p-base", "d3p-long-base")}
+        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-seed1", "d3p-long", "dppo", "bc", "d3p-base", "d3p-long-base")}
         ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
         out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
         points: dict[str, list[tuple[float, float, float]]] = {}
@@ -59,7 +59,7 @@ def _rl_section() -> list[str]:
             points.setdefault(label, []).append((s["nfe_mean"], s["success_rate"], s["return_mean"]))
         out.append("")
         runs = []
-        for name in (f"{t}-d3p", f"{t}-d3p-long", f"{t}-d3p/stage1", f"{t}-dppo"):
+        for name in (f"{t}-d3p", f"{t}-d3p-seed1", f"{t}-d3p-long", f"{t}-d3p/stage1", f"{t}-dppo"):
             m = _load(ROOT / "checkpoints" / name / "manifest.json")
             if m:
                 p = m["provenance"]
@@ -111,6 +111,7 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
         "D3P": ("C3", "*"),
         "D3P base": ("C1", "^:"),
         "D3P, longer run": ("C5", "P"),
+        "D3P, seed 1": ("C6", "X"),
         "D3P longer run, base": ("C5", "v:"),
     }
     for ax, col, name in ((axes[0], 1, "success rate"), (axes[1], 2, "return")):
