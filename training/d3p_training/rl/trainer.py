@@ -171,13 +171,12 @@ class Trainer:
         _truncate_log(self.out / "log.csv", self.iteration)
         return True
 
-    def save(self) -> None:
-        self.out.mkdir(parents=True, exist_ok=True)
+    def _provenance(self, stage: str, note: str) -> dict[str, Any]:
         prov = provenance(self.command, self.wall_s)
         prov.update(
             {
-                "stage": "d3p" if self.cfg.mode == "d3p" else "dppo",
-                "note": self._note(),
+                "stage": stage,
+                "note": note,
                 "iterations": self.iteration,
                 "rl_config": self.cfg.to_dict(),
                 "stages": self.stage.__dict__,
@@ -188,6 +187,11 @@ class Trainer:
                 },
             }
         )
+        return prov
+
+    def save(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        prov = self._provenance("d3p" if self.cfg.mode == "d3p" else "dppo", self._note())
         save_checkpoint(self.policy, self.out, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
         tmp = self.out / (STATE + ".tmp")
         torch.save(self._state(), tmp)
@@ -196,18 +200,8 @@ class Trainer:
     def save_stage1(self) -> None:
         """Keep the policy at the end of stage 1 in ``out/stage1``: DPPO with the fixed grid for the
         same iterations and samples, the paired fixed-step baseline of this run."""
-        prov = provenance(self.command, self.wall_s)
-        prov.update(
-            {
-                "stage": "dppo",
-                "note": f"{self.cfg.task}: the D3P run's stage 1 (DPPO with {self.cfg.fixed_steps} fixed denoising steps) after {self.iteration} iterations",
-                "iterations": self.iteration,
-                "rl_config": self.cfg.to_dict(),
-                "stages": self.stage.__dict__,
-                "base": {"checkpoint": str(self.base_checkpoint), **_manifest_provenance(self.base_checkpoint)},
-            }
-        )
-        save_checkpoint(self.policy, self.out / STAGE1_DIR, provenance=prov, adaptor_trained=False)
+        note = f"{self.cfg.task}: the D3P run's stage 1 (DPPO with {self.cfg.fixed_steps} fixed denoising steps) after {self.iteration} iterations"
+        save_checkpoint(self.policy, self.out / STAGE1_DIR, provenance=self._provenance("dppo", note), adaptor_trained=False)
 
     def _note(self) -> str:
         task = self.cfg.task
