@@ -38,12 +38,13 @@ def _rl_section() -> list[str]:
     out += [
         "Every cell runs the same episodes (seeds from 100000, full horizon). NFE is per action chunk;",
         "r_acc = Σ NFE of DPPO at K = 10 / Σ NFE of the row's policy over the same episodes (paper eq. 15).",
-        '"D3P base" is the D3P checkpoint\'s own base policy at fixed K (its adaptor off), where evaluated.',
+        '"D3P base" is the D3P checkpoint\'s own base policy at fixed K (its adaptor off), where evaluated;',
+        '"D3P, longer run" continues the same run from its last checkpoint for more stage-2 iterations.',
         "",
     ]
     for t in tasks:
         base = ROOT / "results" / "rl" / t
-        sums = {k: _load(base / k / "summary.json") for k in ("d3p", "d3p-seed1", "d3p-long", "dppo", "bc", "d3p-base", "d3p-long-base")}
+        sums = {k: _load(base / k / "summary.json") for k in dict.fromkeys(key for _, key, _ in RL_ROWS)}
         ref = (sums.get("dppo") or {}).get("samplers", {}).get("fixed:10")
         out += [f"### {t}", "", "| policy | sampler | episodes | NFE | success | return | r_acc |", "|---|---|---|---|---|---|---|"]
         points: dict[str, list[tuple[float, float, float]]] = {}

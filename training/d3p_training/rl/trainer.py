@@ -65,23 +65,19 @@ def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: fl
     """
     if cfg.mode == "dppo":
         return state
-    if state.stage == 1 and iteration + 1 >= cfg.critic_warmup_iterations and return_mean > cfg.zeta1:
-        state.stage, state.stage2_iteration = 2, iteration + 1
-        state.switches.append({"iteration": iteration + 1, "to": 2, "return_mean": return_mean, "zeta1": cfg.zeta1})
-    elif state.stage == 1 and cfg.stage1_max_iterations is not None and iteration + 1 >= cfg.stage1_max_iterations:
-        state.stage, state.stage2_iteration = 2, iteration + 1
-        state.switches.append(
-            {
-                "iteration": iteration + 1,
-                "to": 2,
-                "return_mean": return_mean,
-                "zeta1": cfg.zeta1,
-                "reason": f"stage1_max_iterations = {cfg.stage1_max_iterations} reached below zeta1",
-            }
-        )
+    done = iteration + 1
+    if state.stage == 1:
+        reached = done >= cfg.critic_warmup_iterations and return_mean > cfg.zeta1
+        budget_spent = cfg.stage1_max_iterations is not None and done >= cfg.stage1_max_iterations
+        if reached or budget_spent:
+            switch: dict[str, Any] = {"iteration": done, "to": 2, "return_mean": return_mean, "zeta1": cfg.zeta1}
+            if not reached:
+                switch["reason"] = f"stage1_max_iterations = {cfg.stage1_max_iterations} reached below zeta1"
+            state.stage, state.stage2_iteration = 2, done
+            state.switches.append(switch)
     elif state.stage == 2 and nfe_mean < cfg.zeta2:
-        state.stage, state.stage3_iteration = 3, iteration + 1
-        state.switches.append({"iteration": iteration + 1, "to": 3, "nfe_mean": nfe_mean, "zeta2": cfg.zeta2})
+        state.stage, state.stage3_iteration = 3, done
+        state.switches.append({"iteration": done, "to": 3, "nfe_mean": nfe_mean, "zeta2": cfg.zeta2})
     return state
 
 
