@@ -295,7 +295,9 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    saved = read_manifest(out)["provenance"]["iterations"]
+    # Resume reads train_state.pt, written just after the checkpoint: a kill between the two
+    # leaves the manifest one save ahead, so the resume point is the state's iteration.
+    saved = int(torch.load(out / "train_state.pt", map_location="cpu", weights_only=True)["iteration"])
     done = subprocess.run(_rl_args(base, out, saved + 2), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"resuming from iteration {saved}" in done.stdout
