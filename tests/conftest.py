@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,15 @@ def make_policy(adaptor: bool = True, hidden_dim: int = 64, seed: int = 0) -> Di
 
 def make_checkpoint(path: Path, adaptor: bool = True, seed: int = 0) -> Path:
     return save_checkpoint(make_policy(adaptor, seed=seed), path, provenance={"note": "test policy with random weights"})
+
+
+def wait_for(condition: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
+    """Poll ``condition`` until it holds; fail the test (not hang it) after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.005)
 
 
 def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:

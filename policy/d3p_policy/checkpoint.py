@@ -28,6 +28,7 @@ SCHEMA_VERSION = 1
 FORMAT = "d3p-checkpoint"
 WEIGHTS = "model.safetensors"
 MANIFEST = "manifest.json"
+REQUIRED_FIELDS = ("task", "spec", "schedule", "network", "normalization", "weights")
 
 
 class CheckpointError(Exception):
@@ -126,7 +127,33 @@ def read_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise CheckpointIncompatibleError(f"{path} has schema_version {version!r}; this build reads schema_version {SCHEMA_VERSION}")
+    missing = [k for k in REQUIRED_FIELDS if k not in manifest]
+    if missing:
+        raise CheckpointIncompatibleError(f"{path}: manifest field missing: {', '.join(missing)}")
+    w = manifest["weights"]
+    if not (
+        isinstance(w, dict)
+        and isinstance(w.get("file"), str)
+        and isinstance(w.get("bytes"), int)
+        and not isinstance(w.get("bytes"), bool)
+        and isinstance(w.get("sha256"), str)
+    ):
+        raise CheckpointIncompatibleError(
+            f"{path}: manifest field 'weights' must be {{file: str, bytes: int, sha256: str}}, got {w!r}"[:500]
+        )
     return manifest
+
+
+def weights_path(directory: str | os.PathLike, manifest: dict[str, Any]) -> Path:
+    """The weights file the manifest names, refused unless it lies inside the checkpoint directory
+    (after resolving ``..`` and symlinks: a manifest must not make a loader read another file)."""
+    d = Path(directory)
+    name = manifest["weights"]["file"]
+    root = d.resolve()
+    target = (d / name).resolve()
+    if Path(name).is_absolute() or not target.is_relative_to(root) or target == root:
+        raise CheckpointIncompatibleError(f"{d / MANIFEST}: weights file {name!r} is outside the checkpoint directory; refused")
+    return target
 
 
 def load_tensors(directory: str | os.PathLike, manifest: dict[str, Any] | None = None) -> dict[str, torch.Tensor]:
@@ -134,7 +161,7 @@ def load_tensors(directory: str | os.PathLike, manifest: dict[str, Any] | None =
     d = Path(directory)
     manifest = manifest or read_manifest(d)
     info = manifest["weights"]
-    path = d / info["file"]
+    path = weights_path(d, manifest)
     if not path.is_file():
         raise CheckpointMissingError(f"checkpoint {d} has no weights file {info['file']}")
     blob = path.read_bytes()

@@ -24,11 +24,11 @@ import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from d3p.v1 import policy_pb2, policy_pb2_grpc
+from d3p.v1 import policy_pb2
 
 from .auth import TokenInterceptor, token_middleware
 from .engine import Engine
-from .grpc_service import PolicyServicer
+from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
 from .metrics import Metrics
 from .runner import PolicyRunner
@@ -118,9 +118,12 @@ async def start_server(settings: ServerSettings) -> Server:
     metrics = Metrics()
     engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics)
     engine.start()
-    service = PolicyService(engine, settings.default_policy or next(iter(runners)))
+    service = PolicyService(engine, settings.default_policy or next(iter(runners)), obs_bound=settings.obs_bound)
 
-    interceptors = [TokenInterceptor(settings.token)] if settings.token else []
+    def denied(transport: str):
+        return lambda: metrics.count(transport, "", "", "unauthenticated")
+
+    interceptors = [TokenInterceptor(settings.token, denied("grpc"))] if settings.token else []
     limit = settings.max_request_bytes * 4 + 1024  # our own check answers INVALID_ARGUMENT below this
     grpc_server = grpc.aio.server(
         interceptors=interceptors,
@@ -134,7 +137,7 @@ async def start_server(settings: ServerSettings) -> Server:
             ("grpc.server.max_pending_requests_hard_limit", 100_000),
         ],
     )
-    policy_pb2_grpc.add_PolicyServiceServicer_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
+    add_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), grpc_server)
@@ -151,7 +154,7 @@ async def start_server(settings: ServerSettings) -> Server:
         service, metrics.registry, settings.max_request_bytes, settings.default_timeout_s, ready=lambda: holder["server"].ready
     )
     if settings.token:
-        app.middleware("http")(token_middleware(settings.token))
+        app.middleware("http")(token_middleware(settings.token, denied("http")))
     config = uvicorn.Config(
         app,
         host=settings.host,

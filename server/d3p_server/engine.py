@@ -16,11 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .logutil import RateLimitedLog
 from .metrics import Metrics
 from .runner import PendingState, PolicyRunner
 from .scheduler import QueueFull, Row, Scheduler, Status
 
 log = logging.getLogger("d3p.engine")
+_limited = RateLimitedLog(log)
 
 
 @dataclass
@@ -184,15 +186,22 @@ class Engine:
         if entry is None:
             return
         loop, fut, client_id = entry
+        runner = self.runners[row.policy]
+        actions = runner.final_actions(row.state) if row.status is Status.DONE else None
+        if actions is not None and not np.isfinite(actions).all():
+            # A robot must never receive a non-finite action: fail the row, never answer OK.
+            self.metrics.nonfinite.labels(policy=row.policy).inc()
+            _limited.warning(f"nonfinite:{row.policy}", f"policy {row.policy} produced a non-finite action chunk; answered as an error")
+            row.status, row.error = Status.FAILED, f"policy {row.policy} produced a non-finite action chunk (NaN or Inf); it was not sent"
         if row.status is Status.DONE:
-            runner = self.runners[row.policy]
+            assert actions is not None
             end = row.finished_at or time.monotonic()
             first = row.first_step or end
             result = ActResult(
                 request_id=client_id,
                 policy=row.policy,
                 mode=row.mode,
-                actions=runner.final_actions(row.state),
+                actions=actions,
                 nfe=row.nfe,
                 levels=list(row.levels),
                 act_steps=runner.policy.spec.act_steps,
@@ -209,7 +218,6 @@ class Engine:
                 Status.CANCELLED: f"request {client_id} was cancelled",
                 Status.FAILED: f"request {client_id} failed: {row.error}",
             }.get(row.status, f"request {client_id} ended with status {row.status.value}")
-            self.metrics.requests.labels(policy=row.policy, mode=row.mode, status=row.status.value).inc()
             loop.call_soon_threadsafe(_resolve, fut, None, RequestFailed(row.status, message))
 
 

@@ -1,15 +1,30 @@
-"""The gRPC servicer: converts messages and calls ``PolicyService``; no model code here."""
+"""The gRPC servicer: converts messages and calls ``PolicyService``; no model code here.
+
+Methods are registered with raw-bytes request handlers (``add_to_server``) rather than the
+generated ones, so an undecodable body is this servicer's INVALID_ARGUMENT with one rate-limited log
+line, not gRPC's UNKNOWN with a traceback per call.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import logging
+from typing import Any
+
 import grpc
+from google.protobuf.message import DecodeError, Message
 
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
-from d3p.v1 import policy_pb2_grpc as pb_grpc
 
 from .engine import ActResult, RequestFailed
-from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable
+from .logutil import RateLimitedLog
+from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
+
+log = logging.getLogger("d3p.grpc")
+_limited = RateLimitedLog(log)
+SERVICE = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
+MAX_MESSAGE = 1000  # characters of a status message: well under gRPC's 16 KB metadata limit
 
 MODE_NAMES = {pb.MODE_UNSPECIFIED: "", pb.MODE_D3P: "d3p", pb.MODE_FIXED: "fixed"}
 MODE_ENUMS = {"d3p": pb.MODE_D3P, "fixed": pb.MODE_FIXED}
@@ -30,16 +45,37 @@ def options_from_pb(o: pb.ActOptions) -> Options:
     )
 
 
-def observation_from_pb(tensors) -> dict:
+def observation_from_pb(tensors, shapes: dict[str, list[int]] | None = None) -> dict:
+    """Decode the observation tensors. With ``shapes`` (the policy's spec), an unknown key or a
+    shape other than the spec's is refused before any bytes are touched."""
     obs = {}
     for t in tensors:
+        where = codec.tensor_field(t.name)
         if t.name in obs:
-            raise InvalidArgument(f"observation[{t.name!r}]", "given twice")
+            raise InvalidArgument(where, "given twice")
+        expected = None
+        if shapes is not None:
+            if t.name not in shapes:
+                raise InvalidArgument(where, f"unknown key; the policy takes {list(shapes)}")
+            expected = tuple(shapes[t.name])
         try:
-            obs[t.name] = codec.decode(t)
+            obs[t.name] = codec.decode(t, expected_shape=expected)
         except codec.TensorDecodeError as e:
-            raise InvalidArgument(e.field, str(e).split(": ", 1)[1]) from None
+            raise InvalidArgument(e.field, e.reason) from None
     return obs
+
+
+def parse(message_type: type[Message], data: bytes, transport: str, metrics=None) -> Any:
+    """Bytes → a message of ``message_type``, or InvalidArgument (logged once per interval)."""
+    msg = message_type()
+    try:
+        msg.ParseFromString(data)
+    except (DecodeError, RuntimeWarning, ValueError) as e:
+        if metrics is not None:
+            metrics.undecodable.labels(transport=transport).inc()
+        _limited.warning(f"undecodable:{transport}", f"{transport}: refused a body that is not a {message_type.DESCRIPTOR.full_name}: {e}")
+        raise InvalidArgument("request", f"body is not a serialized {message_type.DESCRIPTOR.full_name}") from None
+    return msg
 
 
 def response_to_pb(r: ActResult) -> pb.ActResponse:
@@ -76,37 +112,56 @@ def info_to_pb(i: dict) -> pb.PolicyInfo:
     )
 
 
-class PolicyServicer(pb_grpc.PolicyServiceServicer):
+GRPC_CODES = {
+    "invalid_argument": grpc.StatusCode.INVALID_ARGUMENT,
+    "not_found": grpc.StatusCode.NOT_FOUND,
+    "resource_exhausted": grpc.StatusCode.RESOURCE_EXHAUSTED,
+    "deadline_exceeded": grpc.StatusCode.DEADLINE_EXCEEDED,
+    "unavailable": grpc.StatusCode.UNAVAILABLE,
+    "cancelled": grpc.StatusCode.CANCELLED,
+    "internal": grpc.StatusCode.INTERNAL,
+}
+
+
+class PolicyServicer:
+    """``d3p.v1.PolicyService`` over ``PolicyService``. Register it with ``add_to_server``."""
+
     def __init__(self, service: PolicyService, max_request_bytes: int):
         self.service = service
         self.max_request_bytes = max_request_bytes
+        self.metrics = service.engine.metrics
 
-    async def _act(self, request: pb.ActRequest, context: grpc.aio.ServicerContext) -> pb.ActResponse:
+    async def _act(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
+        opts: Options | None = None
+        error: BaseException | None = None
         try:
-            self.service.shed(request.options.policy)
-            size = request.ByteSize()
-            if size > self.max_request_bytes:
-                raise InvalidArgument("request", f"{size} bytes exceeds the limit of {self.max_request_bytes}")
-            obs = observation_from_pb(request.observation)
-            remaining = context.time_remaining()
-            result = await self.service.act(obs, options_from_pb(request.options), timeout_s=remaining)
+            if len(data) > self.max_request_bytes:
+                raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
+            self.service.shed()
+            request = parse(pb.ActRequest, data, "grpc", self.metrics)
+            opts = options_from_pb(request.options)
+            spec = self.service.runner(opts.policy).policy.spec
+            obs = observation_from_pb(request.observation, spec.obs_shapes)
+            result = await self.service.act(obs, opts, timeout_s=context.time_remaining())
             return response_to_pb(result)
-        except InvalidArgument as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        except NotFound as e:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
-        except Overloaded as e:
-            context.set_trailing_metadata((("retry-after-ms", str(int(e.retry_after_s * 1000))),))
-            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
-        except DeadlineExceeded as e:
-            await context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(e))
-        except Unavailable as e:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
-        except RequestFailed as e:
-            await context.abort(grpc.StatusCode.INTERNAL, str(e))
+        except (InvalidArgument, NotFound, Overloaded, DeadlineExceeded, Unavailable, RequestFailed, asyncio.CancelledError) as e:
+            error = e
+        except Exception as e:  # a bug must still be a clean INTERNAL, counted
+            log.exception("Act failed")
+            error = e
+        finally:
+            policy, mode = self.service.labels(opts)
+            self.metrics.count("grpc", policy, mode, outcome_of(error))
+        if isinstance(error, asyncio.CancelledError):
+            raise error
+        status = outcome_of(error)
+        if isinstance(error, Overloaded):
+            context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
+        message = str(error) if status != "internal" or isinstance(error, RequestFailed) else "internal error"
+        await context.abort(GRPC_CODES[status], codec.clip(message, MAX_MESSAGE))
         raise AssertionError("unreachable")  # context.abort raises
 
-    async def Act(self, request, context):  # noqa: N802 (gRPC method names)
+    async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
         return await self._act(request, context)
 
     async def StreamAct(self, request_iterator, context):  # noqa: N802
@@ -114,11 +169,32 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         async for request in request_iterator:
             yield await self._act(request, context)
 
-    async def GetPolicyInfo(self, request, context):  # noqa: N802
+    async def GetPolicyInfo(self, request: bytes, context):  # noqa: N802
         try:
-            return info_to_pb(self.service.info(request.policy))
+            return info_to_pb(self.service.info(parse(pb.GetPolicyInfoRequest, request, "grpc", self.metrics).policy))
+        except InvalidArgument as e:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, codec.clip(str(e), MAX_MESSAGE))
         except NotFound as e:
-            await context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+            await context.abort(grpc.StatusCode.NOT_FOUND, codec.clip(str(e), MAX_MESSAGE))
 
-    async def ListPolicies(self, request, context):  # noqa: N802
+    async def ListPolicies(self, request: bytes, context):  # noqa: N802
+        try:
+            parse(pb.ListPoliciesRequest, request, "grpc", self.metrics)
+        except InvalidArgument as e:
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
         return pb.ListPoliciesResponse(policies=[info_to_pb(i) for i in self.service.list()])
+
+
+def _serialize(message: Message) -> bytes:
+    return message.SerializeToString()
+
+
+def add_to_server(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
+    """Register the four methods with raw-bytes requests (the servicer parses them itself)."""
+    handlers = {
+        "Act": grpc.unary_unary_rpc_method_handler(servicer.Act, response_serializer=_serialize),
+        "StreamAct": grpc.stream_stream_rpc_method_handler(servicer.StreamAct, response_serializer=_serialize),
+        "GetPolicyInfo": grpc.unary_unary_rpc_method_handler(servicer.GetPolicyInfo, response_serializer=_serialize),
+        "ListPolicies": grpc.unary_unary_rpc_method_handler(servicer.ListPolicies, response_serializer=_serialize),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))

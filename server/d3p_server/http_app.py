@@ -1,30 +1,42 @@
 """The HTTP transport (FastAPI): JSON for convenience, the protobuf ``ActRequest`` for large bodies.
 
-POST /v1/act              JSON ActRequestModel, or Content-Type application/x-protobuf (d3p.v1.ActRequest)
+POST /v1/act              Content-Type application/json (ActRequestModel; also when no Content-Type
+                          is given) or application/x-protobuf (d3p.v1.ActRequest); others get 415
 GET  /v1/policies         every loaded policy
 GET  /v1/policies/{name}  one policy
 GET  /healthz             the process is up
 GET  /readyz              warm and accepting (false while draining)
 GET  /metrics             Prometheus text format
+
+Every error is ``{"error": {"code", "message", "field"?}}`` with the status the OpenAPI schema
+documents for it; every answer to /v1/act is counted in ``d3p_requests_total``.
 """
 
 from __future__ import annotations
 
+import asyncio
+import logging
+import math
 from typing import Any, Literal
 
 import numpy as np
 from fastapi import FastAPI, Request
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel, Field, ValidationError
+from pydantic.json_schema import models_json_schema
 
 from d3p.v1 import policy_pb2 as pb
+from d3p.v1.codec import clip
 
 from .engine import ActResult, RequestFailed
-from .grpc_service import observation_from_pb, options_from_pb, response_to_pb
-from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable
+from .grpc_service import observation_from_pb, options_from_pb, parse, response_to_pb
+from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
 
 PROTOBUF = "application/x-protobuf"
+JSON = "application/json"
+log = logging.getLogger("d3p.http")
 
 
 class ActOptionsModel(BaseModel):
@@ -33,14 +45,58 @@ class ActOptionsModel(BaseModel):
     steps: int = Field(0, ge=0, description="K for mode 'fixed'; 0 = all levels")
     max_nfe: int = Field(0, ge=0, description="upper bound on NFE; 0 = none")
     min_nfe: int = Field(0, ge=0, description="lower bound on NFE; 0 = none")
-    seed: int | None = Field(None, ge=0, description="seed of the initial noise; null = random")
+    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="seed of the initial noise; null = random")
     request_id: str = Field("", max_length=128, description="echoed back")
-    timeout_ms: float | None = Field(None, gt=0, description="drop the request after this long (default: the server's)")
+    timeout_ms: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="drop the request after this long (default: the server's)"
+    )
 
 
 class ActRequestModel(BaseModel):
     observation: dict[str, Any] = Field(..., description="one (nested) list of numbers per observation key")
     options: ActOptionsModel = Field(default_factory=lambda: ActOptionsModel())
+
+
+class TimingModel(BaseModel):
+    queue_ms: float = Field(..., description="arrival to the first denoising step")
+    compute_ms: float = Field(..., description="first denoising step to the last")
+    total_ms: float = Field(..., description="arrival to the answer")
+
+
+class ActResponseModel(BaseModel):
+    actions: list[list[float]] = Field(..., description="(Tp, Da) chunk in environment units; execute the first act_steps rows")
+    nfe: int = Field(..., ge=1, description="base-network evaluations spent on this chunk")
+    levels: list[int] = Field(..., description="noise levels visited, from N down to 0")
+    timing: TimingModel
+    policy: str
+    checkpoint_digest: str = Field(..., description="SHA-256 of the served weights")
+    request_id: str
+    act_steps: int = Field(..., description="Ta: rows of the chunk to execute")
+    mode: Literal["d3p", "fixed"]
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(..., description="the gRPC status name in lower case: invalid_argument, not_found, …")
+    message: str
+    field: str | None = Field(None, description="the offending request field, when there is one")
+
+
+class ErrorModel(BaseModel):
+    error: ErrorBody
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    reasons = {
+        401: "missing or wrong bearer token (when the server has one)",
+        404: "no policy of that name",
+        415: "a body that is neither JSON nor protobuf",
+        422: "a request that does not fit the policy (the field is named)",
+        429: "too many requests in flight; retry after the Retry-After header",
+        500: "the step failed, or the policy produced a non-finite chunk (never sent)",
+        503: "draining: the server is shutting down",
+        504: "the request's deadline passed",
+    }
+    return {c: {"description": reasons[c], "content": {JSON: {"schema": {"$ref": "#/components/schemas/ErrorModel"}}}} for c in codes}
 
 
 def result_json(r: ActResult) -> dict[str, Any]:
@@ -57,20 +113,64 @@ def result_json(r: ActResult) -> dict[str, Any]:
     }
 
 
+HTTP_STATUS = {
+    "invalid_argument": 422,
+    "unsupported_media_type": 415,
+    "not_found": 404,
+    "resource_exhausted": 429,
+    "deadline_exceeded": 504,
+    "unavailable": 503,
+    "internal": 500,
+}
+
+
 def _error(status: int, code: str, message: str, field: str | None = None, headers: dict | None = None) -> JSONResponse:
-    body: dict[str, Any] = {"error": {"code": code, "message": message}}
+    body: dict[str, Any] = {"error": {"code": code, "message": clip(message, 1000)}}
     if field:
-        body["error"]["field"] = field
+        body["error"]["field"] = clip(field)
     return JSONResponse(body, status_code=status, headers=headers)
 
 
-def _overloaded(e: Overloaded) -> JSONResponse:
-    return _error(429, "resource_exhausted", str(e), headers={"Retry-After": str(max(1, round(e.retry_after_s)))})
+def _error_for(e: BaseException) -> JSONResponse:
+    """The JSON error answer for an exception raised while handling /v1/act."""
+    code = outcome_of(e)
+    if isinstance(e, Overloaded):
+        return _error(429, code, str(e), headers={"Retry-After": str(max(1, round(e.retry_after_s)))})
+    if isinstance(e, InvalidArgument):
+        return _error(422, code, str(e), e.field)
+    if code == "internal" and not isinstance(e, RequestFailed):
+        return _error(500, code, "internal error")
+    return _error(HTTP_STATUS.get(code, 500), code, str(e))
+
+
+class UnsupportedMediaType(ValueError):
+    status = "unsupported_media_type"
+
+
+def _json_observation(raw: dict[str, Any]) -> dict[str, np.ndarray]:
+    obs = {}
+    for k, v in raw.items():
+        try:
+            obs[k] = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):  # ragged, not numbers, or an integer beyond float64
+            raise InvalidArgument(f"observation[{clip(k)!r}]", "must be a (nested) list of finite numbers within float64's range") from None
+    return obs
+
+
+def _timeout_header(value: str) -> float:
+    try:
+        ms = float(value)
+    except ValueError:
+        ms = math.nan
+    if not math.isfinite(ms) or ms <= 0:
+        raise InvalidArgument("X-D3P-Timeout-Ms", f"must be a positive number of milliseconds, got {clip(value)!r}")
+    return ms
 
 
 def create_app(service: PolicyService, metrics_registry, max_request_bytes: int, default_timeout_s: float | None, ready) -> FastAPI:
     """``ready()`` says whether /readyz answers 200 (warm, not draining)."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
+    counters = service.engine.metrics
 
     @app.post(
         "/v1/act",
@@ -78,81 +178,84 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         openapi_extra={
             "requestBody": {
                 "content": {
-                    "application/json": {"schema": ActRequestModel.model_json_schema()},
+                    JSON: {"schema": {"$ref": "#/components/schemas/ActRequestModel"}},
                     PROTOBUF: {"schema": {"type": "string", "format": "binary", "description": "serialized d3p.v1.ActRequest"}},
                 },
                 "required": True,
-            }
+            },
         },
+        responses={
+            200: {
+                "description": "the chunk, its NFE, levels and timing (protobuf d3p.v1.ActResponse with Accept: application/x-protobuf)",
+                "content": {
+                    JSON: {"schema": {"$ref": "#/components/schemas/ActResponseModel"}},
+                    PROTOBUF: {"schema": {"type": "string", "format": "binary"}},
+                },
+            },
+            **_errors(401, 404, 415, 422, 429, 500, 503, 504),
+        },
+        response_class=Response,
     )
     async def act(request: Request) -> Response:
+        error: BaseException | None = None
         try:
-            service.shed()  # before the body is read or parsed
-        except Overloaded as e:
-            return _overloaded(e)
-        except Unavailable as e:
-            return _error(503, "unavailable", str(e))
+            return await _act(request)
+        except asyncio.CancelledError as e:  # the client went away
+            error = e
+            raise
+        except (InvalidArgument, UnsupportedMediaType, NotFound, Overloaded, DeadlineExceeded, Unavailable, RequestFailed) as e:
+            error = e
+            return _error_for(e)
+        except Exception as e:  # a bug must still be a clean, counted 500
+            log.exception("/v1/act failed")
+            error = e
+            return _error_for(e)
+        finally:
+            policy, mode = service.labels(getattr(request.state, "options", None))
+            counters.count("http", policy, mode, outcome_of(error))
+
+    async def _act(request: Request) -> Response:
+        service.shed()  # before the body is read or parsed
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
             # Refuse before reading: an oversize body never reaches memory.
-            return _error(422, "invalid_argument", f"{declared} bytes exceeds the limit of {max_request_bytes}", "request")
+            raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
+        ctype = request.headers.get("content-type", JSON).split(";")[0].strip().lower()
+        if ctype not in (JSON, PROTOBUF):
+            raise UnsupportedMediaType(f"Content-Type must be {JSON} or {PROTOBUF}, got {clip(ctype, 100)!r}")
         body = await request.body()
         if len(body) > max_request_bytes:
-            return _error(422, "invalid_argument", f"{len(body)} bytes exceeds the limit of {max_request_bytes}", "request")
-        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip()
+            raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
+        timeout_ms: float | None = None
+        if ctype == PROTOBUF:
+            msg = parse(pb.ActRequest, body, "http", counters)
+            opts = request.state.options = options_from_pb(msg.options)
+            obs = observation_from_pb(msg.observation, service.runner(opts.policy).policy.spec.obs_shapes)
+        else:
+            try:
+                model = ActRequestModel.model_validate_json(body)
+            except ValidationError as e:
+                err = e.errors()[0]
+                field = ".".join(str(p) for p in err["loc"]) or "request"
+                raise InvalidArgument(clip(field), err["msg"]) from None
+            o = model.options
+            opts = request.state.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
+            obs = _json_observation(model.observation)
+            timeout_ms = o.timeout_ms
         header_timeout = request.headers.get("x-d3p-timeout-ms")
-        try:
-            if ctype == PROTOBUF:
-                msg = pb.ActRequest()
-                try:
-                    msg.ParseFromString(body)
-                except Exception:
-                    raise InvalidArgument("request", "body is not a serialized d3p.v1.ActRequest") from None
-                obs, opts, timeout_ms = observation_from_pb(msg.observation), options_from_pb(msg.options), None
-            else:
-                try:
-                    model = ActRequestModel.model_validate_json(body)
-                except ValidationError as e:
-                    err = e.errors()[0]
-                    field = ".".join(str(p) for p in err["loc"]) or "request"
-                    raise InvalidArgument(field, err["msg"]) from None
-                obs = {}
-                for k, v in model.observation.items():
-                    try:
-                        obs[k] = np.asarray(v, dtype=np.float64)
-                    except (TypeError, ValueError):
-                        raise InvalidArgument(f"observation[{k!r}]", "must be a (nested) list of numbers") from None
-                o = model.options
-                opts = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
-                timeout_ms = o.timeout_ms
-            if header_timeout is not None:
-                try:
-                    timeout_ms = float(header_timeout)
-                except ValueError:
-                    raise InvalidArgument("X-D3P-Timeout-Ms", "must be a number of milliseconds") from None
-            timeout_s = timeout_ms / 1000 if timeout_ms is not None else default_timeout_s
-            result = await service.act(obs, opts, timeout_s=timeout_s)
-        except InvalidArgument as e:
-            return _error(422, "invalid_argument", str(e), e.field)
-        except NotFound as e:
-            return _error(404, "not_found", str(e))
-        except Overloaded as e:
-            return _overloaded(e)
-        except DeadlineExceeded as e:
-            return _error(504, "deadline_exceeded", str(e))
-        except Unavailable as e:
-            return _error(503, "unavailable", str(e))
-        except RequestFailed as e:
-            return _error(500, "internal", str(e))
+        if header_timeout is not None:
+            timeout_ms = _timeout_header(header_timeout)
+        timeout_s = timeout_ms / 1000 if timeout_ms is not None else default_timeout_s
+        result = await service.act(obs, opts, timeout_s=timeout_s)
         if PROTOBUF in request.headers.get("accept", ""):
             return Response(response_to_pb(result).SerializeToString(), media_type=PROTOBUF)
         return JSONResponse(result_json(result))
 
-    @app.get("/v1/policies", summary="Every loaded policy")
+    @app.get("/v1/policies", summary="Every loaded policy", responses=_errors(401))
     async def policies() -> dict:
         return {"policies": service.list()}
 
-    @app.get("/v1/policies/{name}", summary="One policy's observation spec and facts")
+    @app.get("/v1/policies/{name}", summary="One policy's observation spec and facts", responses=_errors(401, 404))
     async def policy(name: str) -> Response:
         try:
             return JSONResponse(service.info(name))
@@ -163,14 +266,36 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
     async def healthz() -> dict:
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="Readiness: warm and accepting requests")
+    @app.get("/readyz", summary="Readiness: warm and accepting requests", responses={503: {"description": "warming up or draining"}})
     async def readyz() -> Response:
         if ready():
             return JSONResponse({"status": "ready"})
         return JSONResponse({"status": "not ready"}, status_code=503)
 
-    @app.get("/metrics", summary="Prometheus metrics")
-    async def metrics() -> Response:
+    @app.get(
+        "/metrics",
+        summary="Prometheus metrics",
+        response_class=Response,
+        responses={
+            200: {"description": "Prometheus text exposition format", "content": {"text/plain": {"schema": {"type": "string"}}}},
+            **_errors(401),
+        },
+    )
+    async def prometheus_metrics() -> Response:
         return Response(generate_latest(metrics_registry), media_type=CONTENT_TYPE_LATEST)
 
+    def openapi() -> dict[str, Any]:
+        # The request and response models live in components (no nested $defs), so schema tools
+        # resolve every reference.
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            _, defs = models_json_schema(
+                [(ActRequestModel, "validation"), (ActResponseModel, "serialization"), (ErrorModel, "serialization")],
+                ref_template="#/components/schemas/{model}",
+            )
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(defs["$defs"])
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

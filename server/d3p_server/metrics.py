@@ -13,7 +13,11 @@ class Metrics:
     def __init__(self, registry: CollectorRegistry | None = None):
         self.registry = registry or CollectorRegistry()
         r = self.registry
-        self.requests = Counter("d3p_requests_total", "Act requests answered, by outcome.", ["policy", "mode", "status"], registry=r)
+        # Counted once per Act request by the transport that answered it, errors included; the
+        # labels are bounded: loaded policy names or "", "d3p"/"fixed"/"", service.OUTCOMES.
+        self.requests = Counter(
+            "d3p_requests_total", "Act requests answered, by transport and outcome.", ["transport", "policy", "mode", "status"], registry=r
+        )
         self.latency = Histogram(
             "d3p_request_latency_seconds", "Arrival to answer, per request.", ["policy", "mode"], buckets=LATENCY_BUCKETS, registry=r
         )
@@ -33,9 +37,20 @@ class Metrics:
         )
         self.inflight = Gauge("d3p_inflight_requests", "Requests admitted and not yet answered.", ["policy"], registry=r)
         self.rejected = Counter("d3p_rejected_total", "Requests refused before admission, by reason.", ["policy", "reason"], registry=r)
+        self.nonfinite = Counter(
+            "d3p_nonfinite_chunks_total",
+            "Action chunks with NaN or Inf that the server refused to send (answered INTERNAL / 500).",
+            ["policy"],
+            registry=r,
+        )
+        self.undecodable = Counter(
+            "d3p_undecodable_requests_total", "Request bodies that are not the message they claim to be.", ["transport"], registry=r
+        )
+
+    def count(self, transport: str, policy: str, mode: str, status: str) -> None:
+        self.requests.labels(transport=transport, policy=policy, mode=mode, status=status).inc()
 
     def observe_done(self, policy: str, mode: str, nfe: int, queue_s: float, total_s: float) -> None:
-        self.requests.labels(policy=policy, mode=mode, status="ok").inc()
         self.latency.labels(policy=policy, mode=mode).observe(total_s)
         self.queue.labels(policy=policy, mode=mode).observe(queue_s)
         self.nfe.labels(policy=policy, mode=mode).observe(nfe)

@@ -12,13 +12,32 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from d3p.v1.codec import clip
+
 from .engine import ActRequest, ActResult, Engine, RequestFailed
 from .runner import PolicyRunner
 from .scheduler import QueueFull, Status
 
+# Every answer to an Act request is counted under one of these ``status`` labels (a bounded set:
+# the gRPC code names, which the HTTP statuses map onto one to one).
+OUTCOMES = (
+    "ok",
+    "invalid_argument",  # gRPC INVALID_ARGUMENT, HTTP 422
+    "unsupported_media_type",  # HTTP 415 (a body of another Content-Type; gRPC has no such case)
+    "unauthenticated",  # UNAUTHENTICATED, 401
+    "not_found",  # NOT_FOUND, 404
+    "resource_exhausted",  # RESOURCE_EXHAUSTED, 429
+    "deadline_exceeded",  # DEADLINE_EXCEEDED, 504
+    "unavailable",  # UNAVAILABLE, 503 (draining)
+    "cancelled",  # the caller went away
+    "internal",  # INTERNAL, 500 (a failed step, a non-finite chunk)
+)
+
 
 class InvalidArgument(ValueError):
     """A request that does not fit the policy. ``field`` names the offending field."""
+
+    status = "invalid_argument"
 
     def __init__(self, field: str, message: str):
         super().__init__(f"{field}: {message}")
@@ -26,11 +45,13 @@ class InvalidArgument(ValueError):
 
 
 class NotFound(LookupError):
-    pass
+    status = "not_found"
 
 
 class Overloaded(RuntimeError):
     """Admission refused: too many requests in flight. Retry after ``retry_after_s``."""
+
+    status = "resource_exhausted"
 
     def __init__(self, message: str, retry_after_s: float = 0.05):
         super().__init__(message)
@@ -38,11 +59,79 @@ class Overloaded(RuntimeError):
 
 
 class DeadlineExceeded(TimeoutError):
-    pass
+    status = "deadline_exceeded"
 
 
 class Unavailable(RuntimeError):
     """The server is draining (SIGTERM) and takes no new requests."""
+
+    status = "unavailable"
+
+
+def outcome_of(error: BaseException | None) -> str:
+    """The ``status`` label of an answer: ok, the error's own status, cancelled, or internal."""
+    if error is None:
+        return "ok"
+    if isinstance(error, asyncio.CancelledError):
+        return "cancelled"
+    if isinstance(error, RequestFailed):  # a row the engine ended without a chunk
+        return {Status.EXPIRED: "deadline_exceeded", Status.CANCELLED: "cancelled"}.get(error.status, "internal")
+    status = getattr(error, "status", None)
+    return status if status in OUTCOMES else "internal"
+
+
+class ObservationBound:
+    """The range of raw observations a policy accepts: after the checkpoint's own normalisation
+    (quaternion sign canonicalisation, then min/max scaling to [-1, 1] of the training data) every
+    value must lie within ±``bound``. Far outside the data a network's output is meaningless, and
+    values near float32's limit overflow inside it to NaN actions; such requests are refused.
+
+    Computed in float64 numpy from the normaliser's statistics, so the check runs on the
+    transport's thread without torch and without overflowing.
+    """
+
+    def __init__(self, runner: PolicyRunner, bound: float):
+        n = runner.policy.normalizer
+        self.bound = float(bound)
+        self.lo = n.obs_min.cpu().numpy().astype(np.float64)
+        hi = n.obs_max.cpu().numpy().astype(np.float64)
+        self.scale = np.where(hi - self.lo > 1e-6, hi - self.lo, 1.0)
+        self.quats = [(a, b, ref.cpu().numpy().astype(np.float64)) for (a, b), ref in zip(n.quat_slices, n.quat_refs)]
+        spec = runner.policy.spec
+        self.names = [(k, int(np.prod(spec.obs_shapes[k]))) for k in spec.obs_keys]
+
+    def normalized(self, flat: np.ndarray) -> np.ndarray:
+        """flat (obs_dim,) float64 raw → the normalised values the network would see."""
+        x = flat.copy()
+        for a, b, ref in self.quats:
+            if float(x[a:b] @ ref) < 0:
+                x[a:b] = -x[a:b]
+        with np.errstate(over="ignore", invalid="ignore"):
+            return 2 * (x - self.lo) / self.scale - 1
+
+    def check(self, flat: np.ndarray) -> None:
+        """Raise InvalidArgument naming the first value outside the bound."""
+        z = self.normalized(flat)
+        bad = np.flatnonzero(~(np.abs(z) <= self.bound))
+        if not len(bad):
+            return
+        i = int(bad[0])
+        key, start = self._locate(i)
+        lo = self.lo[i] + (1 - self.bound) * self.scale[i] / 2
+        hi = self.lo[i] + (1 + self.bound) * self.scale[i] / 2
+        raise InvalidArgument(
+            f"observation[{key!r}]",
+            f"element {i - start} = {flat[i]:.6g} is outside the range this policy accepts, [{lo:.6g}, {hi:.6g}] "
+            f"({self.bound:g}× the half-range of its training data around its centre; server setting obs_bound)",
+        )
+
+    def _locate(self, i: int) -> tuple[str, int]:
+        start = 0
+        for key, size in self.names:
+            if i < start + size:
+                return key, start
+            start += size
+        raise IndexError(i)
 
 
 @dataclass
@@ -57,12 +146,13 @@ class Options:
 
 
 class PolicyService:
-    def __init__(self, engine: Engine, default_policy: str):
+    def __init__(self, engine: Engine, default_policy: str, obs_bound: float = 20.0):
         if default_policy not in engine.runners:
             raise ValueError(f"default policy {default_policy!r} is not loaded; loaded: {sorted(engine.runners)}")
         self.engine = engine
         self.default_policy = default_policy
         self.accepting = True
+        self.bounds = {name: ObservationBound(r, obs_bound) for name, r in engine.runners.items()}
 
     # --- policies ---------------------------------------------------------------------------------
     def runner(self, name: str) -> PolicyRunner:
@@ -70,7 +160,18 @@ class PolicyService:
         try:
             return self.engine.runners[name]
         except KeyError:
-            raise NotFound(f"no policy named {name!r}; loaded: {', '.join(sorted(self.engine.runners))}") from None
+            raise NotFound(f"no policy named {clip(name)!r}; loaded: {', '.join(sorted(self.engine.runners))}") from None
+
+    def labels(self, opts: Options | None) -> tuple[str, str]:
+        """(policy, mode) metric labels for a request: only names of loaded policies and known
+        modes, so a client cannot grow the label set."""
+        if opts is None:
+            return "", ""
+        runner = self.engine.runners.get(opts.policy or self.default_policy)
+        if runner is None:
+            return "", ""
+        mode = opts.mode or runner.default_mode
+        return runner.name, mode if mode in ("d3p", "fixed") else ""
 
     def info(self, name: str = "") -> dict:
         r = self.runner(name)
@@ -87,7 +188,7 @@ class PolicyService:
         n = runner.num_levels
         mode = opts.mode or runner.default_mode
         if mode not in ("d3p", "fixed"):
-            raise InvalidArgument("options.mode", f"must be 'd3p' or 'fixed', got {mode!r}")
+            raise InvalidArgument("options.mode", f"must be 'd3p' or 'fixed', got {clip(mode)!r}")
         if mode == "d3p" and not runner.has_adaptor:
             raise InvalidArgument("options.mode", f"policy {runner.name!r} has no adaptor; use mode 'fixed'")
         steps = opts.steps or n
@@ -104,7 +205,7 @@ class PolicyService:
             raise InvalidArgument("options.request_id", "at most 128 characters")
         unknown = sorted(set(obs) - set(spec.obs_keys))
         if unknown:
-            raise InvalidArgument(f"observation[{unknown[0]!r}]", f"unknown key; the policy takes {list(spec.obs_keys)}")
+            raise InvalidArgument(f"observation[{clip(unknown[0])!r}]", f"unknown key; the policy takes {list(spec.obs_keys)}")
         parts = []
         for key in spec.obs_keys:
             if key not in obs:
@@ -117,10 +218,12 @@ class PolicyService:
                 raise InvalidArgument(f"observation[{key!r}]", f"shape must be {list(want)}, got {list(a.shape)}")
             if not np.all(np.isfinite(a)):
                 raise InvalidArgument(f"observation[{key!r}]", "contains NaN or Inf")
-            parts.append(a.astype(np.float32).ravel())
+            parts.append(a.astype(np.float64).ravel())
+        flat = np.concatenate(parts)
+        self.bounds[runner.name].check(flat)
         return ActRequest(
             policy=runner.name,
-            obs=np.concatenate(parts),
+            obs=flat.astype(np.float32),
             mode=mode,
             steps=steps if mode == "fixed" else n,
             min_nfe=opts.min_nfe,
@@ -136,10 +239,11 @@ class PolicyService:
         Under overload this keeps the cost of a refusal to a few attribute reads, so the engine
         thread keeps its share of the CPU and admitted requests keep their latency.
         """
+        name = policy if policy in self.engine.runners else self.default_policy
         if not self.accepting:
+            self.engine.metrics.rejected.labels(policy=name, reason="draining").inc()
             raise Unavailable("server is shutting down")
         if self.engine.full():
-            name = policy if policy in self.engine.runners else self.default_policy
             self.engine.metrics.rejected.labels(policy=name, reason="queue_full").inc()
             raise Overloaded(f"server at its limit of {self.engine.scheduler.max_inflight} requests in flight")
 
@@ -152,7 +256,6 @@ class PolicyService:
         req = self.validate(obs, opts)
         if timeout_s is not None:
             if not math.isfinite(timeout_s) or timeout_s <= 0:
-                self.engine.metrics.requests.labels(policy=req.policy, mode=req.mode, status=Status.EXPIRED.value).inc()
                 raise DeadlineExceeded("deadline already passed on arrival")
             req.timeout_s = timeout_s
         try:

@@ -39,6 +39,12 @@ class ServerSettings(BaseSettings):
     token: str | None = Field(None, description="bearer token required on both transports (unset = open)")
     tls_cert: Path | None = Field(None, description="PEM certificate: serve TLS on both transports")
     tls_key: Path | None = Field(None, description="PEM private key for tls_cert")
+    obs_bound: float = Field(
+        20.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="largest accepted |observation| after the policy's normalisation (its training data spans [-1, 1]); beyond it: INVALID_ARGUMENT / 422",
+    )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
     log_level: str = Field("info", description="debug | info | warning | error")
 

@@ -1,0 +1,365 @@
+"""Regression tests for defects found by outside testing (issue 9): each reproduces one defect.
+
+No non-finite action ever leaves the server; impossible shapes, undecodable bodies and huge names
+get their named errors; tampered manifests are refused; every outcome reaches the metrics; the
+OpenAPI schema resolves and documents what the server answers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import random
+import shutil
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import torch
+from conftest import KEYS, ServerThread, make_policy, random_obs, wait_for
+from prometheus_client.parser import text_string_to_metric_families
+
+from d3p.v1 import codec
+from d3p.v1 import policy_pb2 as pb
+from d3p_policy import CheckpointIncompatibleError, load_checkpoint, save_checkpoint
+
+ZERO_OBS = {"object": [0.0] * 10, "robot0_eef_pos": [0.0] * 3, "robot0_eef_quat": [0.0, 0.0, 0.0, 1.0], "robot0_gripper_qpos": [0.0] * 2}
+
+
+def _raw_act(port: int, body: bytes, timeout: float = 5.0) -> bytes:
+    """An Act call with identity serializers: the bytes go on the wire as they are."""
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+        call = ch.unary_unary("/d3p.v1.PolicyService/Act", request_serializer=None, response_deserializer=None)
+        return call(body, timeout=timeout)
+
+
+def _act_pb(tensors: list, **opts) -> bytes:
+    return pb.ActRequest(observation=tensors, options=pb.ActOptions(**opts)).SerializeToString()
+
+
+def _good_tensors(rng: np.random.Generator) -> list:
+    return [codec.encode(k, v) for k, v in random_obs(rng).items()]
+
+
+def _metric(url: str, name: str, **labels) -> float:
+    total = 0.0
+    for fam in text_string_to_metric_families(httpx.get(url + "/metrics").text):
+        for smp in fam.samples:
+            if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
+                total += smp.value
+    return total
+
+
+# --- 1. extreme finite observations -------------------------------------------------------------
+@pytest.mark.parametrize(
+    "value",
+    [
+        "3.4e38",  # near float32's limit: overflowed to NaN actions inside the network
+        "1e300",  # finite in float64, inf in float32
+        "1" + "0" * 400,  # a 400-digit JSON integer: OverflowError on conversion
+        "-2.5e6",  # merely absurd
+    ],
+)
+def test_http_refuses_observations_far_outside_the_training_range(server: ServerThread, value: str) -> None:
+    body = json.dumps({"observation": ZERO_OBS}).replace('"object": [0.0', f'"object": [{value}', 1)
+    r = httpx.post(server.http_url + "/v1/act", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "invalid_argument" and err["field"] == "observation['object']"
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_grpc_refuses_observations_far_outside_the_training_range(server: ServerThread, dtype) -> None:
+    rng = np.random.default_rng(0)
+    tensors = _good_tensors(rng)
+    big = np.zeros(10, dtype)
+    big[3] = np.finfo(np.float32).max
+    tensors[0] = codec.encode("object", big)
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_act(server.server.grpc_port, _act_pb(tensors))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "observation['object']" in e.value.details() and "element 3" in e.value.details() and "obs_bound" in e.value.details()
+    # The server still answers a valid request.
+    assert pb.ActResponse.FromString(_raw_act(server.server.grpc_port, _act_pb(_good_tensors(rng)))).nfe > 0
+
+
+def test_the_bound_is_a_setting(tiny_checkpoint: Path) -> None:
+    obs = {k: list(v) for k, v in ZERO_OBS.items()}
+    obs["object"] = [50.0] + [0.0] * 9
+    narrow = ServerThread(policies=[f"tiny={tiny_checkpoint}"], obs_bound=5.0)
+    wide = ServerThread(policies=[f"tiny={tiny_checkpoint}"], obs_bound=1e4)
+    try:
+        assert httpx.post(narrow.http_url + "/v1/act", json={"observation": obs}).status_code == 422
+        r = httpx.post(wide.http_url + "/v1/act", json={"observation": obs})
+        assert r.status_code == 200 and np.isfinite(r.json()["actions"]).all()
+    finally:
+        narrow.stop()
+        wide.stop()
+
+
+@pytest.fixture(scope="module")
+def nan_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A checkpoint whose network outputs NaN for every input (one poisoned bias)."""
+    policy = make_policy(adaptor=False, seed=3)
+    with torch.no_grad():
+        last = [m for m in policy.model.modules() if isinstance(m, torch.nn.Linear)][-1]
+        last.bias[0] = float("nan")
+    return save_checkpoint(policy, tmp_path_factory.mktemp("nan") / "nan", provenance={"note": "NaN weights"})
+
+
+def test_a_non_finite_chunk_is_an_error_never_ok(nan_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"nan={nan_checkpoint}"])
+    rng = np.random.default_rng(1)
+    try:
+        with pytest.raises(grpc.RpcError) as e:
+            _raw_act(s.server.grpc_port, _act_pb(_good_tensors(rng), mode=pb.MODE_FIXED, steps=2))
+        assert e.value.code() == grpc.StatusCode.INTERNAL and "non-finite" in e.value.details()
+        r = httpx.post(s.http_url + "/v1/act", json={"observation": {k: v.tolist() for k, v in random_obs(rng).items()}})
+        assert r.status_code == 500 and "non-finite" in r.json()["error"]["message"]
+        assert _metric(s.http_url, "d3p_nonfinite_chunks_total", policy="nan") == 2
+        assert _metric(s.http_url, "d3p_requests_total", status="internal") == 2
+        assert _metric(s.http_url, "d3p_requests_total", status="ok") == 0
+    finally:
+        s.stop()
+
+
+# --- 2. impossible tensor shapes ----------------------------------------------------------------
+IMPOSSIBLE = [
+    ([2**32, 2**32], b""),
+    ([0, 2**62], b""),
+    ([1] * 40, b"\0" * 4),
+    ([2**62, 2**62, 2**62], b"\0" * 8),
+]
+
+
+@pytest.mark.parametrize(("shape", "data"), IMPOSSIBLE)
+def test_codec_refuses_impossible_shapes_without_numpy_errors(shape: list, data: bytes) -> None:
+    t = pb.Tensor(name="object", shape=shape, dtype=pb.DTYPE_FLOAT32, data=data)
+    with pytest.raises(codec.TensorDecodeError) as e:
+        codec.decode(t)
+    assert e.value.field == "observation['object']"
+    with pytest.raises(codec.TensorDecodeError, match=r"shape must be \[10\]|rank 40"):
+        codec.decode(t, expected_shape=(10,))
+
+
+@pytest.mark.parametrize(("shape", "data"), IMPOSSIBLE)
+def test_impossible_shapes_are_invalid_argument_on_both_transports(server: ServerThread, shape: list, data: bytes) -> None:
+    tensors = _good_tensors(np.random.default_rng(2))
+    tensors[0] = pb.Tensor(name="object", shape=shape, dtype=pb.DTYPE_FLOAT32, data=data)
+    body = _act_pb(tensors)
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_act(server.server.grpc_port, body)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "observation['object']" in e.value.details()
+    r = httpx.post(server.http_url + "/v1/act", content=body, headers={"content-type": "application/x-protobuf"})
+    assert r.status_code == 422 and r.json()["error"]["field"] == "observation['object']"
+
+
+# --- 3. undecodable protobuf --------------------------------------------------------------------
+def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(server: ServerThread, caplog: pytest.LogCaptureFixture) -> None:
+    rng = random.Random(3)
+    bodies = [b"\xff\xff\xff\xff"] + [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 64))) for _ in range(200)]
+    codes = []
+    with caplog.at_level(logging.INFO), grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
+        call = ch.unary_unary("/d3p.v1.PolicyService/Act", request_serializer=None, response_deserializer=None)
+        for body in bodies:
+            try:
+                call(body, timeout=5)
+                codes.append(grpc.StatusCode.OK)
+            except grpc.RpcError as e:
+                codes.append(e.code())
+    assert grpc.StatusCode.UNKNOWN not in codes
+    assert codes[0] == grpc.StatusCode.INVALID_ARGUMENT
+    assert set(codes) <= {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND}  # random bytes may parse
+    undecodable = [r for r in caplog.records if "not a d3p.v1.ActRequest" in r.getMessage()]
+    assert 1 <= len(undecodable) <= 2, len(undecodable)  # one line per 10 s, not one per request
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert all(r.exc_info is None and "\n" not in r.getMessage() for r in undecodable)
+
+
+# --- 4. echoed input is clipped -----------------------------------------------------------------
+def test_huge_names_are_clipped_in_errors(server: ServerThread) -> None:
+    rng = np.random.default_rng(4)
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_act(server.server.grpc_port, _act_pb(_good_tensors(rng), policy="p" * 100_000))
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND and len(e.value.details()) < 1100
+    tensors = [*_good_tensors(rng), codec.encode("k" * 100_000, np.zeros(1))]
+    with pytest.raises(grpc.RpcError) as e:
+        _raw_act(server.server.grpc_port, _act_pb(tensors))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and len(e.value.details()) < 1100
+    r = httpx.post(server.http_url + "/v1/act", json={"observation": ZERO_OBS, "options": {"policy": "p" * 100_000}})
+    assert r.status_code == 404 and len(r.json()["error"]["message"]) < 1100
+
+
+# --- 5 and 6. manifests -------------------------------------------------------------------------
+def _copy_checkpoint(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _edit_manifest(d: Path, edit) -> None:
+    m = json.loads((d / "manifest.json").read_text())
+    edit(m)
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def test_manifest_without_weights_is_incompatible(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    from d3p_server.runner import PolicyRunner
+
+    d = _copy_checkpoint(tiny_checkpoint, tmp_path / "c")
+    _edit_manifest(d, lambda m: m.pop("weights"))
+    with pytest.raises(CheckpointIncompatibleError, match="weights"):
+        load_checkpoint(d)
+    with pytest.raises(CheckpointIncompatibleError, match="weights"):
+        PolicyRunner("x", d)
+    _edit_manifest(d, lambda m: m.update(weights={"file": "model.safetensors", "bytes": "12"}))
+    with pytest.raises(CheckpointIncompatibleError, match="weights"):
+        load_checkpoint(d)
+
+
+def test_weights_outside_the_checkpoint_directory_are_refused(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    other = _copy_checkpoint(tiny_checkpoint, tmp_path / "other")
+    d = _copy_checkpoint(tiny_checkpoint, tmp_path / "ckpt")
+    (d / "model.safetensors").unlink()
+    _edit_manifest(d, lambda m: m["weights"].update(file="../other/model.safetensors"))
+    with pytest.raises(CheckpointIncompatibleError, match="outside the checkpoint directory"):
+        load_checkpoint(d)
+    _edit_manifest(d, lambda m: m["weights"].update(file=str((other / "model.safetensors").resolve())))
+    with pytest.raises(CheckpointIncompatibleError, match="outside the checkpoint directory"):
+        load_checkpoint(d)
+    # A symlink inside the directory that points outside it is refused as well.
+    os.symlink(other / "model.safetensors", d / "model.safetensors")
+    _edit_manifest(d, lambda m: m["weights"].update(file="model.safetensors"))
+    with pytest.raises(CheckpointIncompatibleError, match="outside the checkpoint directory"):
+        load_checkpoint(d)
+    # A subdirectory inside is fine.
+    (d / "model.safetensors").unlink()
+    (d / "w").mkdir()
+    shutil.copy(other / "model.safetensors", d / "w" / "model.safetensors")
+    _edit_manifest(d, lambda m: m["weights"].update(file="w/model.safetensors"))
+    assert load_checkpoint(d).spec.task == "lift"
+
+
+# --- 7. every outcome in the metrics ------------------------------------------------------------
+def test_every_outcome_is_counted_on_both_transports(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], token="t0k", max_inflight=1)
+    auth = {"authorization": "Bearer t0k"}
+    md = (("authorization", "Bearer t0k"),)
+    rng = np.random.default_rng(5)
+    obs_json = {k: v.tolist() for k, v in random_obs(rng).items()}
+    port = s.server.grpc_port
+
+    def grpc_act(body: bytes, metadata=md) -> grpc.StatusCode:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+            call = ch.unary_unary("/d3p.v1.PolicyService/Act", request_serializer=None, response_deserializer=None)
+            try:
+                call(body, timeout=5, metadata=metadata)
+                return grpc.StatusCode.OK
+            except grpc.RpcError as e:
+                return e.code()
+
+    def http_act(body: dict, headers=auth) -> int:
+        return httpx.post(s.http_url + "/v1/act", json=body, headers=headers).status_code
+
+    try:
+        good = _act_pb(_good_tensors(rng))
+        assert grpc_act(good) == grpc.StatusCode.OK and http_act({"observation": obs_json}) == 200
+        assert grpc_act(b"\xff\xff") == grpc.StatusCode.INVALID_ARGUMENT
+        assert http_act({"observation": {**obs_json, "object": [0.0]}}) == 422
+        for name in ("a", "b", "c"):  # unknown names must not become label values
+            assert grpc_act(_act_pb(_good_tensors(rng), policy=name)) == grpc.StatusCode.NOT_FOUND
+            assert http_act({"observation": obs_json, "options": {"policy": name}}) == 404
+        assert grpc_act(good, metadata=()) == grpc.StatusCode.UNAUTHENTICATED
+        assert http_act({"observation": obs_json}, headers={}) == 401
+        s.server.engine.pause()
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+            held = ch.unary_unary("/d3p.v1.PolicyService/Act", request_serializer=None, response_deserializer=None).future(
+                good, timeout=10, metadata=md
+            )
+            wait_for(lambda: s.server.engine.inflight >= 1, what="the held request to be admitted")
+            assert grpc_act(good) == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert http_act({"observation": obs_json}) == 429
+            s.server.engine.resume()
+            held.result(timeout=10)
+        r = httpx.post(s.http_url + "/v1/act", content=b"{}", headers={**auth, "content-type": "text/plain"})
+        assert r.status_code == 415
+    finally:
+        url = s.http_url
+        families = list(text_string_to_metric_families(httpx.get(url + "/metrics", headers=auth).text))
+        s.stop()
+    counts: dict[tuple[str, str, str], float] = {}
+    policies = set()
+    for fam in families:
+        for smp in fam.samples:
+            if smp.name == "d3p_requests_total":
+                key = (smp.labels["transport"], smp.labels["status"], smp.labels["policy"])
+                counts[key] = counts.get(key, 0) + smp.value
+                policies.add(smp.labels["policy"])
+    assert policies <= {"tiny", ""}
+    assert counts.get(("grpc", "ok", "tiny"), 0) == 2 and counts.get(("http", "ok", "tiny"), 0) == 1, counts  # + the held call
+    for transport in ("grpc", "http"):
+        assert sum(v for (t, st, _), v in counts.items() if t == transport and st == "invalid_argument") == 1, counts
+        assert counts.get((transport, "not_found", ""), 0) == 3, counts
+        assert counts.get((transport, "unauthenticated", ""), 0) == 1, counts
+        assert counts.get((transport, "resource_exhausted", ""), 0) == 1, counts
+    assert counts.get(("http", "unsupported_media_type", ""), 0) == 1, counts
+
+
+def test_draining_requests_are_counted(tiny_checkpoint: Path) -> None:
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"])
+    obs = {k: v.tolist() for k, v in random_obs(np.random.default_rng(6)).items()}
+    s.server.service.accepting = False
+    try:
+        assert httpx.post(s.http_url + "/v1/act", json={"observation": obs}).status_code == 503
+        assert _metric(s.http_url, "d3p_requests_total", transport="http", status="unavailable") == 1
+        assert _metric(s.http_url, "d3p_rejected_total", reason="draining") == 1
+    finally:
+        s.server.service.accepting = True
+        s.stop()
+
+
+def test_dashboard_has_an_error_rate_panel() -> None:
+    dash = json.loads((Path(__file__).resolve().parent.parent / "server" / "grafana" / "d3p-dashboard.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] if "error" in p["title"].lower() for t in p["targets"]]
+    assert any('status!="ok"' in e and "d3p_requests_total" in e for e in exprs), exprs
+
+
+# --- 8. the OpenAPI schema ----------------------------------------------------------------------
+def _refs(node) -> list[str]:
+    if isinstance(node, dict):
+        return ([node["$ref"]] if isinstance(node.get("$ref"), str) else []) + [r for v in node.values() for r in _refs(v)]
+    if isinstance(node, list):
+        return [r for v in node for r in _refs(v)]
+    return []
+
+
+def test_openapi_references_resolve_and_errors_are_documented(server: ServerThread) -> None:
+    schema = httpx.get(server.http_url + "/openapi.json").json()
+    assert "$defs" not in json.dumps(schema)
+    for ref in _refs(schema):
+        node = schema
+        for part in ref.removeprefix("#/").split("/"):
+            node = node[part]  # KeyError: an unresolved reference
+    act = schema["paths"]["/v1/act"]["post"]
+    assert {"200", "401", "404", "415", "422", "429", "500", "503", "504"} <= set(act["responses"])
+    assert set(act["requestBody"]["content"]) == {"application/json", "application/x-protobuf"}
+    assert set(schema["paths"]["/metrics"]["get"]["responses"]["200"]["content"]) == {"text/plain"}
+
+
+@pytest.mark.parametrize("ctype", ["text/plain", "application/xml", "multipart/form-data"])
+def test_json_under_another_content_type_is_415(server: ServerThread, ctype: str) -> None:
+    body = json.dumps({"observation": ZERO_OBS})
+    r = httpx.post(server.http_url + "/v1/act", content=body, headers={"content-type": ctype})
+    assert r.status_code == 415 and r.json()["error"]["code"] == "unsupported_media_type"
+
+
+def test_timeout_header_must_be_a_positive_number(server: ServerThread) -> None:
+    for value in ("abc", "nan", "inf", "-5", "0"):
+        r = httpx.post(server.http_url + "/v1/act", json={"observation": ZERO_OBS}, headers={"x-d3p-timeout-ms": value})
+        assert r.status_code == 422 and r.json()["error"]["field"] == "X-D3P-Timeout-Ms", value
+
+
+def test_observation_keys_match_the_fixture() -> None:
+    assert tuple(ZERO_OBS) == KEYS  # the hand-written bodies above use the conftest policy's keys
