@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from d3p_client import AsyncPolicyClient, DeadlineExceeded, Overloaded, RetryPolicy
+from d3p_client import AsyncPolicyClient, ClientError, DeadlineExceeded, Overloaded, RetryPolicy
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OBS = HERE / "observations" / "lift.npz"
@@ -164,6 +164,18 @@ async def open_loop(args) -> dict[str, Any]:
     return tally.report(wall, kind="open", url=args.url, offered_rps=args.rate, sent=len(arrivals), mode=args.mode, steps=args.steps)
 
 
+async def preflight(args) -> None:
+    """Before any load: the observations load, the URL parses and the server answers for the policy."""
+    if not args.observations.is_file():
+        raise ValueError(f"observations file {args.observations} does not exist")
+    load_observations(args.observations)
+    async with AsyncPolicyClient(args.url, timeout=min(args.timeout, 5.0), token=args.token, retry=RetryPolicy(attempts=2)) as c:
+        try:
+            await c.info(args.policy)
+        except ClientError as e:
+            raise ClientError(f"{args.url}: {e}") from None
+
+
 def print_table(r: dict[str, Any]) -> None:
     head = f"{r['kind']} loop, {r.get('clients', '')} clients" if r["kind"] == "closed" else f"open loop, {r['offered_rps']} req/s offered"
     print(head)
@@ -199,6 +211,11 @@ def main(argv: list[str] | None = None) -> int:
             s.add_argument("--rate", type=float, required=True, help="mean arrivals per second (Poisson)")
             s.add_argument("--connections", type=int, default=8, help="client connections the arrivals share")
     args = p.parse_args(argv)
+    try:
+        asyncio.run(preflight(args))
+    except (ValueError, OSError, ClientError) as e:  # a bad URL or file, or no server there: one line
+        print(f"d3p-loadtest: {e}", file=sys.stderr)
+        return 2
     report = asyncio.run(closed_loop(args) if args.kind == "closed" else open_loop(args))
     print_table(report)
     if args.json:

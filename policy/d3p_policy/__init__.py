@@ -10,6 +10,7 @@ from .checkpoint import (
     read_manifest,
     save_checkpoint,
 )
+from .device import resolve_device
 from .diffusion import ddim_step, ddim_transition, gaussian_log_prob
 from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig, count_parameters, next_level
 from .policy import DiffusionPolicy, Normalizer, PolicySpec, parse_sampler
@@ -42,6 +43,7 @@ __all__ = [
     "next_level",
     "parse_sampler",
     "read_manifest",
+    "resolve_device",
     "sample_chain",
     "save_checkpoint",
 ]

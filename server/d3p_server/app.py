@@ -23,8 +23,10 @@ import grpc
 import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from pydantic import ValidationError
 
 from d3p.v1 import policy_pb2
+from d3p_policy import CheckpointError
 
 from .auth import TokenInterceptor, token_middleware
 from .engine import Engine
@@ -33,18 +35,10 @@ from .http_app import create_app
 from .metrics import Metrics
 from .runner import PolicyRunner
 from .service import PolicyService
-from .settings import ServerSettings
+from .settings import ServerSettings, describe_validation_error
 
 log = logging.getLogger("d3p.server")
 SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
-
-
-def resolve_device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
 
 
 class _HttpServer(uvicorn.Server):
@@ -99,6 +93,8 @@ class Server:
 
 
 def _load_runners(settings: ServerSettings) -> dict[str, PolicyRunner]:
+    from d3p_policy import resolve_device
+
     device = resolve_device(settings.device)
     runners = {}
     for name, path in settings.policy_map().items():
@@ -197,7 +193,7 @@ def parse_args(argv: list[str] | None = None) -> ServerSettings:
         p.add_argument(flag, dest=name, default=None, help=f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})")
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
-    return ServerSettings.model_validate({**defaults.model_dump(), **overrides})
+    return ServerSettings(**overrides)  # flags over D3P_* environment variables over defaults
 
 
 async def serve(settings: ServerSettings) -> None:
@@ -209,12 +205,34 @@ async def serve(settings: ServerSettings) -> None:
     await server.wait_stopped()
 
 
+def check_settings(settings: ServerSettings) -> None:
+    """What can be refused before anything loads: the policy list, each checkpoint's manifest,
+    the device. Raises ValueError or CheckpointError naming the problem."""
+    from d3p_policy import read_manifest, resolve_device
+
+    for name, path in settings.policy_map().items():
+        try:
+            read_manifest(path)
+        except CheckpointError as e:
+            raise CheckpointError(f"policy {name}: {e}") from None
+    resolve_device(settings.device)
+
+
 def main(argv: list[str] | None = None) -> int:
-    settings = parse_args(argv)
+    """Serve until SIGTERM. A configuration problem is one line on stderr and exit status 2."""
+    try:
+        settings = parse_args(argv)
+        check_settings(settings)
+    except ValidationError as e:
+        print(f"d3p-server: {describe_validation_error(e)}", file=sys.stderr)
+        return 2
+    except (ValueError, CheckpointError) as e:
+        print(f"d3p-server: {e}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         asyncio.run(serve(settings))
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, CheckpointError) as e:
         print(f"d3p-server: {e}", file=sys.stderr)
         return 2
     return 0

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -46,7 +46,7 @@ class ServerSettings(BaseSettings):
         description="largest accepted |observation| after the policy's normalisation (its training data spans [-1, 1]); beyond it: INVALID_ARGUMENT / 422",
     )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
-    log_level: str = Field("info", description="debug | info | warning | error")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="debug | info | warning | error")
 
     @field_validator("policies", mode="before")
     @classmethod
@@ -54,6 +54,23 @@ class ServerSettings(BaseSettings):
         if isinstance(v, str):
             return [p for p in v.split(",") if p]
         return v
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower(cls, v):
+        return v.lower() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _tls_pair(self) -> ServerSettings:
+        # Half a TLS configuration must never fall back to serving in the clear.
+        if (self.tls_cert is None) != (self.tls_key is None):
+            given, missing = ("tls_cert", "tls_key") if self.tls_key is None else ("tls_key", "tls_cert")
+            raise ValueError(f"{given} is set but {missing} is not: TLS needs both (refusing to serve without TLS)")
+        for name in ("tls_cert", "tls_key"):
+            path = getattr(self, name)
+            if path is not None and not path.is_file():
+                raise ValueError(f"{name} {path} is not a readable file")
+        return self
 
     def policy_map(self) -> dict[str, Path]:
         out: dict[str, Path] = {}
@@ -67,3 +84,19 @@ class ServerSettings(BaseSettings):
         if not out:
             raise ValueError("no policy to serve")
         return out
+
+
+def describe_validation_error(e: ValidationError) -> str:
+    """One line naming each bad setting with its flag and environment variable."""
+    parts = []
+    for err in e.errors():
+        loc = [str(p) for p in err["loc"] if p != "__root__"]
+        msg = err["msg"].removeprefix("Value error, ")
+        if loc:
+            name = loc[0]
+            given = err.get("input")
+            shown = f", got {str(given)[:100]!r}" if given is not None and not isinstance(given, dict) else ""
+            parts.append(f"{name} (--{name.replace('_', '-')} / D3P_{name.upper()}): {msg}{shown}")
+        else:
+            parts.append(msg)
+    return "; ".join(parts)

@@ -12,9 +12,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import types
+import typing
 from pathlib import Path
+from typing import Any
 
 from .envs import TASKS
+
+
+class UsageError(Exception):
+    """A command that cannot run as given: ``main`` prints it as one line and exits 2."""
 
 
 def _add_collect(sub: argparse._SubParsersAction) -> None:
@@ -133,33 +140,114 @@ def rl_config_from_args(args: argparse.Namespace):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     fields = RLConfig.__dataclass_fields__
+    hints = typing.get_type_hints(RLConfig)
     for item in args.set:
         key, sep, raw = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep or key not in fields or key in ("task", "mode"):
-            raise SystemExit(
-                f"d3p-train rl: --set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(set(fields) - {'task', 'mode'}))}"
-            )
-        try:
-            overrides[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            overrides[key] = raw
+            raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(set(fields) - {'task', 'mode'}))}")
+        overrides[key] = typed_value(key, raw, hints[key])
     try:
         return preset(args.task, **overrides)
     except (TypeError, ValueError) as e:
-        raise SystemExit(f"d3p-train rl: {e}") from None
+        raise UsageError(str(e)) from None
+
+
+def typed_value(name: str, raw: str, hint: Any) -> Any:
+    """``raw`` (JSON, or a bare string for str fields) checked against the field's type ``hint``:
+    int, float, bool, str, tuples of them, ``X | None`` and Literal."""
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw  # a bare word: only a str field takes it
+    if not _fits(value, hint):
+        raise UsageError(f"--set {name}={raw}: {name} must be {_type_name(hint)}, got {raw!r}")
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, h) for h in params)
+    if origin is typing.Literal:
+        return value in params
+    if origin is tuple:
+        if not isinstance(value, list):
+            return False
+        if len(params) == 2 and params[1] is Ellipsis:
+            return all(_fits(v, params[0]) for v in value)
+        return len(value) == len(params) and all(_fits(v, h) for v, h in zip(value, params))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    return True  # a type this parser does not know: RLConfig's own checks decide
+
+
+def _type_name(hint: Any) -> str:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join("null" if h is type(None) else _type_name(h) for h in params)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(p) for p in params)
+    if origin is tuple:
+        return "a JSON list of " + (_type_name(params[0]) + "s" if params and params[-1] is Ellipsis else f"{len(params)} numbers")
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(hint, str(hint))
+
+
+def check_evaluate_args(checkpoint: Path, samplers: list[str]) -> None:
+    """Refuse a missing checkpoint or a sampler it cannot run before any worker starts."""
+    from d3p_policy import read_manifest
+    from d3p_policy.policy import parse_sampler
+
+    manifest = read_manifest(checkpoint)
+    num_levels = int(manifest.get("schedule", {}).get("num_levels", 10))
+    for text in samplers:
+        try:
+            mode, steps = parse_sampler(text)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        if mode == "fixed" and not 1 <= steps <= num_levels:
+            raise UsageError(f"sampler {text!r}: K must be in 1..{num_levels} for {checkpoint}")
+        if mode == "d3p" and not manifest.get("adaptor"):
+            raise UsageError(f"sampler 'd3p' needs a checkpoint with an adaptor; {checkpoint} has none (use fixed:K)")
+
+
+def _require_file(path: Path, what: str) -> None:
+    if not path.is_file():
+        raise UsageError(f"{what} {path} does not exist" if not path.exists() else f"{what} {path} is not a file")
 
 
 def resolve_device(name: str) -> str:
-    import torch
+    from d3p_policy import resolve_device as resolve
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
+    try:
+        return resolve(name)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand. A usage problem (a missing file, a checkpoint that cannot do what is
+    asked, a mistyped value) is one line on stderr and exit status 2, never a traceback."""
+    from d3p_policy import CheckpointError
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv[0] if argv else ""
+    try:
+        return _run(argv)
+    except (UsageError, CheckpointError) as e:
+        print(f"d3p-train {command}: {e}".replace("\n", " "), file=sys.stderr)
+        return 2
+
+
+def _run(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="d3p-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_collect(sub)
@@ -224,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "bc":
         from .bc import BCConfig, train_bc
 
+        _require_file(args.dataset, "dataset")
         cfg = BCConfig(
             dataset=args.dataset,
             out=args.out,
@@ -249,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "evaluate":
         from .evaluate import EvalConfig, evaluate
 
+        check_evaluate_args(args.checkpoint, args.sampler or ["fixed:10"])
+        resolve_device(args.device)
         cfg = EvalConfig(
             checkpoint=args.checkpoint,
             out=args.out or args.checkpoint / "eval",
@@ -268,15 +359,19 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"wrote {cfg.out / 'summary.json'} and {cfg.out / 'plot.png'}")
     elif args.command == "rl":
+        from d3p_policy import read_manifest
+
         from .rl.trainer import Trainer
 
         cfg = rl_config_from_args(args)
+        read_manifest(args.checkpoint)  # a missing or foreign checkpoint fails here, not after the envs start
         result = Trainer(cfg, args.checkpoint, args.out, command=command).run()
         print(json.dumps(result))
         print(f"wrote {args.out} (log: {args.out / 'log.csv'})")
     elif args.command == "trace":
         from .trace import write_trace
 
+        check_evaluate_args(args.checkpoint, [args.sampler])
         tr = write_trace(args.checkpoint, args.out, args.sampler, args.seed, args.horizon)
         phases = ", ".join(f"{p} {v:.2f}" for p, v in tr["nfe_by_phase"].items())
         print(f"{tr['task']} {tr['sampler']} seed {tr['seed']}: success {tr['success']}, NFE {tr['nfe_mean']:.2f} (by phase: {phases})")

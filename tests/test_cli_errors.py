@@ -1,0 +1,130 @@
+"""Every command-line mistake is one line on stderr naming the problem, and exit status 2."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from d3p_loadtest.run import main as loadtest_main
+from d3p_server.app import main as server_main
+from d3p_training.cli import main as train_main
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _one_line_error(capsys: pytest.CaptureFixture, code: int, *words: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in err, (w, err)
+    return err
+
+
+@pytest.fixture()
+def clean_env(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
+    for k in list(os.environ):
+        if k.startswith("D3P_"):
+            monkeypatch.delenv(k)
+    return monkeypatch
+
+
+def test_server_flags(tiny_checkpoint: Path, tmp_path: Path, capsys, clean_env) -> None:
+    ok = ["--policy", f"tiny={tiny_checkpoint}"]
+    cert = tmp_path / "cert.pem"
+    cert.write_text("not really a certificate")
+    cases = [
+        (["--policy", "x=/nonexistent"], ("policy x", "/nonexistent", "does not exist")),
+        ([*ok, "--max-batch-size", "0"], ("max_batch_size", "--max-batch-size", "greater than or equal to 1")),
+        ([*ok, "--log-level", "verbose"], ("log_level", "verbose")),
+        ([*ok, "--device", "cuda:99"], ("cuda:99", "not available")),
+        ([*ok, "--device", "tpu"], ("tpu",)),
+        ([*ok, "--tls-cert", str(cert)], ("tls_cert is set but tls_key is not",)),
+        ([*ok, "--tls-key", str(tmp_path / "missing.pem"), "--tls-cert", str(cert)], ("tls_key", "not a readable file")),
+        ([*ok, "--policy", "nameless"], ("NAME=CHECKPOINT_DIR",)),
+        ([*ok, "--obs-bound", "-1"], ("obs_bound", "greater than 0")),
+    ]
+    for argv, words in cases:
+        _one_line_error(capsys, server_main(argv), *words)
+
+
+def test_server_environment(tiny_checkpoint: Path, capsys, clean_env) -> None:
+    clean_env.setenv("D3P_GRPC_PORT", "abc")
+    _one_line_error(capsys, server_main(["--policy", f"tiny={tiny_checkpoint}"]), "grpc_port", "D3P_GRPC_PORT", "'abc'")
+
+
+def test_train_evaluate(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    from conftest import make_checkpoint
+
+    no_adaptor = make_checkpoint(tmp_path / "plain", adaptor=False)
+    base = ["evaluate", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "out")]
+    _one_line_error(capsys, train_main([*base, "--sampler", "bogus"]), "'bogus'", "fixed:K")
+    _one_line_error(capsys, train_main([*base, "--sampler", "fixed:11"]), "fixed:11", "1..10")
+    _one_line_error(capsys, train_main([*base, "--sampler", "fixed:0"]), "fixed:0")
+    _one_line_error(capsys, train_main(["evaluate", "--checkpoint", str(no_adaptor), "--sampler", "d3p"]), "adaptor")
+    _one_line_error(capsys, train_main(["evaluate", "--checkpoint", str(tmp_path / "nope")]), "does not exist")
+    _one_line_error(capsys, train_main([*base, "--device", "cuda:99"]), "cuda:99")
+    _one_line_error(capsys, train_main(["trace", "--checkpoint", str(no_adaptor), "--out", str(tmp_path / "t")]), "adaptor")
+    assert not (tmp_path / "out").exists()  # refused before any worker or file
+
+
+def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    missing = tmp_path / "none.hdf5"
+    _one_line_error(
+        capsys, train_main(["bc", "--task", "lift", "--dataset", str(missing), "--out", str(tmp_path / "b")]), "dataset", "does not exist"
+    )
+    rl = ["rl", "--task", "lift", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r")]
+    _one_line_error(capsys, train_main([*rl, "--set", "beta=abc"]), "beta must be a number", "'abc'")
+    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=2.5"]), "update_epochs must be an integer")
+    _one_line_error(capsys, train_main([*rl, "--set", "bootstrap_at_horizon=1"]), "true or false")
+    _one_line_error(capsys, train_main([*rl, "--set", 'critic_hidden=[64, "x"]']), "critic_hidden")
+    _one_line_error(capsys, train_main([*rl, "--set", "nonsense=1"]), "FIELD=VALUE")
+    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=0"]), "update_epochs must be >= 1")
+    _one_line_error(capsys, train_main([*rl[:4], str(tmp_path / "missing"), *rl[5:]]), "does not exist")
+    assert not (tmp_path / "r").exists()
+
+
+def test_typed_set_values_are_parsed(tiny_checkpoint: Path) -> None:
+    import argparse
+
+    from d3p_training.cli import rl_config_from_args
+
+    ns = argparse.Namespace(
+        task="lift", mode="d3p", iterations=None, n_envs=None, env_workers=None, seed=None, horizon=None,
+        set=["beta=0.5", "update_epochs=3", "critic_hidden=[32, 32]", "stage1_max_iterations=null", "bootstrap_at_horizon=true", "adaptor_lr=1"],
+    )  # fmt: skip
+    cfg = rl_config_from_args(ns)
+    assert cfg.beta == 0.5 and cfg.update_epochs == 3 and cfg.critic_hidden == (32, 32)
+    assert cfg.stage1_max_iterations is None and cfg.bootstrap_at_horizon is True and cfg.adaptor_lr == 1
+
+
+def test_loadtest(capsys, tmp_path: Path) -> None:
+    _one_line_error(capsys, loadtest_main(["closed", "--url", "foo://127.0.0.1:1", "--duration", "1"]), "foo://")
+    down = f"grpc://127.0.0.1:{_free_port()}"
+    _one_line_error(capsys, loadtest_main(["closed", "--url", down, "--duration", "1", "--timeout", "1"]), down)
+    _one_line_error(
+        capsys, loadtest_main(["open", "--url", f"http://127.0.0.1:{_free_port()}", "--rate", "5", "--timeout", "1"]), "127.0.0.1"
+    )
+    _one_line_error(capsys, loadtest_main(["closed", "--url", down, "--observations", str(tmp_path / "x.npz")]), "x.npz")
+
+
+def test_console_scripts_print_one_line(tmp_path: Path) -> None:
+    """The installed entry points, as a user runs them (no in-process shortcuts)."""
+    bindir = Path(sys.executable).parent
+    for argv, word in (
+        ([str(bindir / "d3p-server"), "--policy", "x=/nonexistent"], "/nonexistent"),
+        ([str(bindir / "d3p-train"), "evaluate", "--checkpoint", str(tmp_path), "--sampler", "bogus"], "manifest.json"),
+    ):
+        r = subprocess.run(
+            argv, capture_output=True, text=True, timeout=120, env={k: v for k, v in os.environ.items() if not k.startswith("D3P_")}
+        )
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and word in r.stderr, r.stderr
