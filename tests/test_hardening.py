@@ -363,3 +363,24 @@ def test_timeout_header_must_be_a_positive_number(server: ServerThread) -> None:
 
 def test_observation_keys_match_the_fixture() -> None:
     assert tuple(ZERO_OBS) == KEYS  # the hand-written bodies above use the conftest policy's keys
+
+
+def test_schemathesis_finds_nothing(server: ServerThread, tmp_path: Path) -> None:
+    """schemathesis against the served schema, bounded: every check but positive_data_acceptance.
+
+    That one is left out because acceptance depends on the policy's observation keys, shapes and
+    range (``obs_bound``), which a schema shared by every loaded policy does not express: a
+    schema-valid ``{"observation": {}}`` is rightly a 422 naming the missing key.
+    """
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).parent / "schemathesis"
+    r = subprocess.run(
+        [str(exe), "run", f"{server.http_url}/openapi.json", "--checks", "all", "--exclude-checks", "positive_data_acceptance",
+         "--max-examples", "25", "--workers", "1", "--seed", "1", "--no-color"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    tail = r.stdout[-3000:]
+    assert r.returncode == 0, tail
+    assert "Unresolvable" not in r.stdout and "failure" not in tail.splitlines()[-1], tail
