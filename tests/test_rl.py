@@ -244,6 +244,7 @@ def _rl_args(base: Path, out: Path, iterations: int) -> list[str]:
             "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "threads=1"]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> None:
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     out = tmp_path / "d3p"
@@ -280,6 +281,7 @@ def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> N
         s.stop()
 
 
+@pytest.mark.slow
 def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     out = tmp_path / "rl"

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from conftest import ServerThread, random_obs
+from conftest import ServerThread, random_obs, wait_for
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -239,16 +239,13 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
         body = {"observation": {k: v.tolist() for k, v in obs.items()}, "options": {"timeout_ms": 200}}
         th = threading.Thread(target=lambda: answers.append(httpx.post(s.http_url + "/v1/act", json=body, timeout=5)))
         th.start()
-        while s.server.engine.inflight < 2:
-            time.sleep(0.01)
-        time.sleep(0.3)
+        wait_for(lambda: s.server.engine.inflight == 2, what="both requests admitted")
+        # Both rows' deadlines pass while the engine holds them; it drops them on its next step.
+        wait_for(lambda: all(r.deadline is not None and r.deadline < time.monotonic() for r in s.server.engine.rows()), what="deadlines")
         s.server.engine.resume()
         th.join(timeout=5)
         r = answers[0]
-        deadline = time.time() + 5
-        while s.server.engine.inflight and time.time() < deadline:
-            time.sleep(0.01)
-        assert s.server.engine.inflight == 0
+        wait_for(lambda: s.server.engine.inflight == 0, what="the expired rows to be freed")
         assert r.status_code == 504  # answered once the engine dropped the row
         assert _metric(s.http_url, "d3p_requests_total", status="deadline_exceeded") >= 1
 
@@ -258,16 +255,11 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
             fut = pb_grpc.PolicyServiceStub(ch).Act.future(
                 pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()]), timeout=10
             )
-            while s.server.engine.inflight == 0:
-                time.sleep(0.01)
+            wait_for(lambda: s.server.engine.inflight == 1, what="the call admitted")
             fut.cancel()
-            time.sleep(0.2)
+            wait_for(lambda: _metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1, what="the server to see the cancel")
         s.server.engine.resume()
-        deadline = time.time() + 5
-        while s.server.engine.inflight and time.time() < deadline:
-            time.sleep(0.01)
-        assert s.server.engine.inflight == 0
-        assert _metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1
+        wait_for(lambda: s.server.engine.inflight == 0, what="the cancelled row to be freed")
     finally:
         s.stop()
 
@@ -345,11 +337,20 @@ def _free_port() -> int:
 
 
 def test_client_retries_until_a_late_server_is_up(tiny_checkpoint: Path) -> None:
-    port, http_port = _free_port(), _free_port()
+    http_port = _free_port()
     holder: dict = {}
+    # A bare socket holds the port: the server starts only once the client's first attempt has
+    # reached it and been turned away, so the client must retry to succeed.
+    gate = socket.socket()
+    gate.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    gate.bind(("127.0.0.1", 0))
+    gate.listen()
+    port = gate.getsockname()[1]
 
     def start_on_port() -> None:
-        time.sleep(1.0)
+        conn, _ = gate.accept()
+        conn.close()
+        gate.close()
         holder["s"] = ServerThread(policies=[f"tiny={tiny_checkpoint}"], grpc_port=port, http_port=http_port)
 
     t = threading.Thread(target=start_on_port)
@@ -380,10 +381,9 @@ def test_drain_lets_in_flight_requests_finish(tiny_checkpoint: Path) -> None:
         threads = [threading.Thread(target=lambda c=c: results.append(c.act(obs, mode="fixed", steps=10))) for c in clients]
         for th in threads:
             th.start()
-        while s.server.engine.inflight < 3:
-            time.sleep(0.01)
+        wait_for(lambda: s.server.engine.inflight == 3, what="three requests admitted")
         stopping = s.drain()
-        time.sleep(0.2)
+        wait_for(lambda: not s.server.ready, what="readiness to turn false")
         assert httpx.get(s.http_url + "/readyz").status_code == 503  # not ready while draining
         with PolicyClient(s.grpc_url, retry=RetryPolicy(attempts=1)) as late, pytest.raises(Unavailable):
             late.act(obs)
@@ -396,6 +396,8 @@ def test_drain_lets_in_flight_requests_finish(tiny_checkpoint: Path) -> None:
             c.close()
     finally:
         s.loop.call_soon_threadsafe(s.loop.stop)
+        s.thread.join(timeout=10)
+        assert not s.thread.is_alive()
 
 
 def test_sigterm_stops_the_process_cleanly(tiny_checkpoint: Path) -> None:
@@ -436,6 +438,7 @@ def test_grafana_dashboard_uses_only_exported_metrics(server: ServerThread) -> N
     assert not missing, missing
 
 
+@pytest.mark.slow
 def test_a_burst_beyond_grpc_cores_pending_limit_gets_answers_not_cancels(tiny_checkpoint: Path) -> None:
     # gRPC core cancels calls waiting for a handler past 1000 (hard limit 3000) unless told otherwise;
     # a burst must meet admission control instead: answered or RESOURCE_EXHAUSTED, never CANCELLED.

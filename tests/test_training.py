@@ -13,6 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_training.bc import BCConfig, train_bc
@@ -178,6 +179,12 @@ def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str])
         assert "--task" in text or "--checkpoint" in text
 
 
+def _last_logged(log: Path) -> int:
+    rows = [line.split(",")[0] for line in log.read_text().splitlines()[1:] if line]
+    return int(rows[-1]) if rows else -1
+
+
+@pytest.mark.slow
 def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "bc"
     args = [sys.executable, "-m", "d3p_training.cli", "bc", "--task", "lift", "--dataset", str(lift_dataset), "--out", str(out)]
@@ -191,7 +198,9 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
             time.sleep(0.2)
         else:
             pytest.fail("no checkpoint at 200 iterations within 120 s")
-        time.sleep(0.5)  # let it log past the checkpoint before it dies
+        # Let it log past its last checkpoint before it dies, so the resume must drop those rows.
+        saved_at = read_manifest(out)["provenance"]["iterations"]
+        wait_for(lambda: _last_logged(out / "log.csv") > saved_at + 10, timeout=60, what="log rows past the checkpoint")
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()

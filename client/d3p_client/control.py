@@ -34,6 +34,34 @@ from .client import PolicyClient
 from .types import ActResult
 
 
+class Clock(Protocol):
+    """Where the loop reads time, sleeps and waits for a chunk. The default is the real clock;
+    tests pass a virtual one (with a matching executor) so timing logic runs deterministically."""
+
+    def monotonic(self) -> float: ...
+
+    def sleep(self, seconds: float) -> None: ...
+
+    def wait(self, future: Future) -> ActResult: ...
+
+
+class Executor(Protocol):
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future: ...
+
+    def shutdown(self, wait: bool = True) -> None: ...
+
+
+class RealClock:
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def wait(self, future: Future) -> ActResult:
+        return future.result()
+
+
 class Robot(Protocol):
     def observe(self) -> dict[str, np.ndarray]:
         """The current observation, one array per key of the policy's spec."""
@@ -77,15 +105,23 @@ class LoopStats:
 class ControlLoop:
     """Runs a ``Robot`` from a ``PolicyClient`` at a fixed rate."""
 
-    def __init__(self, client: PolicyClient, robot: Robot, config: ControlConfig | None = None):
+    def __init__(
+        self,
+        client: PolicyClient,
+        robot: Robot,
+        config: ControlConfig | None = None,
+        clock: Clock | None = None,
+        executor: Executor | None = None,
+    ):
         self.client = client
         self.robot = robot
         self.config = config or ControlConfig()
+        self.clock: Clock = clock or RealClock()
         if self.config.prefetch_steps < 0:
             raise ValueError("prefetch_steps must be >= 0")
         if self.config.on_late not in ("wait", "hold", "repeat"):
             raise ValueError(f"on_late must be 'wait', 'hold' or 'repeat', got {self.config.on_late!r}")
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="d3p-prefetch")
+        self._pool: Executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="d3p-prefetch")
         self._stop = threading.Event()
 
     def close(self) -> None:
@@ -107,7 +143,7 @@ class ControlLoop:
         pending: Future | None = self._request()
         chunk: list[np.ndarray] = []
         last_action: np.ndarray | None = None
-        next_tick = time.monotonic()
+        next_tick = self.clock.monotonic()
         self._stop.clear()
         while stats.steps < max_steps and not self._stop.is_set() and not (done and done()):
             if not chunk:
@@ -124,7 +160,7 @@ class ControlLoop:
                     continue
                 if not pending.done():
                     stats.late_ticks += 1 if stats.chunks else 0
-                result: ActResult = pending.result()
+                result: ActResult = self.clock.wait(pending)
                 chunk = list(result.actions[: result.act_steps])
                 stats.chunks += 1
                 stats.nfe.append(result.nfe)
@@ -142,17 +178,16 @@ class ControlLoop:
             pending.cancel()
         return stats
 
-    @staticmethod
-    def _sleep_until(next_tick: float, period: float, stats: LoopStats) -> float:
+    def _sleep_until(self, next_tick: float, period: float, stats: LoopStats) -> float:
         if period <= 0:
             return next_tick
         next_tick += period
-        delay = next_tick - time.monotonic()
+        delay = next_tick - self.clock.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            self.clock.sleep(delay)
         else:
             stats.overruns += 1
-            next_tick = time.monotonic()  # do not try to catch up with a burst
+            next_tick = self.clock.monotonic()  # do not try to catch up with a burst
         return next_tick
 
 

@@ -109,6 +109,11 @@ class Engine:
         with self._lock:
             return self.scheduler.inflight
 
+    def rows(self) -> list[Row]:
+        """A snapshot of the admitted rows (their levels, NFE, deadlines)."""
+        with self._lock:
+            return self.scheduler.rows()
+
     def full(self) -> bool:
         """Whether a request arriving now would be refused. Lock-free: a hint for shedding load
         before decoding a request; ``submit`` remains the check that counts."""

@@ -104,6 +104,10 @@ class Scheduler:
     def inflight(self) -> int:
         return sum(len(rows) for rows in self._running.values())
 
+    def rows(self) -> list[Row]:
+        """Every admitted row not yet answered (a snapshot, for inspection and tests)."""
+        return [r for rows in self._running.values() for r in rows.values()]
+
     def add(self, row: Row) -> None:
         """Admit a row; raises QueueFull beyond ``max_inflight`` (never queues without bound)."""
         if self.inflight >= self.max_inflight:

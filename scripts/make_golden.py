@@ -1,0 +1,65 @@
+"""Write tests/golden/checkpoints.safetensors: the committed checkpoints' action chunks for fixed
+observations and seeds, which tests/test_golden.py pins.
+
+    .venv/bin/python scripts/make_golden.py
+
+Rerun it only when a checkpoint is replaced on purpose (and say so in the commit): any other
+change to these numbers is a regression in the math, the checkpoint format or the normaliser.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import save_file
+
+from d3p_policy import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "tests" / "golden" / "checkpoints.safetensors"
+SAMPLERS = ("fixed:10", "fixed:3", "fixed:1", "d3p")
+N_OBS = 4
+SEED = 1234
+
+
+def golden_observations(policy, n: int = N_OBS, seed: int = 0) -> np.ndarray:
+    """(n, obs_dim) raw observations inside the training range (10–90 % of each dimension)."""
+    lo, hi = policy.normalizer.obs_min.numpy(), policy.normalizer.obs_max.numpy()
+    u = np.random.default_rng(seed).uniform(0.1, 0.9, size=(n, lo.size)).astype(np.float32)
+    return (lo + (hi - lo) * u).astype(np.float32)
+
+
+def chunks(policy, obs: np.ndarray, sampler: str) -> tuple[np.ndarray, np.ndarray]:
+    """(actions (n, Tp, Da), nfe (n,)) for ``sampler``; row i's initial noise comes from seed
+    ``SEED + i``, as a served request with ``seed=SEED + i`` draws it."""
+    out = [policy.sample(o[None], sampler, generator=torch.Generator().manual_seed(SEED + i)) for i, o in enumerate(obs)]
+    actions = np.concatenate([a for a, _ in out]).astype(np.float32)
+    return actions, np.asarray([int(c.nfe[0]) for _, c in out], dtype=np.int64)
+
+
+def checkpoints() -> list[Path]:
+    return sorted(p.parent for p in (ROOT / "checkpoints").glob("*/manifest.json"))
+
+
+def main() -> None:
+    tensors: dict[str, np.ndarray] = {}
+    for d in checkpoints():
+        policy = load_checkpoint(d)
+        obs = golden_observations(policy)
+        tensors[f"{d.name}/obs"] = obs
+        for sampler in SAMPLERS:
+            if sampler == "d3p" and policy.adaptor is None:
+                continue
+            actions, nfe = chunks(policy, obs, sampler)
+            tensors[f"{d.name}/{sampler}/actions"] = actions
+            tensors[f"{d.name}/{sampler}/nfe"] = nfe
+        print(f"{d.name}: {', '.join(s for s in SAMPLERS if f'{d.name}/{s}/actions' in tensors)}")
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    save_file(tensors, str(OUT))
+    print(f"wrote {OUT} ({OUT.stat().st_size} bytes, {len(tensors)} tensors)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""Golden outputs: every committed checkpoint still produces the action chunks it produced when
+it was committed, for fixed observations and seeds (stored in tests/golden/checkpoints.safetensors
+by scripts/make_golden.py). A change here means the math, the checkpoint format or the normaliser
+changed what a trained policy does; regenerate only when a checkpoint is replaced on purpose."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from d3p_policy import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import make_golden  # noqa: E402
+
+GOLDEN = load_file(str(ROOT / "tests" / "golden" / "checkpoints.safetensors"))
+NAMES = sorted({k.split("/")[0] for k in GOLDEN})
+
+
+def test_every_committed_checkpoint_is_pinned() -> None:
+    assert NAMES == [d.name for d in make_golden.checkpoints()]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_checkpoint_reproduces_its_golden_chunks(name: str) -> None:
+    policy = load_checkpoint(ROOT / "checkpoints" / name)
+    obs = GOLDEN[f"{name}/obs"]
+    np.testing.assert_array_equal(obs, make_golden.golden_observations(policy))
+    samplers = [s for s in make_golden.SAMPLERS if f"{name}/{s}/actions" in GOLDEN]
+    assert samplers[:3] == ["fixed:10", "fixed:3", "fixed:1"] and (("d3p" in samplers) == (policy.adaptor is not None))
+    for sampler in samplers:
+        actions, nfe = make_golden.chunks(policy, obs, sampler)
+        np.testing.assert_array_equal(nfe, GOLDEN[f"{name}/{sampler}/nfe"], err_msg=f"{name} {sampler}")
+        np.testing.assert_allclose(actions, GOLDEN[f"{name}/{sampler}/actions"], rtol=0, atol=1e-5, err_msg=f"{name} {sampler}")
+
+
+def test_the_bundled_policy_serves_its_golden_chunks() -> None:
+    """Through the server and client, as a robot gets them."""
+    from conftest import ServerThread
+
+    from d3p_client import PolicyClient
+
+    s = ServerThread(policies=[f"lift={ROOT / 'checkpoints' / 'lift-d3p'}"])
+    try:
+        with PolicyClient(s.grpc_url) as c:
+            spec = c.info()
+            obs = GOLDEN["lift-d3p/obs"]
+            sizes = np.cumsum([0, *[int(np.prod(t.shape)) for t in spec.observation]])
+            for i, row in enumerate(obs):
+                o = {t.name: row[sizes[j] : sizes[j + 1]].reshape(t.shape) for j, t in enumerate(spec.observation)}
+                for sampler, mode, steps in (("d3p", "d3p", 0), ("fixed:3", "fixed", 3)):
+                    served = c.act(o, mode=mode, steps=steps, seed=make_golden.SEED + i)
+                    np.testing.assert_allclose(served.actions, GOLDEN[f"lift-d3p/{sampler}/actions"][i], rtol=0, atol=1e-5)
+                    assert served.nfe == GOLDEN[f"lift-d3p/{sampler}/nfe"][i]
+    finally:
+        s.stop()
