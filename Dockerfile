@@ -4,14 +4,15 @@
 # Build arguments:
 #   BASE_IMAGE   a Debian bookworm image (default the public one; scripts/docker_smoke.sh can build a local one)
 #   TORCH_SPEC   the torch requirement; a wheel placed in docker/wheels/ is preferred over any index
-#   TORCH_INDEX  extra index for torch (default PyTorch's CPU wheels); empty to use only docker/wheels/ and PyPI
+#   TORCH_INDEX  an extra package index for torch, e.g. PyTorch's CPU wheel index (default empty: torch
+#                comes from docker/wheels/ or the default index, where it is the large CUDA build)
 # pip may need the machine's CA bundle to reach the registry: put it at docker/certs/ca.crt before
 # building (scripts/docker_smoke.sh does); it is a public certificate list, used only by pip.
 ARG BASE_IMAGE=debian:bookworm-slim
 FROM ${BASE_IMAGE}
 
 ARG TORCH_SPEC="torch==2.13.0"
-ARG TORCH_INDEX="https://download.pytorch.org/whl/cpu"
+ARG TORCH_INDEX=""
 
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \

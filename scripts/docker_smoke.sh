@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Build the d3p-server image, run it, call it through the client on both transports, stop it.
 # Works on a bare machine as root: starts a Docker engine if none answers, and builds a local
-# Debian base image with debootstrap when the public one cannot be pulled (see ENVIRONMENT.md).
+# Debian base image with debootstrap when the public one cannot be pulled.
 #   scripts/docker_smoke.sh            (CI runs this)
+# Where packages come from is the machine's own configuration: the Debian mirror of apt's sources
+# (or DEBIAN_MIRROR), the torch wheel pip's find-links hold (or TORCH_INDEX, an extra index).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 IMAGE=${IMAGE:-d3p-server}
@@ -27,8 +29,10 @@ if [ -z "$BASE" ]; then
     BASE=d3p-base:bookworm
     if ! docker image inspect "$BASE" >/dev/null 2>&1; then
       command -v debootstrap >/dev/null || { apt-get update -qq && apt-get install -y -qq debootstrap >/dev/null; }
-      mirror=$(grep -hoE '^URIs: *http[^ ]*debian/?$' /etc/apt/sources.list.d/*.sources 2>/dev/null | head -1 | awk '{print $2}')
-      mirror=${mirror:-http://deb.debian.org/debian}
+      mirror=${DEBIAN_MIRROR:-}
+      [ -n "$mirror" ] || mirror=$(grep -hoE '^URIs: *http[^ ]*debian/?$' /etc/apt/sources.list.d/*.sources 2>/dev/null | head -1 | awk '{print $2}')
+      [ -n "$mirror" ] || mirror=$(grep -hoE '^deb +http[^ ]*debian/? +bookworm' /etc/apt/sources.list 2>/dev/null | head -1 | awk '{print $2}')
+      [ -n "$mirror" ] || { log "no Debian mirror in apt's sources: set DEBIAN_MIRROR"; exit 1; }
       rootfs=$(mktemp -d)
       log "building a local base image from $mirror (debootstrap)"
       debootstrap --variant=minbase bookworm "$rootfs" "$mirror" >/tmp/d3p-debootstrap.log 2>&1 \
@@ -45,10 +49,12 @@ for d in $wheel_dirs /opt/wheels; do
   w=$(ls "$d"/torch-2.13.0*cp311*.whl 2>/dev/null | head -1 || true)
   if [ -n "$w" ]; then cp -n "$w" docker/wheels/ 2>/dev/null || true; break; fi
 done
-torch_index=""
-ls docker/wheels/torch-*.whl >/dev/null 2>&1 || torch_index="https://download.pytorch.org/whl/cpu"
+torch_index=${TORCH_INDEX:-}
+if ! ls docker/wheels/torch-*.whl >/dev/null 2>&1 && [ -z "$torch_index" ]; then
+  log "no torch wheel found and TORCH_INDEX unset: torch comes from the default index (the large CUDA build)"
+fi
 
-# pip in the build trusts the same CA bundle as pip here (ENVIRONMENT.md).
+# pip in the build trusts the same CA bundle as pip on this machine.
 [ -f /etc/ssl/certs/ca-certificates.crt ] && cp /etc/ssl/certs/ca-certificates.crt docker/certs/ca.crt
 log "building $IMAGE on $BASE"
 # The classic builder: BuildKit needs the buildx plugin, which this machine does not have.

@@ -50,8 +50,9 @@ def _mutate_tensor(rng: random.Random, t: pb.Tensor) -> str:
         t.data = t.data[: rng.randint(0, len(t.data))] if rng.random() < 0.5 else t.data + bytes(rng.randint(1, 9))
     elif kind == "values":
         a = np.frombuffer(t.data, np.float32).copy() if t.dtype == pb.DTYPE_FLOAT32 else np.frombuffer(t.data, np.float64).copy()
-        for _ in range(rng.randint(1, 3)):
-            a[rng.randrange(a.size)] = rng.choice(WEIRD_FLOATS) * rng.choice([1, -1])
+        with np.errstate(over="ignore"):  # 1e300 into float32 is inf: one of the values wanted
+            for _ in range(rng.randint(1, 3)):
+                a[rng.randrange(a.size)] = rng.choice(WEIRD_FLOATS) * rng.choice([1, -1])
         t.data = a.tobytes()
     elif kind == "name":
         t.name = rng.choice(["", "x" * rng.randint(1, 5000), "objéct", "robot0_eef_pos ", "\x00", t.name.upper()])

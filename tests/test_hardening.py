@@ -158,7 +158,10 @@ def test_impossible_shapes_are_invalid_argument_on_both_transports(server: Serve
 
 
 # --- 3. undecodable protobuf --------------------------------------------------------------------
-def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(server: ServerThread, caplog: pytest.LogCaptureFixture) -> None:
+def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(
+    tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    server = ServerThread(policies=[f"tiny={tiny_checkpoint}"])  # its own: the log limit is per server
     rng = random.Random(3)
     bodies = [b"\xff\xff\xff\xff"] + [bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 64))) for _ in range(200)]
     codes = []
@@ -170,6 +173,7 @@ def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(serv
                 codes.append(grpc.StatusCode.OK)
             except grpc.RpcError as e:
                 codes.append(e.code())
+    server.stop()
     assert grpc.StatusCode.UNKNOWN not in codes
     assert codes[0] == grpc.StatusCode.INVALID_ARGUMENT
     assert set(codes) <= {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND}  # random bytes may parse
@@ -177,6 +181,20 @@ def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(serv
     assert 1 <= len(undecodable) <= 2, len(undecodable)  # one line per 10 s, not one per request
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
     assert all(r.exc_info is None and "\n" not in r.getMessage() for r in undecodable)
+
+
+def test_rate_limited_log_counts_what_it_drops(caplog: pytest.LogCaptureFixture) -> None:
+    from d3p_server.logutil import RateLimitedLog
+
+    now = [0.0]
+    limited = RateLimitedLog(logging.getLogger("test.limited"), interval_s=10.0, clock=lambda: now[0])
+    with caplog.at_level(logging.WARNING, logger="test.limited"):
+        assert limited.warning("k", "first")
+        assert not any(limited.warning("k", "again") for _ in range(99))
+        assert limited.warning("other", "another key")
+        now[0] = 10.5
+        assert limited.warning("k", "later")
+    assert [r.getMessage() for r in caplog.records] == ["first", "another key", "later (99 more like it in the last 10 s not logged)"]
 
 
 # --- 4. echoed input is clipped -----------------------------------------------------------------

@@ -22,7 +22,6 @@ from .runner import PendingState, PolicyRunner
 from .scheduler import QueueFull, Row, Scheduler, Status
 
 log = logging.getLogger("d3p.engine")
-_limited = RateLimitedLog(log)
 
 
 @dataclass
@@ -72,6 +71,7 @@ class Engine:
         self.runners = runners
         self.scheduler = Scheduler(max_batch_size, max_inflight)
         self.metrics = metrics or Metrics()
+        self._limited = RateLimitedLog(log)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         # (policy, engine key) -> (loop of the caller, its future, the id to answer with)
@@ -196,7 +196,9 @@ class Engine:
         if actions is not None and not np.isfinite(actions).all():
             # A robot must never receive a non-finite action: fail the row, never answer OK.
             self.metrics.nonfinite.labels(policy=row.policy).inc()
-            _limited.warning(f"nonfinite:{row.policy}", f"policy {row.policy} produced a non-finite action chunk; answered as an error")
+            self._limited.warning(
+                f"nonfinite:{row.policy}", f"policy {row.policy} produced a non-finite action chunk; answered as an error"
+            )
             row.status, row.error = Status.FAILED, f"policy {row.policy} produced a non-finite action chunk (NaN or Inf); it was not sent"
         if row.status is Status.DONE:
             assert actions is not None

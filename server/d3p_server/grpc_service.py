@@ -22,7 +22,6 @@ from .logutil import RateLimitedLog
 from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
 
 log = logging.getLogger("d3p.grpc")
-_limited = RateLimitedLog(log)
 SERVICE = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 MAX_MESSAGE = 1000  # characters of a status message: well under gRPC's 16 KB metadata limit
 
@@ -65,15 +64,19 @@ def observation_from_pb(tensors, shapes: dict[str, list[int]] | None = None) -> 
     return obs
 
 
-def parse(message_type: type[Message], data: bytes, transport: str, metrics=None) -> Any:
-    """Bytes → a message of ``message_type``, or InvalidArgument (logged once per interval)."""
+def parse(message_type: type[Message], data: bytes, transport: str, metrics=None, limited: RateLimitedLog | None = None) -> Any:
+    """Bytes → a message of ``message_type``, or InvalidArgument (counted, and logged through
+    ``limited``: one line per interval however many arrive)."""
     msg = message_type()
     try:
         msg.ParseFromString(data)
     except (DecodeError, RuntimeWarning, ValueError) as e:
         if metrics is not None:
             metrics.undecodable.labels(transport=transport).inc()
-        _limited.warning(f"undecodable:{transport}", f"{transport}: refused a body that is not a {message_type.DESCRIPTOR.full_name}: {e}")
+        if limited is not None:
+            limited.warning(
+                f"undecodable:{transport}", f"{transport}: refused a body that is not a {message_type.DESCRIPTOR.full_name}: {e}"
+            )
         raise InvalidArgument("request", f"body is not a serialized {message_type.DESCRIPTOR.full_name}") from None
     return msg
 
@@ -130,6 +133,7 @@ class PolicyServicer:
         self.service = service
         self.max_request_bytes = max_request_bytes
         self.metrics = service.engine.metrics
+        self.limited = RateLimitedLog(log)
 
     async def _act(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
         opts: Options | None = None
@@ -138,7 +142,7 @@ class PolicyServicer:
             if len(data) > self.max_request_bytes:
                 raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
             self.service.shed()
-            request = parse(pb.ActRequest, data, "grpc", self.metrics)
+            request = parse(pb.ActRequest, data, "grpc", self.metrics, self.limited)
             opts = options_from_pb(request.options)
             spec = self.service.runner(opts.policy).policy.spec
             obs = observation_from_pb(request.observation, spec.obs_shapes)
@@ -171,7 +175,7 @@ class PolicyServicer:
 
     async def GetPolicyInfo(self, request: bytes, context):  # noqa: N802
         try:
-            return info_to_pb(self.service.info(parse(pb.GetPolicyInfoRequest, request, "grpc", self.metrics).policy))
+            return info_to_pb(self.service.info(parse(pb.GetPolicyInfoRequest, request, "grpc", self.metrics, self.limited).policy))
         except InvalidArgument as e:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, codec.clip(str(e), MAX_MESSAGE))
         except NotFound as e:
@@ -179,7 +183,7 @@ class PolicyServicer:
 
     async def ListPolicies(self, request: bytes, context):  # noqa: N802
         try:
-            parse(pb.ListPoliciesRequest, request, "grpc", self.metrics)
+            parse(pb.ListPoliciesRequest, request, "grpc", self.metrics, self.limited)
         except InvalidArgument as e:
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
         return pb.ListPoliciesResponse(policies=[info_to_pb(i) for i in self.service.list()])

@@ -32,6 +32,7 @@ from d3p.v1.codec import clip
 
 from .engine import ActResult, RequestFailed
 from .grpc_service import observation_from_pb, options_from_pb, parse, response_to_pb
+from .logutil import RateLimitedLog
 from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
 
 PROTOBUF = "application/x-protobuf"
@@ -171,6 +172,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
     """``ready()`` says whether /readyz answers 200 (warm, not draining)."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
     counters = service.engine.metrics
+    limited = RateLimitedLog(log)
 
     @app.post(
         "/v1/act",
@@ -228,7 +230,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
             raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
         timeout_ms: float | None = None
         if ctype == PROTOBUF:
-            msg = parse(pb.ActRequest, body, "http", counters)
+            msg = parse(pb.ActRequest, body, "http", counters, limited)
             opts = request.state.options = options_from_pb(msg.options)
             obs = observation_from_pb(msg.observation, service.runner(opts.policy).policy.spec.obs_shapes)
         else:
