@@ -46,6 +46,19 @@ def wait_for(condition: Callable[[], bool], timeout: float = 10.0, what: str = "
         time.sleep(0.005)
 
 
+def metric(url: str, name: str, **labels) -> float:
+    """The sum of a Prometheus sample ``name`` over the series matching ``labels``, from /metrics."""
+    import httpx
+    from prometheus_client.parser import text_string_to_metric_families
+
+    total = 0.0
+    for fam in text_string_to_metric_families(httpx.get(url + "/metrics").text):
+        for smp in fam.samples:
+            if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
+                total += smp.value
+    return total
+
+
 def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {k: rng.uniform(-1, 1, size=SHAPES[k]).astype(np.float32) for k in KEYS}
 

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from conftest import KEYS, ServerThread, make_policy, random_obs, wait_for
+from conftest import KEYS, ServerThread, make_policy, metric, random_obs, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from d3p.v1 import codec
@@ -42,15 +42,6 @@ def _act_pb(tensors: list, **opts) -> bytes:
 
 def _good_tensors(rng: np.random.Generator) -> list:
     return [codec.encode(k, v) for k, v in random_obs(rng).items()]
-
-
-def _metric(url: str, name: str, **labels) -> float:
-    total = 0.0
-    for fam in text_string_to_metric_families(httpx.get(url + "/metrics").text):
-        for smp in fam.samples:
-            if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
-                total += smp.value
-    return total
 
 
 # --- 1. extreme finite observations -------------------------------------------------------------
@@ -119,9 +110,9 @@ def test_a_non_finite_chunk_is_an_error_never_ok(nan_checkpoint: Path) -> None:
         assert e.value.code() == grpc.StatusCode.INTERNAL and "non-finite" in e.value.details()
         r = httpx.post(s.http_url + "/v1/act", json={"observation": {k: v.tolist() for k, v in random_obs(rng).items()}})
         assert r.status_code == 500 and "non-finite" in r.json()["error"]["message"]
-        assert _metric(s.http_url, "d3p_nonfinite_chunks_total", policy="nan") == 2
-        assert _metric(s.http_url, "d3p_requests_total", status="internal") == 2
-        assert _metric(s.http_url, "d3p_requests_total", status="ok") == 0
+        assert metric(s.http_url, "d3p_nonfinite_chunks_total", policy="nan") == 2
+        assert metric(s.http_url, "d3p_requests_total", status="internal") == 2
+        assert metric(s.http_url, "d3p_requests_total", status="ok") == 0
     finally:
         s.stop()
 
@@ -181,6 +172,22 @@ def test_undecodable_protobuf_is_invalid_argument_with_rate_limited_logging(
     assert 1 <= len(undecodable) <= 2, len(undecodable)  # one line per 10 s, not one per request
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
     assert all(r.exc_info is None and "\n" not in r.getMessage() for r in undecodable)
+
+
+def test_undecodable_stream_and_info_requests_are_invalid_argument(server: ServerThread) -> None:
+    with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
+        stream = ch.stream_stream("/d3p.v1.PolicyService/StreamAct", request_serializer=None, response_deserializer=None)
+        good = _act_pb(_good_tensors(np.random.default_rng(9)), mode=pb.MODE_FIXED, steps=2)
+        with pytest.raises(grpc.RpcError) as e:
+            answers = list(stream(iter([good, b"\xff\xff\xff"]), timeout=5))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        answers = list(stream(iter([good, good]), timeout=5))
+        assert [pb.ActResponse.FromString(a).nfe for a in answers] == [2, 2]
+        for method in ("GetPolicyInfo", "ListPolicies"):
+            call = ch.unary_unary(f"/d3p.v1.PolicyService/{method}", request_serializer=None, response_deserializer=None)
+            with pytest.raises(grpc.RpcError) as e:
+                call(b"\xff\xff\xff", timeout=5)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, method
 
 
 def test_rate_limited_log_counts_what_it_drops(caplog: pytest.LogCaptureFixture) -> None:
@@ -331,8 +338,8 @@ def test_draining_requests_are_counted(tiny_checkpoint: Path) -> None:
     s.server.service.accepting = False
     try:
         assert httpx.post(s.http_url + "/v1/act", json={"observation": obs}).status_code == 503
-        assert _metric(s.http_url, "d3p_requests_total", transport="http", status="unavailable") == 1
-        assert _metric(s.http_url, "d3p_rejected_total", reason="draining") == 1
+        assert metric(s.http_url, "d3p_requests_total", transport="http", status="unavailable") == 1
+        assert metric(s.http_url, "d3p_rejected_total", reason="draining") == 1
     finally:
         s.server.service.accepting = True
         s.stop()

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from conftest import ServerThread, random_obs, wait_for
+from conftest import ServerThread, metric, random_obs, wait_for
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -218,15 +218,6 @@ def test_queue_full_is_rejected_at_once(tiny_checkpoint: Path) -> None:
         s.stop()
 
 
-def _metric(url: str, name: str, **labels) -> float:
-    total = 0.0
-    for fam in text_string_to_metric_families(httpx.get(url + "/metrics").text):
-        for smp in fam.samples:
-            if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
-                total += smp.value
-    return total
-
-
 def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
     s = ServerThread(policies=[f"tiny={tiny_checkpoint}"])
     obs = random_obs(np.random.default_rng(7))
@@ -247,7 +238,7 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
         r = answers[0]
         wait_for(lambda: s.server.engine.inflight == 0, what="the expired rows to be freed")
         assert r.status_code == 504  # answered once the engine dropped the row
-        assert _metric(s.http_url, "d3p_requests_total", status="deadline_exceeded") >= 1
+        assert metric(s.http_url, "d3p_requests_total", status="deadline_exceeded") >= 1
 
         # A call cancelled by its client frees its row too.
         s.server.engine.pause()
@@ -257,7 +248,7 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
             )
             wait_for(lambda: s.server.engine.inflight == 1, what="the call admitted")
             fut.cancel()
-            wait_for(lambda: _metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1, what="the server to see the cancel")
+            wait_for(lambda: metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1, what="the server to see the cancel")
         s.server.engine.resume()
         wait_for(lambda: s.server.engine.inflight == 0, what="the cancelled row to be freed")
     finally:
@@ -285,7 +276,7 @@ def test_metrics_exposed_and_parseable(server: ServerThread) -> None:
         "d3p_requests",
     ):
         assert name in families, name
-    assert _metric(server.http_url, "d3p_request_nfe_count", policy="tiny", mode="fixed") >= 1
+    assert metric(server.http_url, "d3p_request_nfe_count", policy="tiny", mode="fixed") >= 1
 
 
 def test_health_and_readiness(server: ServerThread) -> None:
