@@ -409,3 +409,15 @@ def test_schemathesis_finds_nothing(server: ServerThread, tmp_path: Path) -> Non
     tail = r.stdout[-3000:]
     assert r.returncode == 0, tail
     assert "Unresolvable" not in r.stdout and "failure" not in tail.splitlines()[-1], tail
+
+
+def test_one_error_table_maps_every_outcome() -> None:
+    from d3p_server import errors
+
+    classes = [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, errors.ServerError)]
+    assert {c.status for c in classes} == set(errors.OUTCOMES) - {"ok", "unauthenticated"}  # auth is answered by its interceptor
+    for o in errors.OUTCOMES.values():
+        assert o.grpc in grpc.StatusCode.__members__, o
+    documented = {200, 401, 404, 415, 422, 429, 500, 503, 504}
+    assert {o.http for o in errors.OUTCOMES.values()} - {499} == documented  # 499: the caller is gone, nothing is sent
+    assert errors.outcome_of(ValueError("bug")) == "internal" and errors.public_message(ValueError("secret")) == "internal error"

@@ -8,14 +8,14 @@ from d3p_server.scheduler import QueueFull, Row, Scheduler, Status, StepOutcome
 
 
 def make_row(rid: str, policy: str = "p", top: int = 10, **kw) -> Row:
-    return Row(request_id=rid, policy=policy, mode="fixed", steps=top, top_level=top, **kw)
+    return Row(key=rid, policy=policy, mode="fixed", steps=top, top_level=top, **kw)
 
 
 def step_all(s: Scheduler, stride: int = 1, now: float = 0.0) -> tuple[list[str], list[Row]]:
     """One iteration with a fake runner that moves every row down by ``stride``."""
     plan = s.schedule(now=now)
     out = StepOutcome(next_levels=[max(r.level - stride, 0) for r in plan.rows])
-    return [r.request_id for r in plan.rows], s.update(plan, out, now=now) + plan.dropped
+    return [r.key for r in plan.rows], s.update(plan, out, now=now) + plan.dropped
 
 
 def test_rows_at_different_levels_share_a_step_and_finish_independently() -> None:
@@ -25,7 +25,7 @@ def test_rows_at_different_levels_share_a_step_and_finish_independently() -> Non
     ids, done = step_all(s)
     assert ids == ["a", "b"] and done == []
     ids, done = step_all(s)
-    assert ids == ["a", "b"] and [r.request_id for r in done] == ["a"]  # a answered at once
+    assert ids == ["a", "b"] and [r.key for r in done] == ["a"]  # a answered at once
     assert done[0].levels == [2, 1, 0] and done[0].nfe == 2 and done[0].status is Status.DONE
     s.add(make_row("c", top=5))  # joins at the next iteration, no waiting for b
     ids, _ = step_all(s)
@@ -37,7 +37,7 @@ def test_batch_size_caps_rows_and_oldest_go_first() -> None:
     for rid in "abc":
         s.add(make_row(rid, top=1))
     ids, done = step_all(s)
-    assert ids == ["a", "b"] and [r.request_id for r in done] == ["a", "b"]
+    assert ids == ["a", "b"] and [r.key for r in done] == ["a", "b"]
     ids, done = step_all(s)
     assert ids == ["c"]
 
@@ -66,8 +66,8 @@ def test_deadline_and_cancel_drop_rows_without_a_step() -> None:
     s.add(make_row("ok"))
     s.cancel("p", "gone")
     plan = s.schedule(now=6.0)
-    assert [r.request_id for r in plan.rows] == ["ok"]
-    statuses = {r.request_id: r.status for r in plan.dropped}
+    assert [r.key for r in plan.rows] == ["ok"]
+    statuses = {r.key: r.status for r in plan.dropped}
     assert statuses == {"late": Status.EXPIRED, "gone": Status.CANCELLED}
     assert s.inflight == 1
 

@@ -482,7 +482,7 @@ def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Pa
         outcome = runner.execute(plan)
         assert outcome.error is None
         for r in sched.update(plan, outcome):
-            done[r.request_id] = (runner.final_actions(r.state), list(r.levels))
+            done[r.key] = (runner.final_actions(r.state), list(r.levels))
         step += 1
     for rid, (actions, levels) in done.items():
         np.testing.assert_allclose(actions, expected[rid][0], atol=1e-5, err_msg=rid)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import Cancelled, DeadlineExceeded, Internal, ServerError
 from .logutil import RateLimitedLog
 from .metrics import Metrics
 from .runner import PendingState, PolicyRunner
@@ -25,7 +26,7 @@ log = logging.getLogger("d3p.engine")
 
 
 @dataclass
-class ActRequest:
+class EngineRequest:
     """A validated request, transport-independent."""
 
     policy: str
@@ -40,7 +41,9 @@ class ActRequest:
 
 
 @dataclass
-class ActResult:
+class ChunkResult:
+    """One answered request: its chunk and what it cost."""
+
     request_id: str
     policy: str
     mode: str
@@ -52,14 +55,6 @@ class ActResult:
     queue_ms: float
     compute_ms: float
     total_ms: float
-
-
-class RequestFailed(Exception):
-    """A row ended without an action chunk: status says why (deadline, cancelled, error)."""
-
-    def __init__(self, status: Status, message: str):
-        super().__init__(message)
-        self.status = status
 
 
 class Engine:
@@ -120,19 +115,20 @@ class Engine:
         return self._stop or self.scheduler.inflight >= self.scheduler.max_inflight
 
     # --- submission (any thread with a running event loop) ----------------------------------------
-    def submit(self, req: ActRequest) -> tuple[str, asyncio.Future]:
-        """Admit a request. Returns (engine key, future); the future resolves to an ActResult or
-        raises RequestFailed. The key (unique, unlike client request ids) is what ``cancel`` takes.
+    def submit(self, req: EngineRequest) -> tuple[str, asyncio.Future]:
+        """Admit a request. Returns (engine key, future); the future resolves to a ChunkResult or
+        raises DeadlineExceeded / Internal. The key (unique, unlike client request ids) is what
+        ``cancel`` takes.
 
         Raises QueueFull at once when the server is at its in-flight limit.
         """
         runner = self.runners[req.policy]
         loop = asyncio.get_running_loop()
         fut: asyncio.Future = loop.create_future()
-        rid = uuid.uuid4().hex
+        key = uuid.uuid4().hex
         now = time.monotonic()
         row = Row(
-            request_id=rid,
+            key=key,
             policy=req.policy,
             mode=req.mode,
             steps=req.steps,
@@ -147,14 +143,14 @@ class Engine:
             if self._stop:
                 raise QueueFull("engine is stopping")
             self.scheduler.add(row)  # may raise QueueFull
-            self._futures[(req.policy, rid)] = (loop, fut, req.request_id or rid)
+            self._futures[(req.policy, key)] = (loop, fut, req.request_id or key)
             self.metrics.inflight.labels(policy=req.policy).inc()
             self._wake.notify()
-        return rid, fut
+        return key, fut
 
-    def cancel(self, policy: str, request_id: str) -> None:
+    def cancel(self, policy: str, key: str) -> None:
         with self._wake:
-            self.scheduler.cancel(policy, request_id)
+            self.scheduler.cancel(policy, key)
             self._wake.notify()
 
     # --- the stepping thread ----------------------------------------------------------------------
@@ -186,7 +182,7 @@ class Engine:
 
     def _finish(self, row: Row) -> None:
         with self._lock:
-            entry = self._futures.pop((row.policy, row.request_id), None)
+            entry = self._futures.pop((row.policy, row.key), None)
         self.metrics.inflight.labels(policy=row.policy).dec()
         if entry is None:
             return
@@ -204,7 +200,7 @@ class Engine:
             assert actions is not None
             end = row.finished_at or time.monotonic()
             first = row.first_step or end
-            result = ActResult(
+            result = ChunkResult(
                 request_id=client_id,
                 policy=row.policy,
                 mode=row.mode,
@@ -220,15 +216,17 @@ class Engine:
             self.metrics.observe_done(row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3)
             loop.call_soon_threadsafe(_resolve, fut, result, None)
         else:
-            message = {
-                Status.EXPIRED: f"request {client_id} passed its deadline after {row.nfe} denoising steps",
-                Status.CANCELLED: f"request {client_id} was cancelled",
-                Status.FAILED: f"request {client_id} failed: {row.error}",
-            }.get(row.status, f"request {client_id} ended with status {row.status.value}")
-            loop.call_soon_threadsafe(_resolve, fut, None, RequestFailed(row.status, message))
+            error: ServerError
+            if row.status is Status.EXPIRED:
+                error = DeadlineExceeded(f"request {client_id} passed its deadline after {row.nfe} denoising steps")
+            elif row.status is Status.CANCELLED:
+                error = Cancelled(f"request {client_id} was cancelled")
+            else:
+                error = Internal(f"request {client_id} failed: {row.error}")
+            loop.call_soon_threadsafe(_resolve, fut, None, error)
 
 
-def _resolve(fut: asyncio.Future, result: ActResult | None, error: Exception | None) -> None:
+def _resolve(fut: asyncio.Future, result: ChunkResult | None, error: Exception | None) -> None:
     if fut.done():  # the caller went away (cancelled its await)
         return
     if error is not None:
@@ -237,4 +235,4 @@ def _resolve(fut: asyncio.Future, result: ActResult | None, error: Exception | N
         fut.set_result(result)
 
 
-__all__ = ["ActRequest", "ActResult", "Engine", "QueueFull", "RequestFailed"]
+__all__ = ["ChunkResult", "Engine", "EngineRequest", "QueueFull"]

@@ -17,9 +17,10 @@ from google.protobuf.message import DecodeError, Message
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
-from .engine import ActResult, RequestFailed
+from .engine import ChunkResult
+from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
 from .logutil import RateLimitedLog
-from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
+from .service import Options, PolicyService
 
 log = logging.getLogger("d3p.grpc")
 SERVICE = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -81,7 +82,7 @@ def parse(message_type: type[Message], data: bytes, transport: str, metrics=None
     return msg
 
 
-def response_to_pb(r: ActResult) -> pb.ActResponse:
+def response_to_pb(r: ChunkResult) -> pb.ActResponse:
     return pb.ActResponse(
         actions=codec.encode("actions", r.actions.astype("float32")),
         nfe=r.nfe,
@@ -115,17 +116,6 @@ def info_to_pb(i: dict) -> pb.PolicyInfo:
     )
 
 
-GRPC_CODES = {
-    "invalid_argument": grpc.StatusCode.INVALID_ARGUMENT,
-    "not_found": grpc.StatusCode.NOT_FOUND,
-    "resource_exhausted": grpc.StatusCode.RESOURCE_EXHAUSTED,
-    "deadline_exceeded": grpc.StatusCode.DEADLINE_EXCEEDED,
-    "unavailable": grpc.StatusCode.UNAVAILABLE,
-    "cancelled": grpc.StatusCode.CANCELLED,
-    "internal": grpc.StatusCode.INTERNAL,
-}
-
-
 class PolicyServicer:
     """``d3p.v1.PolicyService`` over ``PolicyService``. Register it with ``add_to_server``."""
 
@@ -148,7 +138,7 @@ class PolicyServicer:
             obs = observation_from_pb(request.observation, spec.obs_shapes)
             result = await self.service.act(obs, opts, timeout_s=context.time_remaining())
             return response_to_pb(result)
-        except (InvalidArgument, NotFound, Overloaded, DeadlineExceeded, Unavailable, RequestFailed, asyncio.CancelledError) as e:
+        except (ServerError, asyncio.CancelledError) as e:
             error = e
         except Exception as e:  # a bug must still be a clean INTERNAL, counted
             log.exception("Act failed")
@@ -158,11 +148,10 @@ class PolicyServicer:
             self.metrics.count("grpc", policy, mode, outcome_of(error))
         if isinstance(error, asyncio.CancelledError):
             raise error
-        status = outcome_of(error)
+        assert error is not None
         if isinstance(error, Overloaded):
             context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
-        message = str(error) if status != "internal" or isinstance(error, RequestFailed) else "internal error"
-        await context.abort(GRPC_CODES[status], codec.clip(message, MAX_MESSAGE))
+        await abort(context, error)
         raise AssertionError("unreachable")  # context.abort raises
 
     async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
@@ -176,17 +165,21 @@ class PolicyServicer:
     async def GetPolicyInfo(self, request: bytes, context):  # noqa: N802
         try:
             return info_to_pb(self.service.info(parse(pb.GetPolicyInfoRequest, request, "grpc", self.metrics, self.limited).policy))
-        except InvalidArgument as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, codec.clip(str(e), MAX_MESSAGE))
-        except NotFound as e:
-            await context.abort(grpc.StatusCode.NOT_FOUND, codec.clip(str(e), MAX_MESSAGE))
+        except (InvalidArgument, NotFound) as e:
+            await abort(context, e)
 
     async def ListPolicies(self, request: bytes, context):  # noqa: N802
         try:
             parse(pb.ListPoliciesRequest, request, "grpc", self.metrics, self.limited)
         except InvalidArgument as e:
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            await abort(context, e)
         return pb.ListPoliciesResponse(policies=[info_to_pb(i) for i in self.service.list()])
+
+
+async def abort(context: grpc.aio.ServicerContext, error: BaseException) -> None:
+    """End the call with the error's gRPC code (from ``errors.OUTCOMES``) and a bounded message."""
+    code = grpc.StatusCode[OUTCOMES[outcome_of(error)].grpc]
+    await context.abort(code, codec.clip(public_message(error), MAX_MESSAGE))
 
 
 def _serialize(message: Message) -> bytes:

@@ -30,10 +30,11 @@ from pydantic.json_schema import models_json_schema
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1.codec import clip
 
-from .engine import ActResult, RequestFailed
+from .engine import ChunkResult
+from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
 from .grpc_service import observation_from_pb, options_from_pb, parse, response_to_pb
 from .logutil import RateLimitedLog
-from .service import DeadlineExceeded, InvalidArgument, NotFound, Options, Overloaded, PolicyService, Unavailable, outcome_of
+from .service import Options, PolicyService
 
 PROTOBUF = "application/x-protobuf"
 JSON = "application/json"
@@ -100,7 +101,7 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {c: {"description": reasons[c], "content": {JSON: {"schema": {"$ref": "#/components/schemas/ErrorModel"}}}} for c in codes}
 
 
-def result_json(r: ActResult) -> dict[str, Any]:
+def result_json(r: ChunkResult) -> dict[str, Any]:
     return {
         "actions": r.actions.tolist(),
         "nfe": r.nfe,
@@ -114,17 +115,6 @@ def result_json(r: ActResult) -> dict[str, Any]:
     }
 
 
-HTTP_STATUS = {
-    "invalid_argument": 422,
-    "unsupported_media_type": 415,
-    "not_found": 404,
-    "resource_exhausted": 429,
-    "deadline_exceeded": 504,
-    "unavailable": 503,
-    "internal": 500,
-}
-
-
 def _error(status: int, code: str, message: str, field: str | None = None, headers: dict | None = None) -> JSONResponse:
     body: dict[str, Any] = {"error": {"code": code, "message": clip(message, 1000)}}
     if field:
@@ -133,19 +123,10 @@ def _error(status: int, code: str, message: str, field: str | None = None, heade
 
 
 def _error_for(e: BaseException) -> JSONResponse:
-    """The JSON error answer for an exception raised while handling /v1/act."""
+    """The JSON error answer for an exception raised while handling /v1/act (``errors.OUTCOMES``)."""
     code = outcome_of(e)
-    if isinstance(e, Overloaded):
-        return _error(429, code, str(e), headers={"Retry-After": str(max(1, round(e.retry_after_s)))})
-    if isinstance(e, InvalidArgument):
-        return _error(422, code, str(e), e.field)
-    if code == "internal" and not isinstance(e, RequestFailed):
-        return _error(500, code, "internal error")
-    return _error(HTTP_STATUS.get(code, 500), code, str(e))
-
-
-class UnsupportedMediaType(ValueError):
-    status = "unsupported_media_type"
+    headers = {"Retry-After": str(max(1, round(e.retry_after_s)))} if isinstance(e, Overloaded) else None
+    return _error(OUTCOMES[code].http, code, public_message(e), getattr(e, "field", None), headers)
 
 
 def _json_observation(raw: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -205,7 +186,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         except asyncio.CancelledError as e:  # the client went away
             error = e
             raise
-        except (InvalidArgument, UnsupportedMediaType, NotFound, Overloaded, DeadlineExceeded, Unavailable, RequestFailed) as e:
+        except ServerError as e:
             error = e
             return _error_for(e)
         except Exception as e:  # a bug must still be a clean, counted 500
@@ -262,7 +243,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         try:
             return JSONResponse(service.info(name))
         except NotFound as e:
-            return _error(404, "not_found", str(e))
+            return _error_for(e)
 
     @app.get("/healthz", summary="Liveness")
     async def healthz() -> dict:

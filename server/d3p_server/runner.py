@@ -138,7 +138,7 @@ class PolicyRunner:
         """Adaptor (d3p rows) → next levels → bounds → one batched forward → per-row DDIM step."""
         rows = plan.rows
         try:
-            keys = tuple(r.request_id for r in rows)
+            keys = tuple(r.key for r in rows)
             batch = self._batch
             if batch is None or batch.keys != keys:
                 batch = self._batch = self._assemble(rows)
@@ -178,7 +178,7 @@ class PolicyRunner:
         """
         old = self._batch
         where = {k: i for i, k in enumerate(old.keys)} if old is not None else {}
-        planned = {r.request_id for r in rows}
+        planned = {r.key for r in rows}
         if old is not None:
             for k, i in where.items():
                 if k not in planned and k in self._members:
@@ -192,7 +192,7 @@ class PolicyRunner:
         index: list[int] = []
         base = len(where)
         for r in rows:
-            pos = where.get(r.request_id)
+            pos = where.get(r.key)
             if pos is None:
                 index.append(base + len(new_obs))
                 new_obs.append(r.state.obs)
@@ -206,7 +206,7 @@ class PolicyRunner:
         else:
             idx = torch.tensor(index, dtype=torch.int64, device=self.device)
             obs, x = torch.cat(obs_parts)[idx], torch.cat(x_parts)[idx]
-        self._members = {r.request_id: r.state for r in rows}
+        self._members = {r.key: r.state for r in rows}
         modes: dict[Any, list[int]] = {}
         for i, r in enumerate(rows):
             rule: Any
@@ -222,7 +222,7 @@ class PolicyRunner:
         ]
         bounded = any(r.min_nfe or r.max_nfe for r in rows)
         return _Batch(
-            keys=tuple(r.request_id for r in rows),
+            keys=tuple(r.key for r in rows),
             obs=obs,
             x=x,
             groups=groups,

@@ -34,7 +34,7 @@ class Status(StrEnum):
 class Row:
     """One request's chain as the scheduler sees it."""
 
-    request_id: str
+    key: str  # the engine's unique key for the row (not the client's request_id)
     policy: str
     mode: str  # "d3p" | "fixed"
     steps: int  # K for fixed mode
@@ -114,16 +114,16 @@ class Scheduler:
             raise QueueFull(f"{self.inflight} requests in flight (limit {self.max_inflight})")
         row.seq = next(self._seq)
         rows = self._running.setdefault(row.policy, OrderedDict())
-        if row.request_id in rows:
-            raise ValueError(f"request id {row.request_id!r} is already in flight")
-        rows[row.request_id] = row
+        if row.key in rows:
+            raise ValueError(f"request id {row.key!r} is already in flight")
+        rows[row.key] = row
         if row.policy not in self._turn:
             self._turn.append(row.policy)
 
-    def cancel(self, policy: str, request_id: str) -> None:
+    def cancel(self, policy: str, key: str) -> None:
         """Mark a row cancelled; the next ``schedule`` frees it."""
         rows = self._running.get(policy)
-        row = rows.get(request_id) if rows is not None else None
+        row = rows.get(key) if rows is not None else None
         if row is not None:
             row.cancelled = True
 
@@ -166,7 +166,7 @@ class Scheduler:
         rows = self._running[plan.policy]
         if outcome.error is not None:
             for r in plan.rows:
-                rows.pop(r.request_id, None)
+                rows.pop(r.key, None)
                 r.status, r.error, r.finished_at = Status.FAILED, outcome.error, now
                 finished.append(r)
             return finished
@@ -174,12 +174,12 @@ class Scheduler:
             raise ValueError("runner returned a different number of rows than planned")
         for r, j in zip(plan.rows, outcome.next_levels):
             if not 0 <= j < r.level:
-                raise ValueError(f"row {r.request_id}: next level {j} does not descend from {r.level}")
+                raise ValueError(f"row {r.key}: next level {j} does not descend from {r.level}")
             r.level = j
             r.nfe += 1
             r.levels.append(j)
             if j == 0:
-                rows.pop(r.request_id, None)
+                rows.pop(r.key, None)
                 r.status, r.finished_at = Status.DONE, now
                 finished.append(r)
         return finished

@@ -14,70 +14,10 @@ import numpy as np
 
 from d3p.v1.codec import clip
 
-from .engine import ActRequest, ActResult, Engine, RequestFailed
+from .engine import ChunkResult, Engine, EngineRequest
+from .errors import DeadlineExceeded, InvalidArgument, NotFound, Overloaded, Unavailable
 from .runner import PolicyRunner
-from .scheduler import QueueFull, Status
-
-# Every answer to an Act request is counted under one of these ``status`` labels (a bounded set:
-# the gRPC code names, which the HTTP statuses map onto one to one).
-OUTCOMES = (
-    "ok",
-    "invalid_argument",  # gRPC INVALID_ARGUMENT, HTTP 422
-    "unsupported_media_type",  # HTTP 415 (a body of another Content-Type; gRPC has no such case)
-    "unauthenticated",  # UNAUTHENTICATED, 401
-    "not_found",  # NOT_FOUND, 404
-    "resource_exhausted",  # RESOURCE_EXHAUSTED, 429
-    "deadline_exceeded",  # DEADLINE_EXCEEDED, 504
-    "unavailable",  # UNAVAILABLE, 503 (draining)
-    "cancelled",  # the caller went away
-    "internal",  # INTERNAL, 500 (a failed step, a non-finite chunk)
-)
-
-
-class InvalidArgument(ValueError):
-    """A request that does not fit the policy. ``field`` names the offending field."""
-
-    status = "invalid_argument"
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-
-
-class NotFound(LookupError):
-    status = "not_found"
-
-
-class Overloaded(RuntimeError):
-    """Admission refused: too many requests in flight. Retry after ``retry_after_s``."""
-
-    status = "resource_exhausted"
-
-    def __init__(self, message: str, retry_after_s: float = 0.05):
-        super().__init__(message)
-        self.retry_after_s = retry_after_s
-
-
-class DeadlineExceeded(TimeoutError):
-    status = "deadline_exceeded"
-
-
-class Unavailable(RuntimeError):
-    """The server is draining (SIGTERM) and takes no new requests."""
-
-    status = "unavailable"
-
-
-def outcome_of(error: BaseException | None) -> str:
-    """The ``status`` label of an answer: ok, the error's own status, cancelled, or internal."""
-    if error is None:
-        return "ok"
-    if isinstance(error, asyncio.CancelledError):
-        return "cancelled"
-    if isinstance(error, RequestFailed):  # a row the engine ended without a chunk
-        return {Status.EXPIRED: "deadline_exceeded", Status.CANCELLED: "cancelled"}.get(error.status, "internal")
-    status = getattr(error, "status", None)
-    return status if status in OUTCOMES else "internal"
+from .scheduler import QueueFull
 
 
 class ObservationBound:
@@ -181,7 +121,7 @@ class PolicyService:
         return [self.info(n) for n in sorted(self.engine.runners)]
 
     # --- validation -------------------------------------------------------------------------------
-    def validate(self, obs: dict[str, np.ndarray], opts: Options) -> ActRequest:
+    def validate(self, obs: dict[str, np.ndarray], opts: Options) -> EngineRequest:
         """Check a request against its policy; returns the engine's request or raises InvalidArgument."""
         runner = self.runner(opts.policy)
         spec = runner.policy.spec
@@ -221,7 +161,7 @@ class PolicyService:
             parts.append(a.astype(np.float64).ravel())
         flat = np.concatenate(parts)
         self.bounds[runner.name].check(flat)
-        return ActRequest(
+        return EngineRequest(
             policy=runner.name,
             obs=flat.astype(np.float32),
             mode=mode,
@@ -248,7 +188,7 @@ class PolicyService:
             raise Overloaded(f"server at its limit of {self.engine.scheduler.max_inflight} requests in flight")
 
     # --- the call -------------------------------------------------------------------------------
-    async def act(self, obs: dict[str, np.ndarray], opts: Options, timeout_s: float | None = None) -> ActResult:
+    async def act(self, obs: dict[str, np.ndarray], opts: Options, timeout_s: float | None = None) -> ChunkResult:
         """Validate, admit and await one chunk. Raises InvalidArgument, NotFound, Overloaded,
         DeadlineExceeded or Unavailable; a cancelled await frees the row."""
         if not self.accepting:
@@ -264,11 +204,7 @@ class PolicyService:
             self.engine.metrics.rejected.labels(policy=req.policy, reason="queue_full").inc()
             raise Overloaded(str(e)) from None
         try:
-            return await fut
-        except RequestFailed as e:
-            if e.status is Status.EXPIRED:
-                raise DeadlineExceeded(str(e)) from None
-            raise
+            return await fut  # ChunkResult, or the engine's DeadlineExceeded / Internal
         except asyncio.CancelledError:
             self.engine.cancel(req.policy, key)  # the caller went away: free its row
             raise
