@@ -251,6 +251,7 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
             wait_for(lambda: metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1, what="the server to see the cancel")
         s.server.engine.resume()
         wait_for(lambda: s.server.engine.inflight == 0, what="the cancelled row to be freed")
+        assert not s.server.engine.runners["tiny"]._states  # dropped rows leave no state behind
     finally:
         s.stop()
 
@@ -453,7 +454,7 @@ def test_a_burst_beyond_grpc_cores_pending_limit_gets_answers_not_cancels(tiny_c
 def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Path) -> None:
     """Rows join mid-chain, finish at different steps, exceed the batch size and carry NFE bounds:
     the runner's kept batch must still give every row the in-process chunk."""
-    from d3p_server.runner import PendingState, PolicyRunner
+    from d3p_server.runner import PolicyRunner
     from d3p_server.scheduler import Row, Scheduler
 
     runner = PolicyRunner("tiny", tiny_checkpoint)
@@ -472,7 +473,7 @@ def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Pa
         obs = random_obs(rng)
         local, chain = runner.policy.sample(flat(obs), sampler, generator=torch.Generator().manual_seed(i), min_nfe=lo, max_nfe=hi)
         expected[f"r{i}"] = (local[0], chain.levels[0])
-        rows.append(Row(f"r{i}", "tiny", mode, steps, 10, min_nfe=lo, max_nfe=hi, state=PendingState(flat(obs)[0], i)))
+        rows.append(Row(f"r{i}", "tiny", mode, steps, 10, min_nfe=lo, max_nfe=hi, obs=flat(obs)[0], seed=i))
     done = {}
     step = 0
     while len(done) < len(rows):
@@ -482,8 +483,31 @@ def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Pa
         outcome = runner.execute(plan)
         assert outcome.error is None
         for r in sched.update(plan, outcome):
-            done[r.key] = (runner.final_actions(r.state), list(r.levels))
+            done[r.key] = (outcome.actions[r.key], list(r.levels))
         step += 1
     for rid, (actions, levels) in done.items():
         np.testing.assert_allclose(actions, expected[rid][0], atol=1e-5, err_msg=rid)
         assert levels == expected[rid][1], rid
+    assert not runner._states  # every finished row's state is gone
+
+
+def test_unseeded_rows_draw_distinct_noise_in_one_batch(tiny_checkpoint: Path) -> None:
+    from d3p_server.runner import PolicyRunner
+    from d3p_server.scheduler import Row, Scheduler
+
+    runner = PolicyRunner("tiny", tiny_checkpoint)
+    sched = Scheduler(max_batch_size=8, max_inflight=8)
+    obs = flat(random_obs(np.random.default_rng(17)))[0]
+    for i in range(4):  # the same observation, no seed, fixed 3 steps: only the noise differs
+        sched.add(Row(f"u{i}", "tiny", "fixed", 3, 10, obs=obs, seed=None))
+    sched.add(Row("s", "tiny", "fixed", 3, 10, obs=obs, seed=5))
+    done: dict = {}
+    while len(done) < 5:
+        plan = sched.schedule()
+        outcome = runner.execute(plan)
+        for r in sched.update(plan, outcome):
+            done[r.key] = outcome.actions[r.key]
+    unseeded = [done[f"u{i}"] for i in range(4)]
+    assert all(not np.allclose(unseeded[i], unseeded[j]) for i in range(4) for j in range(i + 1, 4))
+    local, _ = runner.policy.sample(obs[None], "fixed:3", generator=torch.Generator().manual_seed(5))
+    np.testing.assert_allclose(done["s"], local[0], atol=1e-5)  # a seeded row in the same batch is exact

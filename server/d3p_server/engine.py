@@ -19,7 +19,7 @@ import numpy as np
 from .errors import Cancelled, DeadlineExceeded, Internal, ServerError
 from .logutil import RateLimitedLog
 from .metrics import Metrics
-from .runner import PendingState, PolicyRunner
+from .runner import PolicyRunner
 from .scheduler import QueueFull, Row, Scheduler, Status
 
 log = logging.getLogger("d3p.engine")
@@ -137,7 +137,8 @@ class Engine:
             max_nfe=req.max_nfe,
             deadline=None if req.timeout_s is None else now + req.timeout_s,
             arrival=now,
-            state=PendingState(req.obs, req.seed),
+            obs=req.obs,
+            seed=req.seed,
         )
         with self._wake:
             if self._stop:
@@ -163,6 +164,7 @@ class Engine:
                     return
                 plan = self.scheduler.schedule()
             for row in plan.dropped:
+                self.runners[row.policy].forget([row.key])
                 self._finish(row)
             if not plan.rows:
                 continue
@@ -178,9 +180,10 @@ class Engine:
             with self._lock:
                 finished = self.scheduler.update(plan, outcome)
             for row in finished:
-                self._finish(row)
+                self._finish(row, outcome.actions.get(row.key))
 
-    def _finish(self, row: Row) -> None:
+    def _finish(self, row: Row, actions: np.ndarray | None = None) -> None:
+        """Answer a row: its chunk (``actions``, for a row that reached level 0) or its error."""
         with self._lock:
             entry = self._futures.pop((row.policy, row.key), None)
         self.metrics.inflight.labels(policy=row.policy).dec()
@@ -188,7 +191,8 @@ class Engine:
             return
         loop, fut, client_id = entry
         runner = self.runners[row.policy]
-        actions = runner.final_actions(row.state) if row.status is Status.DONE else None
+        if row.status is Status.DONE and actions is None:
+            row.status, row.error = Status.FAILED, "the runner returned no chunk for a finished row"
         if actions is not None and not np.isfinite(actions).all():
             # A robot must never receive a non-finite action: fail the row, never answer OK.
             self.metrics.nonfinite.labels(policy=row.policy).inc()
@@ -207,7 +211,7 @@ class Engine:
                 actions=actions,
                 nfe=row.nfe,
                 levels=list(row.levels),
-                act_steps=runner.policy.spec.act_steps,
+                act_steps=runner.act_steps,
                 checkpoint_digest=runner.digest,
                 queue_ms=(first - row.arrival) * 1e3,
                 compute_ms=(end - first) * 1e3,

@@ -8,6 +8,7 @@ given seed therefore equals ``DiffusionPolicy.sample`` in-process.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,20 +23,12 @@ from .scheduler import StepOutcome, StepPlan
 
 
 @dataclass
-class PendingState:
-    """What a row carries until the engine thread first touches it (handlers run no torch)."""
-
-    obs: np.ndarray  # (obs_dim,) raw float32
-    seed: int | None
-
-
-@dataclass
 class RowState:
-    """A row's tensors while it is *not* in the runner's current batch."""
+    """A row's tensors, owned by the runner from its first step to its last (keyed by row key).
+    ``x`` is current only while the row is *not* in the kept batch."""
 
     obs: torch.Tensor  # (obs_dim,) normalised, on the runner's device
     x: torch.Tensor  # (Tp, Da) current chunk at the row's level
-    actions: np.ndarray | None = None  # (Tp, Da) in environment units, once the row reached level 0
 
 
 @dataclass
@@ -72,12 +65,17 @@ class PolicyRunner:
         self._fixed = {k: FixedSteps(sched, k) for k in range(1, sched.num_levels + 1)}
         self._adaptor = AdaptorStrides(self.policy.adaptor) if self.policy.adaptor is not None else None
         self._batch: _Batch | None = None
-        self._members: dict[str, RowState] = {}  # the states of the rows in ``_batch``, by id
+        self._states: dict[str, RowState] = {}  # every row between its first and last step, by key
+        self._noise = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little") >> 1)  # unseeded rows
 
     # --- facts ------------------------------------------------------------------------------------
     @property
     def has_adaptor(self) -> bool:
         return self.policy.adaptor is not None
+
+    @property
+    def act_steps(self) -> int:
+        return self.policy.spec.act_steps
 
     @property
     def adaptor_trained(self) -> bool:
@@ -109,35 +107,39 @@ class PolicyRunner:
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
-    def init_states(self, pending: list[PendingState]) -> list[RowState]:
-        """Normalise flat observations (obs_dim,) together and draw each X^N from its request's seed."""
+    def init_states(self, rows: list) -> list[RowState]:
+        """Normalise the rows' flat observations (obs_dim,) together and draw each X^N: from the
+        request's own seed when it has one (so a seeded request gets the chunk ``DiffusionPolicy.sample``
+        gives for that seed), and in one draw for all unseeded rows otherwise."""
         spec = self.policy.spec
-        raw = torch.as_tensor(np.stack([np.asarray(p.obs, dtype=np.float32) for p in pending])).to(self.device)
+        raw = torch.as_tensor(np.stack([np.asarray(r.obs, dtype=np.float32) for r in rows])).to(self.device)
         obs = self.policy.normalizer.normalize_obs(raw)
-        states = []
-        for i, p in enumerate(pending):
-            gen = torch.Generator()
-            if p.seed is None:
-                gen.seed()
-            else:
-                gen.manual_seed(int(p.seed))
-            x = initial_noise(1, spec.horizon_steps, spec.action_dim, gen)[0].to(self.device)
-            states.append(RowState(obs=obs[i], x=x))
-        return states
+        unseeded = [i for i, r in enumerate(rows) if r.seed is None]
+        noise = initial_noise(len(unseeded), spec.horizon_steps, spec.action_dim, self._noise) if unseeded else None
+        xs: list[torch.Tensor] = [torch.empty(0)] * len(rows)
+        for n, i in enumerate(unseeded):
+            assert noise is not None
+            xs[i] = noise[n]
+        for i, r in enumerate(rows):
+            if r.seed is not None:
+                xs[i] = initial_noise(1, spec.horizon_steps, spec.action_dim, torch.Generator().manual_seed(int(r.seed)))[0]
+        return [RowState(obs=obs[i], x=xs[i].to(self.device)) for i in range(len(rows))]
 
-    @torch.inference_mode()
-    def final_actions(self, state: RowState) -> np.ndarray:
-        """The clean chunk (Tp, Da) in environment units."""
-        if state.actions is not None:
-            return state.actions
-        return self.policy.normalizer.unnormalize_action(state.x.clamp(-1, 1)[None])[0].cpu().numpy()
+    def forget(self, keys) -> None:
+        """Drop the state of rows that will not step again (dropped, failed)."""
+        for k in keys:
+            self._states.pop(k, None)
 
     # --- one step ---------------------------------------------------------------------------------
     @torch.inference_mode()
     def execute(self, plan: StepPlan) -> StepOutcome:
-        """Adaptor (d3p rows) → next levels → bounds → one batched forward → per-row DDIM step."""
+        """Adaptor (d3p rows) → next levels → bounds → one batched forward → per-row DDIM step.
+        Rows that reach level 0 leave with their chunks in ``StepOutcome.actions``."""
         rows = plan.rows
         try:
+            if plan.new:
+                for r, st in zip(plan.new, self.init_states(plan.new)):
+                    self._states[r.key] = st
             keys = tuple(r.key for r in rows)
             batch = self._batch
             if batch is None or batch.keys != keys:
@@ -150,14 +152,17 @@ class PolicyRunner:
             batch.x = denoise_once(self.policy.model, self._tables, batch.obs, batch.x, level, nxt, eta=0.0)
             next_levels = nxt.tolist()
             done = [i for i, j in enumerate(next_levels) if j == 0]
+            finished: dict[str, np.ndarray] = {}
             if done:  # finished rows leave with their chunks, unnormalised together
                 idx = torch.tensor(done, dtype=torch.int64, device=self.device)
                 actions = self.policy.normalizer.unnormalize_action(batch.x[idx].clamp(-1, 1)).cpu().numpy()
                 for n, i in enumerate(done):
-                    rows[i].state.actions = actions[n]
-            return StepOutcome(next_levels=next_levels)
+                    finished[rows[i].key] = actions[n]
+                    self._states.pop(rows[i].key, None)
+            return StepOutcome(next_levels=next_levels, actions=finished)
         except Exception as e:  # a bad batch fails its rows, never the engine
             self._batch = None
+            self.forget(r.key for r in rows)
             return StepOutcome(next_levels=[], error=f"{type(e).__name__}: {e}")
 
     def _propose(self, batch: _Batch, level: torch.Tensor) -> torch.Tensor:
@@ -181,12 +186,8 @@ class PolicyRunner:
         planned = {r.key for r in rows}
         if old is not None:
             for k, i in where.items():
-                if k not in planned and k in self._members:
-                    self._members[k].x = old.x[i]  # leaves the batch unfinished (rare): keep its chunk
-        pending = [r for r in rows if isinstance(r.state, PendingState)]
-        if pending:
-            for r, st in zip(pending, self.init_states([r.state for r in pending])):
-                r.state = st
+                if k not in planned and k in self._states:
+                    self._states[k].x = old.x[i]  # leaves the batch unfinished (rare): keep its chunk
         new_obs: list[torch.Tensor] = []
         new_x: list[torch.Tensor] = []
         index: list[int] = []
@@ -194,9 +195,10 @@ class PolicyRunner:
         for r in rows:
             pos = where.get(r.key)
             if pos is None:
+                st = self._states[r.key]
                 index.append(base + len(new_obs))
-                new_obs.append(r.state.obs)
-                new_x.append(r.state.x)
+                new_obs.append(st.obs)
+                new_x.append(st.x)
             else:
                 index.append(pos)
         obs_parts = ([old.obs] if old is not None and where else []) + ([torch.stack(new_obs)] if new_obs else [])
@@ -206,7 +208,6 @@ class PolicyRunner:
         else:
             idx = torch.tensor(index, dtype=torch.int64, device=self.device)
             obs, x = torch.cat(obs_parts)[idx], torch.cat(x_parts)[idx]
-        self._members = {r.key: r.state for r in rows}
         modes: dict[Any, list[int]] = {}
         for i, r in enumerate(rows):
             rule: Any

@@ -52,7 +52,8 @@ class Row:
     status: Status = Status.RUNNING
     cancelled: bool = False
     error: str | None = None
-    state: Any = None  # the runner's tensors for this row (observation, current chunk, generator)
+    obs: Any = None  # the raw observation (obs_dim,): request data the runner reads on the first step
+    seed: int | None = None  # seeds the row's initial noise; None = drawn with the batch
 
     def __post_init__(self) -> None:
         if self.level < 0:
@@ -68,14 +69,17 @@ class StepPlan:
     policy: str | None
     rows: list[Row]
     dropped: list[Row]  # rows that expired or were cancelled; answered without a step
+    new: list[Row] = field(default_factory=list)  # rows of ``rows`` taking their first step
 
 
 @dataclass
 class StepOutcome:
-    """What the runner computed: each planned row's next level (same order as plan.rows)."""
+    """What the runner computed: each planned row's next level (same order as plan.rows), and the
+    chunk of every row that reached level 0, by key."""
 
     next_levels: list[int]
     error: str | None = None  # a failed forward fails the planned rows, not the engine
+    actions: dict[str, Any] = field(default_factory=dict)  # key -> (Tp, Da) chunk in environment units
 
 
 class QueueFull(Exception):
@@ -151,10 +155,10 @@ class Scheduler:
             if waiting:
                 # OrderedDict keeps arrival order: the oldest rows always get a seat.
                 batch = list(itertools.islice(waiting.values(), self.max_batch_size))
-                for r in batch:
-                    if r.first_step is None:
-                        r.first_step = now
-                return StepPlan(policy, batch, dropped)
+                new = [r for r in batch if r.first_step is None]
+                for r in new:
+                    r.first_step = now
+                return StepPlan(policy, batch, dropped, new)
         return StepPlan(None, [], dropped)
 
     def update(self, plan: StepPlan, outcome: StepOutcome, now: float | None = None) -> list[Row]:
