@@ -421,3 +421,38 @@ def test_one_error_table_maps_every_outcome() -> None:
     documented = {200, 401, 404, 415, 422, 429, 500, 503, 504}
     assert {o.http for o in errors.OUTCOMES.values()} - {499} == documented  # 499: the caller is gone, nothing is sent
     assert errors.outcome_of(ValueError("bug")) == "internal" and errors.public_message(ValueError("secret")) == "internal error"
+
+
+def test_the_request_path_imports_no_torch() -> None:
+    """Validation, conversion and both transports run without torch: what a frontend process needs."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import d3p_server.service, d3p_server.grpc_service, d3p_server.http_app, d3p_server.facts, d3p_server.convert\n"
+        "import d3p_server.errors, d3p_server.metrics, d3p_server.auth, d3p_server.settings\n"
+        "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))\n"
+        "assert not bad, bad[:5]\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("name", ["lift-d3p", "square-d3p-long", "can-d3p"])
+def test_the_bound_normalises_as_the_checkpoint_does(name: str) -> None:
+    """The request path's numpy normalisation (from the manifest) equals the policy's own."""
+    from d3p_policy import read_manifest
+    from d3p_server.facts import PolicyFacts
+
+    d = Path(__file__).resolve().parent.parent / "checkpoints" / name
+    policy, facts = load_checkpoint(d), PolicyFacts.from_manifest(name, read_manifest(d), 20.0)
+    rng = np.random.default_rng(0)
+    lo, hi = policy.normalizer.obs_min.numpy(), policy.normalizer.obs_max.numpy()
+    x = (lo + (hi - lo) * rng.uniform(-0.5, 1.5, size=(32, lo.size))).astype(np.float32)
+    for a, b in policy.normalizer.quat_slices:  # flip half the quaternions: the hemisphere rule must agree
+        x[::2, a:b] *= -1
+    want = policy.normalizer.normalize_obs(torch.as_tensor(x)).numpy()
+    got = np.stack([facts.bound.normalized(row.astype(np.float64)) for row in x])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+    assert facts.obs_dim == policy.spec.obs_dim and facts.num_levels == policy.schedule.num_levels

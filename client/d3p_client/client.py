@@ -46,9 +46,7 @@ from .types import (
 )
 
 PROTOBUF = "application/x-protobuf"
-_MODES = {"": pb.MODE_UNSPECIFIED, "d3p": pb.MODE_D3P, "fixed": pb.MODE_FIXED}
-_MODE_NAMES = {v: k for k, v in _MODES.items()}
-_DTYPES = {pb.DTYPE_FLOAT32: "float32", pb.DTYPE_FLOAT64: "float64"}
+_MODES, _MODE_NAMES, _DTYPES = codec.MODES, codec.MODE_NAMES, codec.DTYPE_NAMES  # one table, in the wire package
 
 
 @dataclass(frozen=True)

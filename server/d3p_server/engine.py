@@ -12,49 +12,17 @@ import logging
 import threading
 import time
 import uuid
-from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import Cancelled, DeadlineExceeded, Internal, ServerError
 from .logutil import RateLimitedLog
+from .messages import ChunkResult, EngineRequest
 from .metrics import Metrics
 from .runner import PolicyRunner
 from .scheduler import QueueFull, Row, Scheduler, Status
 
 log = logging.getLogger("d3p.engine")
-
-
-@dataclass
-class EngineRequest:
-    """A validated request, transport-independent."""
-
-    policy: str
-    obs: np.ndarray  # (obs_dim,) float32, keys already concatenated in the policy's order
-    mode: str  # "d3p" | "fixed"
-    steps: int
-    min_nfe: int = 0
-    max_nfe: int = 0
-    seed: int | None = None
-    request_id: str = ""
-    timeout_s: float | None = None
-
-
-@dataclass
-class ChunkResult:
-    """One answered request: its chunk and what it cost."""
-
-    request_id: str
-    policy: str
-    mode: str
-    actions: np.ndarray  # (Tp, Da)
-    nfe: int
-    levels: list[int]
-    act_steps: int
-    checkpoint_digest: str
-    queue_ms: float
-    compute_ms: float
-    total_ms: float
 
 
 class Engine:

@@ -30,10 +30,10 @@ from pydantic.json_schema import models_json_schema
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1.codec import clip
 
-from .engine import ChunkResult
+from .convert import observation_from_pb, options_from_pb, parse, response_to_pb
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
-from .grpc_service import observation_from_pb, options_from_pb, parse, response_to_pb
 from .logutil import RateLimitedLog
+from .messages import ChunkResult
 from .service import Options, PolicyService
 
 PROTOBUF = "application/x-protobuf"
@@ -213,7 +213,7 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         if ctype == PROTOBUF:
             msg = parse(pb.ActRequest, body, "http", counters, limited)
             opts = request.state.options = options_from_pb(msg.options)
-            obs = observation_from_pb(msg.observation, service.runner(opts.policy).policy.spec.obs_shapes)
+            obs = observation_from_pb(msg.observation, service.facts(opts.policy).obs_shapes)
         else:
             try:
                 model = ActRequestModel.model_validate_json(body)

@@ -7,7 +7,6 @@ given seed therefore equals ``DiffusionPolicy.sample`` in-process.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,34 +75,6 @@ class PolicyRunner:
     @property
     def act_steps(self) -> int:
         return self.policy.spec.act_steps
-
-    @property
-    def adaptor_trained(self) -> bool:
-        a = self.manifest.get("adaptor") or {}
-        return bool(a.get("trained", False))
-
-    @property
-    def default_mode(self) -> str:
-        return "d3p" if self.has_adaptor else "fixed"
-
-    def info(self) -> dict:
-        spec = self.policy.spec
-        return {
-            "name": self.name,
-            "task": spec.task,
-            "observation": [{"name": k, "shape": list(spec.obs_shapes[k]), "dtype": "float32"} for k in spec.obs_keys],
-            "action": {"name": "actions", "shape": [spec.horizon_steps, spec.action_dim], "dtype": "float32"},
-            "act_steps": spec.act_steps,
-            "num_levels": self.num_levels,
-            "has_adaptor": self.has_adaptor,
-            "adaptor_trained": self.adaptor_trained,
-            "default_mode": self.default_mode,
-            "checkpoint_digest": self.digest,
-            "description": self.description,
-        }
-
-    def manifest_json(self) -> str:
-        return json.dumps(self.manifest)
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
