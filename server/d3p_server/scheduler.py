@@ -54,6 +54,7 @@ class Row:
     error: str | None = None
     obs: Any = None  # the raw observation (obs_dim,): request data the runner reads on the first step
     seed: int | None = None  # seeds the row's initial noise; None = drawn with the batch
+    request_id: str = ""  # the client's id, echoed in the answer
 
     def __post_init__(self) -> None:
         if self.level < 0:

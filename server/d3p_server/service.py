@@ -145,7 +145,7 @@ class PolicyService:
             raise Unavailable("server is shutting down")
         if self.engine.full():
             self.engine.metrics.rejected.labels(policy=name, reason="queue_full").inc()
-            raise Overloaded(f"server at its limit of {self.engine.scheduler.max_inflight} requests in flight")
+            raise Overloaded(f"server at its limit of {self.engine.max_inflight} requests in flight")
 
     # --- the call -------------------------------------------------------------------------------
     async def act(self, obs: dict[str, np.ndarray], opts: Options, timeout_s: float | None = None) -> ChunkResult:
