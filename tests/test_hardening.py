@@ -431,7 +431,7 @@ def test_the_request_path_imports_no_torch() -> None:
     code = (
         "import sys\n"
         "import d3p_server.service, d3p_server.grpc_service, d3p_server.http_app, d3p_server.facts, d3p_server.convert\n"
-        "import d3p_server.errors, d3p_server.metrics, d3p_server.auth, d3p_server.settings\n"
+        "import d3p_server.errors, d3p_server.metrics, d3p_server.auth, d3p_server.settings, d3p_server.ipc, d3p_server.app\n"
         "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))\n"
         "assert not bad, bad[:5]\n"
     )

@@ -1,11 +1,14 @@
-"""``d3p-server``: gRPC and HTTP in one process over one engine.
+"""``d3p-server``: gRPC and HTTP over one engine — a thread in this process, or (``--engine-process``)
+its own process, so that this one (the frontend) never imports torch.
 
     d3p-server                                   # the bundled Lift policy on :50051 (gRPC) and :8000 (HTTP)
     d3p-server --policy lift=checkpoints/lift-bc --policy square=checkpoints/square-bc --max-batch-size 32
 
 Start-up loads every checkpoint, warms the networks up, then reports ready (gRPC health SERVING,
 HTTP /readyz 200). SIGTERM (or SIGINT): readiness turns false, new requests get UNAVAILABLE / 503,
-in-flight requests finish (up to ``--drain-timeout-s``), then the process exits.
+in-flight requests finish (up to ``--drain-timeout-s``), then the process exits. If the engine
+process dies, in-flight requests fail with UNAVAILABLE at once, readiness turns false and the server
+exits with status 1 (a supervisor restarts it; a half-alive server is never left running).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import grpc
 import uvicorn
@@ -26,16 +30,19 @@ from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
 from d3p.v1 import policy_pb2
-from d3p_policy import CheckpointError
 
 from .auth import TokenInterceptor, token_middleware
-from .engine import Engine
+from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
 from .metrics import Metrics
-from .runner import PolicyRunner
 from .service import PolicyService
 from .settings import ServerSettings, describe_validation_error
+
+if TYPE_CHECKING:
+    from .engine import Engine
+    from .ipc import EngineClient
+    from .runner import PolicyRunner
 
 log = logging.getLogger("d3p.server")
 SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -54,7 +61,7 @@ class Server:
     """A running server: what tests and ``main`` hold on to."""
 
     settings: ServerSettings
-    engine: Engine
+    engine: Engine | EngineClient
     service: PolicyService
     grpc_server: grpc.aio.Server
     http_server: uvicorn.Server
@@ -62,6 +69,7 @@ class Server:
     grpc_port: int = 0
     http_port: int = 0
     ready: bool = False
+    exit_code: int = 0
     _http_task: asyncio.Task | None = None
     _stopped: asyncio.Event = field(default_factory=asyncio.Event)
 
@@ -79,7 +87,7 @@ class Server:
         while self.engine.inflight and loop.time() < deadline:
             await asyncio.sleep(0.01)
         # Past the drain timeout the engine still finishes what it holds before it stops.
-        await asyncio.to_thread(self.engine.stop)
+        await self.engine.aclose()
         await asyncio.sleep(0.05)  # let answered calls flush to their sockets
         self.http_server.should_exit = True
         await self.grpc_server.stop(grace=1.0)
@@ -88,12 +96,32 @@ class Server:
         self._stopped.set()
         log.info("stopped")
 
+    async def engine_died(self, code: int) -> None:
+        """The engine process is gone (its requests already failed): stop serving, exit non-zero."""
+        log.error("engine process exited with %d: stopping the server", code)
+        self.exit_code = 1
+        await self.drain_and_stop()
+
     async def wait_stopped(self) -> None:
         await self._stopped.wait()
 
 
+def _engine_config(settings: ServerSettings) -> dict:
+    """What the engine process needs to know (JSON: it is its command line)."""
+    return {
+        "policies": {n: str(p) for n, p in settings.policy_map().items()},
+        "device": settings.device,
+        "threads": settings.threads,
+        "max_batch_size": settings.max_batch_size,
+        "max_inflight": settings.max_inflight,
+        "log_level": settings.log_level,
+    }
+
+
 def _load_runners(settings: ServerSettings) -> dict[str, PolicyRunner]:
     from d3p_policy import resolve_device
+
+    from .runner import PolicyRunner
 
     device = resolve_device(settings.device)
     runners = {}
@@ -105,17 +133,50 @@ def _load_runners(settings: ServerSettings) -> dict[str, PolicyRunner]:
 
 async def start_server(settings: ServerSettings) -> Server:
     """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones."""
-    import torch
-
-    torch.set_num_threads(settings.threads)
-    runners = await asyncio.to_thread(_load_runners, settings)
-    for r in runners.values():
-        await asyncio.to_thread(r.warmup)
     metrics = Metrics()
-    engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics)
-    engine.start()
-    service = PolicyService(engine, settings.default_policy or next(iter(runners)), obs_bound=settings.obs_bound)
+    holder: dict = {}
+    engine: Engine | EngineClient
+    if settings.engine_process:
+        from .ipc import EngineClient
 
+        def on_death(code: int) -> None:
+            if "server" in holder:
+                asyncio.ensure_future(holder["server"].engine_died(code))
+
+        engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death)
+        await engine.start()
+        try:
+            policies = {
+                n: PolicyFacts.from_manifest(n, m, settings.obs_bound, engine.descriptions.get(n, "")) for n, m in engine.manifests.items()
+            }
+            service = PolicyService(
+                engine, settings.default_policy or next(iter(policies)), obs_bound=settings.obs_bound, policies=policies
+            )
+        except BaseException:
+            engine.kill()
+            raise
+    else:
+        import torch
+
+        from .engine import Engine
+
+        torch.set_num_threads(settings.threads)
+        runners = await asyncio.to_thread(_load_runners, settings)
+        for r in runners.values():
+            await asyncio.to_thread(r.warmup)
+        engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics)
+        engine.start()
+        service = PolicyService(engine, settings.default_policy or next(iter(runners)), obs_bound=settings.obs_bound)
+    try:
+        return await _start_transports(settings, engine, service, metrics, holder)
+    except BaseException:
+        await engine.aclose()  # a port that cannot be bound must not leave the engine behind
+        raise
+
+
+async def _start_transports(
+    settings: ServerSettings, engine: Engine | EngineClient, service: PolicyService, metrics: Metrics, holder: dict
+) -> Server:
     def denied(transport: str):
         return lambda: metrics.count(transport, "", "", "unauthenticated")
 
@@ -145,9 +206,13 @@ async def start_server(settings: ServerSettings) -> Server:
         grpc_port = grpc_server.add_insecure_port(address)
     await grpc_server.start()
 
-    holder: dict = {}
     app = create_app(
-        service, metrics.registry, settings.max_request_bytes, settings.default_timeout_s, ready=lambda: holder["server"].ready
+        service,
+        metrics.registry,
+        settings.max_request_bytes,
+        settings.default_timeout_s,
+        ready=lambda: holder["server"].ready,
+        engine_metrics=engine.metrics_text,
     )
     if settings.token:
         app.middleware("http")(token_middleware(settings.token, denied("http")))
@@ -173,7 +238,14 @@ async def start_server(settings: ServerSettings) -> Server:
     await health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
     await health_servicer.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
     server.ready = True
-    log.info("ready: gRPC on %s:%d, HTTP on %s:%d, policies %s", settings.host, grpc_port, settings.host, server.http_port, sorted(runners))
+    log.info(
+        "ready: gRPC on %s:%d, HTTP on %s:%d, policies %s",
+        settings.host,
+        grpc_port,
+        settings.host,
+        server.http_port,
+        sorted(service.policies),
+    )
     return server
 
 
@@ -190,31 +262,37 @@ def parse_args(argv: list[str] | None = None) -> ServerSettings:
         if name == "policies":
             continue
         flag = "--" + name.replace("_", "-")
-        p.add_argument(flag, dest=name, default=None, help=f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})")
+        text = f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})"
+        if f.annotation is bool:  # a switch: --engine-process, or D3P_ENGINE_PROCESS=true
+            p.add_argument(flag, dest=name, action="store_const", const=True, default=None, help=text)
+        else:
+            p.add_argument(flag, dest=name, default=None, help=text)
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return ServerSettings(**overrides)  # flags over D3P_* environment variables over defaults
 
 
-async def serve(settings: ServerSettings) -> None:
+async def serve(settings: ServerSettings) -> int:
     server = await start_server(settings)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
-    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}", flush=True)
+    pid = f"  engine pid {getattr(server.engine, 'pid', 0)}" if settings.engine_process else ""
+    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}{pid}", flush=True)
     await server.wait_stopped()
+    return server.exit_code
 
 
 def check_settings(settings: ServerSettings) -> None:
     """What can be refused before anything loads: the policy list, each checkpoint's manifest,
-    the device. Raises ValueError or CheckpointError naming the problem."""
-    from d3p_policy import read_manifest, resolve_device
+    the device. Raises ValueError naming the problem."""
+    from d3p_policy import CheckpointError, read_manifest, resolve_device
 
     for name, path in settings.policy_map().items():
         try:
             read_manifest(path)
         except CheckpointError as e:
-            raise CheckpointError(f"policy {name}: {e}") from None
+            raise ValueError(f"policy {name}: {e}") from None
     resolve_device(settings.device)
 
 
@@ -222,20 +300,20 @@ def main(argv: list[str] | None = None) -> int:
     """Serve until SIGTERM. A configuration problem is one line on stderr and exit status 2."""
     try:
         settings = parse_args(argv)
-        check_settings(settings)
+        if not settings.engine_process:  # the engine process checks for itself (the frontend has no torch)
+            check_settings(settings)
     except ValidationError as e:
         print(f"d3p-server: {describe_validation_error(e)}", file=sys.stderr)
         return 2
-    except (ValueError, CheckpointError) as e:
+    except ValueError as e:
         print(f"d3p-server: {e}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        asyncio.run(serve(settings))
-    except (ValueError, OSError, CheckpointError) as e:
+        return asyncio.run(serve(settings))
+    except (ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr)
         return 2
-    return 0
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+from collections.abc import Awaitable, Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -149,8 +150,16 @@ def _timeout_header(value: str) -> float:
     return ms
 
 
-def create_app(service: PolicyService, metrics_registry, max_request_bytes: int, default_timeout_s: float | None, ready) -> FastAPI:
-    """``ready()`` says whether /readyz answers 200 (warm, not draining)."""
+def create_app(
+    service: PolicyService,
+    metrics_registry,
+    max_request_bytes: int,
+    default_timeout_s: float | None,
+    ready,
+    engine_metrics: Callable[[], Awaitable[str]] | None = None,
+) -> FastAPI:
+    """``ready()`` says whether /readyz answers 200 (warm, not draining). ``engine_metrics()``
+    returns the engine process's metrics text, served after this process's own."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
     counters = service.engine.metrics
     limited = RateLimitedLog(log)
@@ -265,7 +274,10 @@ def create_app(service: PolicyService, metrics_registry, max_request_bytes: int,
         },
     )
     async def prometheus_metrics() -> Response:
-        return Response(generate_latest(metrics_registry), media_type=CONTENT_TYPE_LATEST)
+        text = generate_latest(metrics_registry)
+        if engine_metrics is not None:
+            text += (await engine_metrics()).encode()
+        return Response(text, media_type=CONTENT_TYPE_LATEST)
 
     def openapi() -> dict[str, Any]:
         # The request and response models live in components (no nested $defs), so schema tools

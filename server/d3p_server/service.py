@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -21,7 +21,20 @@ from .messages import ChunkResult, EngineRequest
 from .scheduler import QueueFull
 
 if TYPE_CHECKING:  # the request path imports no torch; the engine is passed in
-    from .engine import Engine
+    from .metrics import Metrics
+
+
+class EngineLike(Protocol):
+    """What the service needs of an engine: the in-process ``Engine`` or the ``ipc.EngineClient``."""
+
+    metrics: Metrics
+    max_inflight: int
+
+    def submit(self, req: EngineRequest) -> tuple[str, asyncio.Future]: ...
+
+    def cancel(self, policy: str, key: str) -> None: ...
+
+    def full(self) -> bool: ...
 
 
 @dataclass
@@ -42,10 +55,11 @@ class PolicyService:
     ``submit``, ``cancel``, ``full``, ``metrics`` and ``scheduler.max_inflight``.
     """
 
-    def __init__(self, engine: Engine, default_policy: str, obs_bound: float = 20.0, policies: dict[str, PolicyFacts] | None = None):
-        self.policies = policies or {
-            name: PolicyFacts.from_manifest(name, r.manifest, obs_bound, r.description) for name, r in engine.runners.items()
-        }
+    def __init__(self, engine: EngineLike, default_policy: str, obs_bound: float = 20.0, policies: dict[str, PolicyFacts] | None = None):
+        if policies is None:  # the in-process engine: its runners hold the manifests
+            runners = getattr(engine, "runners")  # noqa: B009
+            policies = {name: PolicyFacts.from_manifest(name, r.manifest, obs_bound, r.description) for name, r in runners.items()}
+        self.policies = policies
         if default_policy not in self.policies:
             raise ValueError(f"default policy {default_policy!r} is not loaded; loaded: {sorted(self.policies)}")
         self.engine = engine

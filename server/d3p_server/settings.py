@@ -45,6 +45,9 @@ class ServerSettings(BaseSettings):
         allow_inf_nan=False,
         description="largest accepted |observation| after the policy's normalisation (its training data spans [-1, 1]); beyond it: INVALID_ARGUMENT / 422",
     )
+    engine_process: bool = Field(
+        False, description="run the engine (scheduler, networks, torch) in its own process; this one serves the transports"
+    )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="debug | info | warning | error")
 

@@ -1,0 +1,361 @@
+"""The frontend ↔ engine-process wire: msgspec/msgpack messages over ZeroMQ ipc:// sockets.
+
+No pickle: every message is one of the Structs below, decoded against its type (a malformed frame
+is refused, never executed). Observations and chunks travel as raw little-endian float32 bytes.
+
+    frontend  PUSH ──Submit / Stop / MetricsRequest──▶ PULL  engine process
+              PULL ◀──Ready / Done / MetricsText────── PUSH
+
+The frontend binds both sockets and starts the engine process, which connects. Submissions made in
+one event-loop iteration go out as one ``Submit``; every engine step's answers come back as one
+``Done``, so the IPC cost is per step and per loop iteration, not per row.
+
+``EngineClient`` is the frontend's engine: the same ``submit``/``cancel``/``full``/``inflight``
+surface as the in-process ``Engine``, so ``PolicyService`` does not know which one it has.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zmq
+import zmq.asyncio
+
+from .errors import OUTCOMES, Internal, ServerError, Unavailable
+from .messages import ChunkResult, EngineRequest
+from .metrics import Metrics
+from .scheduler import QueueFull
+
+log = logging.getLogger("d3p.ipc")
+
+
+# --- messages ----------------------------------------------------------------------------------
+class RowIn(msgspec.Struct, array_like=True):
+    key: str
+    policy: str
+    mode: str
+    steps: int
+    min_nfe: int
+    max_nfe: int
+    seed: int | None
+    timeout_s: float | None
+    arrival: float  # time.monotonic() at the frontend: one clock for every process on the host
+    request_id: str
+    obs: bytes  # (obs_dim,) float32 little-endian
+
+
+class Submit(msgspec.Struct, tag="submit", array_like=True):
+    rows: list[RowIn]
+    cancels: list[tuple[str, str]]  # (policy, key)
+
+
+class Stop(msgspec.Struct, tag="stop", array_like=True):
+    """Finish every admitted row, answer it, then exit."""
+
+
+class MetricsRequest(msgspec.Struct, tag="metrics", array_like=True):
+    id: int
+
+
+class RowOut(msgspec.Struct, array_like=True):
+    key: str
+    status: str  # errors.OUTCOMES key
+    message: str
+    actions: bytes  # (Tp, Da) float32, empty unless status == "ok"
+    shape: tuple[int, int]
+    nfe: int
+    levels: list[int]
+    act_steps: int
+    checkpoint_digest: str
+    policy: str
+    mode: str
+    request_id: str
+    queue_ms: float
+    compute_ms: float
+    total_ms: float
+
+
+class Done(msgspec.Struct, tag="done", array_like=True):
+    rows: list[RowOut]
+
+
+class Ready(msgspec.Struct, tag="ready", array_like=True):
+    pid: int
+    manifests: dict[str, str]  # policy name -> manifest JSON, for the frontend's PolicyFacts
+    descriptions: dict[str, str]
+
+
+class MetricsText(msgspec.Struct, tag="metrics_text", array_like=True):
+    id: int
+    text: str
+
+
+ToEngine = Submit | Stop | MetricsRequest
+FromEngine = Ready | Done | MetricsText
+
+_encoder = msgspec.msgpack.Encoder()
+encode = _encoder.encode
+to_engine = msgspec.msgpack.Decoder(ToEngine)
+from_engine = msgspec.msgpack.Decoder(FromEngine)
+
+
+def result_of(out: RowOut) -> ChunkResult | ServerError:
+    """A ``Done`` row as the frontend's answer: a chunk, or the error the engine named."""
+    if out.status != "ok":
+        cls = next((c for c in _ERRORS if c.status == out.status), Internal)
+        return cls(out.message)
+    actions = np.frombuffer(out.actions, dtype="<f4").reshape(out.shape)
+    return ChunkResult(
+        request_id=out.request_id,
+        policy=out.policy,
+        mode=out.mode,
+        actions=actions,
+        nfe=out.nfe,
+        levels=out.levels,
+        act_steps=out.act_steps,
+        checkpoint_digest=out.checkpoint_digest,
+        queue_ms=out.queue_ms,
+        compute_ms=out.compute_ms,
+        total_ms=out.total_ms,
+    )
+
+
+def _error_classes() -> list[type[ServerError]]:
+    from . import errors
+
+    return [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, ServerError) and c is not ServerError]
+
+
+_ERRORS = _error_classes()
+assert {c.status for c in _ERRORS} <= set(OUTCOMES)
+
+
+# --- the frontend's engine ---------------------------------------------------------------------
+class EngineClient:
+    """Starts the engine process, sends it rows and resolves each request's future from its answers.
+
+    If the engine process dies, every in-flight request fails at once with UNAVAILABLE, ``alive``
+    turns false and ``on_death`` is called (the server exits non-zero; see docs/serving.md).
+    """
+
+    def __init__(self, config: dict[str, Any], max_inflight: int, metrics: Metrics, on_death: Callable[[int], None] | None = None):
+        self.config = config  # what the engine process needs: policies, device, threads, batch size
+        self.max_inflight = max_inflight
+        self.metrics = metrics
+        self.on_death = on_death
+        self.alive = False
+        self.pid = 0
+        self.manifests: dict[str, dict] = {}
+        self.descriptions: dict[str, str] = {}
+        self._futures: dict[str, tuple[str, asyncio.Future]] = {}  # key -> (policy, future)
+        self._rows: list[RowIn] = []
+        self._cancels: list[tuple[str, str]] = []
+        self._flush_scheduled = False
+        self._metrics_waiters: dict[int, asyncio.Future] = {}
+        self._metrics_ids = 0
+        self._stopping = False
+        self._dir = tempfile.mkdtemp(prefix="d3p-ipc-")
+        self._ctx = zmq.asyncio.Context()
+        self._push = self._ctx.socket(zmq.PUSH)
+        self._pull = self._ctx.socket(zmq.PULL)
+        self._proc: subprocess.Popen | None = None
+        self._tasks: list[asyncio.Task] = []
+
+    # --- lifecycle --------------------------------------------------------------------------------
+    async def start(self, timeout_s: float = 300.0) -> None:
+        """Start the engine process and wait until it has loaded and warmed every policy."""
+        try:
+            await self._start(timeout_s)
+        except BaseException:
+            self.kill()
+            self._close()
+            raise
+
+    async def _start(self, timeout_s: float) -> None:
+        inp, out = f"ipc://{self._dir}/in", f"ipc://{self._dir}/out"
+        for s in (self._push, self._pull):
+            s.setsockopt(zmq.LINGER, 0)
+        self._push.bind(inp)
+        self._pull.bind(out)
+        cfg = {**self.config, "in": inp, "out": out, "parent": os.getpid()}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        )
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._proc.poll() is not None:
+                err = (self._proc.stderr.read() if self._proc.stderr else "").strip().splitlines()
+                raise ValueError(err[-1] if err else f"engine process exited with {self._proc.returncode} before it was ready")
+            if await self._pull.poll(100):
+                msg = from_engine.decode(await self._pull.recv())
+                if isinstance(msg, Ready):
+                    break
+            if time.monotonic() > deadline:
+                self._proc.kill()
+                raise ValueError(f"engine process not ready after {timeout_s:g} s")
+        self.pid = msg.pid
+        self.manifests = {k: json.loads(v) for k, v in msg.manifests.items()}
+        self.descriptions = msg.descriptions
+        self.alive = True
+        self._tasks = [asyncio.create_task(self._read())]
+        # Daemon threads: neither may hold the process open at exit.
+        loop = asyncio.get_running_loop()
+        proc = self._proc
+        threading.Thread(target=lambda: loop.call_soon_threadsafe(self._exited, proc.wait()), name="d3p-engine-watch", daemon=True).start()
+        if proc.stderr is not None:  # the engine's log lines go to our stderr, unchanged
+            threading.Thread(target=_copy_lines, args=(proc.stderr,), name="d3p-engine-log", daemon=True).start()
+
+    async def aclose(self) -> None:
+        """Ask the engine to finish what it holds and exit; wait for it."""
+        self._stopping = True
+        if self._proc is not None and self._proc.poll() is None:
+            self._flush()
+            await self._push.send(encode(Stop()))
+            deadline = time.monotonic() + 30
+            while self._proc.poll() is None and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            if self._proc.poll() is None:
+                self._proc.kill()
+        for t in self._tasks:
+            t.cancel()
+        self._close()
+
+    def _close(self) -> None:
+        # Sockets first: a context with open sockets blocks its term(), and so interpreter exit.
+        self._push.close(linger=0)
+        self._pull.close(linger=0)
+        self._ctx.term()
+        with contextlib.suppress(OSError):
+            for name in ("in", "out"):
+                Path(self._dir, name).unlink(missing_ok=True)
+            os.rmdir(self._dir)
+
+    def kill(self) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+
+    # --- the engine surface -----------------------------------------------------------------------
+    @property
+    def inflight(self) -> int:
+        return len(self._futures)
+
+    def full(self) -> bool:
+        return not self.alive or len(self._futures) >= self.max_inflight
+
+    def submit(self, req: EngineRequest) -> tuple[str, asyncio.Future]:
+        if not self.alive:
+            raise Unavailable("the engine process is not running")
+        if len(self._futures) >= self.max_inflight:
+            raise QueueFull(f"{len(self._futures)} requests in flight (limit {self.max_inflight})")
+        key = uuid.uuid4().hex
+        fut = asyncio.get_running_loop().create_future()
+        self._futures[key] = (req.policy, fut)
+        obs = np.ascontiguousarray(req.obs, dtype="<f4").tobytes()
+        self._rows.append(
+            RowIn(
+                key,
+                req.policy,
+                req.mode,
+                req.steps,
+                req.min_nfe,
+                req.max_nfe,
+                req.seed,
+                req.timeout_s,
+                time.monotonic(),
+                req.request_id,
+                obs,
+            )
+        )
+        self._schedule_flush()
+        return key, fut
+
+    def cancel(self, policy: str, key: str) -> None:
+        if self.alive and key in self._futures:
+            self._cancels.append((policy, key))
+            self._schedule_flush()
+
+    async def metrics_text(self) -> str:
+        """The engine process's metrics in Prometheus text format ("" if it does not answer)."""
+        if not self.alive:
+            return ""
+        self._metrics_ids += 1
+        fut = asyncio.get_running_loop().create_future()
+        self._metrics_waiters[self._metrics_ids] = fut
+        await self._push.send(encode(MetricsRequest(self._metrics_ids)))
+        try:
+            return await asyncio.wait_for(fut, timeout=2.0)
+        except TimeoutError:
+            return ""
+        finally:
+            self._metrics_waiters.pop(self._metrics_ids, None)
+
+    # --- internals --------------------------------------------------------------------------------
+    def _schedule_flush(self) -> None:
+        # Everything submitted in this loop iteration goes out as one message.
+        if not self._flush_scheduled:
+            self._flush_scheduled = True
+            asyncio.get_running_loop().call_soon(self._flush)
+
+    def _flush(self) -> None:
+        self._flush_scheduled = False
+        if not (self._rows or self._cancels) or not self.alive:
+            return
+        msg = encode(Submit(self._rows, self._cancels))
+        self._rows, self._cancels = [], []
+        self._push.send(msg, copy=False)  # a PUSH socket with a live peer queues without blocking
+
+    async def _read(self) -> None:
+        while True:
+            frame = await self._pull.recv()
+            try:
+                msg = from_engine.decode(frame)
+            except msgspec.DecodeError as e:
+                log.error("refused a malformed frame from the engine process: %s", e)
+                continue
+            if isinstance(msg, Done):
+                for out in msg.rows:
+                    entry = self._futures.pop(out.key, None)
+                    if entry is None or entry[1].done():
+                        continue
+                    answer = result_of(out)
+                    if isinstance(answer, ServerError):
+                        entry[1].set_exception(answer)
+                    else:
+                        entry[1].set_result(answer)
+            elif isinstance(msg, MetricsText):
+                waiter = self._metrics_waiters.get(msg.id)
+                if waiter is not None and not waiter.done():
+                    waiter.set_result(msg.text)
+
+    def _exited(self, code: int) -> None:
+        self.alive = False
+        if self._stopping and code == 0:
+            return
+        log.error("engine process %d exited with %d: failing %d in-flight requests", self.pid, code, len(self._futures))
+        for _, fut in self._futures.values():
+            if not fut.done():
+                fut.set_exception(Unavailable("the engine process exited; retry when the server is back"))
+        self._futures.clear()
+        if self.on_death is not None:
+            self.on_death(code)
+
+
+def _copy_lines(stream) -> None:
+    for line in stream:
+        sys.stderr.write(line)
+        sys.stderr.flush()

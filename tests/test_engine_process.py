@@ -1,0 +1,210 @@
+"""The engine in its own process (``--engine-process``): same answers, one /metrics, deadlines,
+malformed IPC frames, a load error, drain on SIGTERM and the engine killed under load."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import msgspec
+import numpy as np
+import pytest
+import torch
+from conftest import ServerThread, metric, random_obs
+
+from d3p_client import AsyncPolicyClient, PolicyClient, RetryPolicy, Unavailable
+from d3p_policy import load_checkpoint
+
+
+def flat(obs: dict) -> np.ndarray:
+    return np.concatenate([obs[k].ravel() for k in ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")])[None]
+
+
+@pytest.fixture(scope="module")
+def proc_server(tiny_checkpoint: Path):
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], engine_process=True, max_batch_size=16)
+    yield s
+    s.stop()
+
+
+@pytest.mark.parametrize("transport", ["grpc", "http"])
+def test_served_equals_in_process(proc_server: ServerThread, tiny_checkpoint: Path, transport: str) -> None:
+    policy = load_checkpoint(tiny_checkpoint)
+    url = proc_server.grpc_url if transport == "grpc" else proc_server.http_url
+    rng = np.random.default_rng(0)
+    with PolicyClient(url) as c:
+        for seed, (mode, steps, sampler) in enumerate([("d3p", 0, "d3p"), ("fixed", 10, "fixed:10"), ("fixed", 3, "fixed:3")]):
+            obs = random_obs(rng)
+            served = c.act(obs, mode=mode, steps=steps, seed=seed)
+            local, chain = policy.sample(flat(obs), sampler, generator=torch.Generator().manual_seed(seed))
+            np.testing.assert_allclose(served.actions, local[0], rtol=0, atol=1e-5)
+            assert served.nfe == int(chain.nfe[0]) and list(served.levels) == chain.levels[0] and served.policy == "tiny"
+            assert served.timing.total_ms >= served.timing.compute_ms >= 0
+
+
+def test_concurrent_requests_are_batched_and_each_correct(proc_server: ServerThread, tiny_checkpoint: Path) -> None:
+    policy = load_checkpoint(tiny_checkpoint)
+    rng = np.random.default_rng(1)
+    observations = [random_obs(rng) for _ in range(32)]
+
+    async def run() -> list:
+        async with AsyncPolicyClient(proc_server.grpc_url) as c:
+            return await asyncio.gather(*(c.act(o, mode="fixed", steps=5, seed=i, request_id=f"r{i}") for i, o in enumerate(observations)))
+
+    for i, r in enumerate(asyncio.run(run())):
+        local, _ = policy.sample(flat(observations[i]), "fixed:5", generator=torch.Generator().manual_seed(i))
+        np.testing.assert_allclose(r.actions, local[0], atol=1e-5)
+        assert r.request_id == f"r{i}"
+    # One /metrics covers both processes: the frontend's request counts and the engine's steps.
+    assert metric(proc_server.http_url, "d3p_requests_total", transport="grpc", status="ok") >= 32
+    assert metric(proc_server.http_url, "d3p_request_nfe_count", policy="tiny") >= 32
+    assert metric(proc_server.http_url, "d3p_batch_rows_sum") > metric(proc_server.http_url, "d3p_batch_rows_count")
+
+
+def test_deadline_and_errors_cross_the_process_boundary(proc_server: ServerThread) -> None:
+    obs = {k: v.tolist() for k, v in random_obs(np.random.default_rng(2)).items()}
+    r = httpx.post(proc_server.http_url + "/v1/act", json={"observation": obs, "options": {"timeout_ms": 0.001}})
+    assert r.status_code == 504 and r.json()["error"]["code"] == "deadline_exceeded"
+    r = httpx.post(proc_server.http_url + "/v1/act", json={"observation": {**obs, "object": [0.0] * 3}})
+    assert r.status_code == 422
+
+
+def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from d3p_server import ipc
+    from d3p_server.core import EngineCore
+    from d3p_server.engine_proc import EngineProcess
+    from d3p_server.runner import PolicyRunner
+
+    class Capture:
+        def __init__(self) -> None:
+            self.sent: list = []
+
+        def send(self, data, copy: bool = True) -> None:
+            self.sent.append(ipc.from_engine.decode(data))
+
+    core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 8)
+    push = Capture()
+    proc = EngineProcess(core, None, push, os.getppid())  # type: ignore[arg-type]
+    for frame in (b"", b"\xff\xfe", msgspec.msgpack.encode({"tag": "submit"}), msgspec.msgpack.encode(["exec", "import os"])):
+        proc.handle(frame)  # refused, logged, never raised
+    assert not core.has_work() and not push.sent
+    good = np.zeros(19, "<f4").tobytes()
+    rows = [
+        ipc.RowIn("a", "tiny", "fixed", 2, 0, 0, 1, None, time.monotonic(), "a", good),
+        ipc.RowIn("b", "tiny", "fixed", 2, 0, 0, 1, None, time.monotonic(), "b", good[:8]),  # wrong size
+        ipc.RowIn("c", "nope", "fixed", 2, 0, 0, 1, None, time.monotonic(), "c", good),  # unknown policy
+        ipc.RowIn("d", "tiny", "fixed", 99, 0, 0, 1, None, time.monotonic(), "d", good),  # impossible steps
+    ]
+    proc.handle(ipc.encode(ipc.Submit(rows, [])))
+    (done,) = push.sent
+    assert sorted((r.key, r.status) for r in done.rows) == [("b", "invalid_argument"), ("c", "invalid_argument"), ("d", "invalid_argument")]
+    assert core.scheduler.inflight == 1  # the good row only
+    assert any("malformed IPC frame" in r.getMessage() for r in caplog.records)
+
+
+def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
+    from d3p_server.app import main
+
+    for k in list(os.environ):
+        if k.startswith("D3P_"):
+            monkeypatch.delenv(k)
+    code = main(["--engine-process", "--policy", "x=/nonexistent", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err and "/nonexistent" in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def _start(tiny_checkpoint: Path) -> tuple[subprocess.Popen, int, int, int]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "d3p_server.app", "--engine-process", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
+         "--grpc-port", "0", "--http-port", "0", "--max-batch-size", "8", "--log-level", "warning"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    line = proc.stdout.readline() if proc.stdout else ""
+    assert "ready" in line, proc.stderr.read() if proc.stderr else line
+    parts = line.split()  # d3p-server ready: grpc :P  http :Q  engine pid N
+    assert parts[-3:-1] == ["engine", "pid"], line
+    grpc_port, http_port, pid = int(parts[3].lstrip(":")), int(parts[5].lstrip(":")), int(parts[-1])
+    assert pid not in (os.getpid(), proc.pid) and pid > 1
+    return proc, grpc_port, http_port, pid
+
+
+async def _load(url: str, n: int, stop_after: float) -> list:
+    """``n`` concurrent robots asking back to back until ``stop_after`` seconds pass; every outcome."""
+    obs = random_obs(np.random.default_rng(3))
+    outcomes: list = []
+    end = time.monotonic() + stop_after
+
+    async def robot(c: AsyncPolicyClient) -> None:
+        while time.monotonic() < end:
+            t0 = time.monotonic()
+            try:
+                await c.act(obs, mode="fixed", steps=10)
+                outcomes.append(("ok", time.monotonic() - t0))
+            except Exception as e:
+                outcomes.append((type(e).__name__, time.monotonic() - t0))
+                if isinstance(e, Unavailable):
+                    return
+
+    clients = [AsyncPolicyClient(url, timeout=10, retry=RetryPolicy(attempts=1)) for _ in range(n)]
+    try:
+        await asyncio.gather(*(robot(c) for c in clients))
+    finally:
+        for c in clients:
+            await c.close()
+    return outcomes
+
+
+@pytest.mark.slow
+def test_engine_killed_under_load_fails_requests_at_once_and_exits(tiny_checkpoint: Path) -> None:
+    proc, grpc_port, http_port, engine_pid = _start(tiny_checkpoint)
+    try:
+
+        async def scenario() -> tuple[list, float]:
+            load = asyncio.create_task(_load(f"grpc://127.0.0.1:{grpc_port}", 16, stop_after=20))
+            await asyncio.sleep(1.0)  # under load
+            killed_at = time.monotonic()
+            os.kill(engine_pid, signal.SIGKILL)
+            return await load, killed_at
+
+        outcomes, killed_at = asyncio.run(scenario())
+        kinds = {k for k, _ in outcomes}
+        assert "ok" in kinds and kinds <= {"ok", "Unavailable"}, kinds
+        # No request hangs: the load ends within a second of the kill.
+        assert time.monotonic() - killed_at < 5
+        unavailable = [dt for k, dt in outcomes if k == "Unavailable"]
+        assert unavailable and max(unavailable) < 1.5, unavailable[:5]
+        assert proc.wait(timeout=15) == 1  # the documented choice: exit non-zero, a supervisor restarts it
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+@pytest.mark.slow
+def test_sigterm_drains_both_processes_with_nothing_lost(tiny_checkpoint: Path) -> None:
+    proc, grpc_port, http_port, engine_pid = _start(tiny_checkpoint)
+    try:
+
+        async def scenario() -> list:
+            obs = random_obs(np.random.default_rng(4))
+            async with AsyncPolicyClient(f"grpc://127.0.0.1:{grpc_port}", timeout=20, retry=RetryPolicy(attempts=1)) as c:
+                await c.info()
+                calls = [asyncio.create_task(c.act(obs, mode="fixed", steps=10)) for _ in range(200)]
+                await asyncio.wait(calls, return_when=asyncio.FIRST_COMPLETED)  # admitted and answering
+                proc.send_signal(signal.SIGTERM)
+                return await asyncio.gather(*calls, return_exceptions=True)
+
+        results = asyncio.run(scenario())
+        kinds = {type(r).__name__ for r in results}
+        assert "ActResult" in kinds and kinds <= {"ActResult", "Unavailable"}, kinds  # answered, or refused while draining
+        assert proc.wait(timeout=30) == 0
+        with pytest.raises(ProcessLookupError):
+            os.kill(engine_pid, 0)  # the engine process is gone too
+    finally:
+        if proc.poll() is None:
+            proc.kill()
