@@ -39,11 +39,14 @@ ROOT = Path(__file__).resolve().parent.parent
 LIFT = ROOT / "checkpoints" / "lift-d3p"
 
 
+SERVER_ARGS: list[str] = []  # extra d3p-server flags for every server this benchmark starts (--server-arg)
+
+
 class ServerProcess:
     def __init__(self, grpc_port: int, http_port: int, max_batch_size: int = 64, max_inflight: int = 256):
         self.grpc_port, self.http_port = grpc_port, http_port
         cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
-               "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning"]  # fmt: skip
+               "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning", *SERVER_ARGS]  # fmt: skip
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         line = self.proc.stdout.readline() if self.proc.stdout else ""
         if "ready" not in line:
@@ -242,7 +245,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
     ap.add_argument("--runs", type=int, default=3, help="throughput: full sweeps; rows report medians")
     ap.add_argument("--clients", type=int, action="append", default=None, help="throughput: client counts (default 1 8 32 64 128)")
+    ap.add_argument("--server-arg", action="append", default=[], help="extra d3p-server flag, e.g. --server-arg=--engine-process")
     args = ap.parse_args()
+    SERVER_ARGS.extend(args.server_arg)
     args.out.mkdir(parents=True, exist_ok=True)
     only = set(args.only or ["latency", "throughput", "overload"])
     meta = {
@@ -250,6 +255,7 @@ def main() -> None:
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "machine": "2-core CPU, no GPU; client and server share the cores",
+        "server_args": list(args.server_arg),
     }
     if "latency" in only:
         r = bench_latency(args.repeats, args.calls)

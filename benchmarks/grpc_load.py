@@ -1,0 +1,159 @@
+"""Throughput under a compiled load generator (h2load), against the batched compute ceiling.
+
+    .venv/bin/python benchmarks/grpc_load.py --runs 3 --out results/serving/grpc_load.json
+
+h2load (Debian package nghttp2-client) replays one pre-encoded gRPC unary frame (a zero byte, a
+4-byte big-endian length, the serialized ``ActRequest``) over h2c with ``--connections`` closed-loop
+connections of one stream each, so the load generator costs the server's cores little. h2load
+counts HTTP 200 for gRPC errors too, so answered requests are read from the server's own
+``d3p_requests_total{status="ok"}``.
+
+For each server layout (the engine as a thread in the server process, and ``--engine-process``),
+fixed-10 (``lift-bc``) and d3p (``lift``) are measured in the same run, next to the ceiling: a
+fixed-10 chain at batch 64 timed in-process (64 / its time = the most a server could answer).
+Rows report medians over ``--runs``; run it on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import torch
+
+from d3p.v1 import codec
+from d3p.v1 import policy_pb2 as pb
+from d3p_loadtest.run import DEFAULT_OBS, load_observations
+from d3p_policy import load_checkpoint
+from d3p_policy.sampling import denoise_once
+
+ROOT = Path(__file__).resolve().parent.parent
+KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+def ceiling_rps(batch: int = 64, repeats: int = 5) -> float:
+    """Requests per second of fixed-10 chains at ``batch`` rows, in-process, one thread."""
+    torch.set_num_threads(1)
+    policy = load_checkpoint(ROOT / "checkpoints" / "lift-bc")
+    sched, spec = policy.schedule, policy.spec
+    tables = (sched.level_timesteps(), sched.level_alpha_bars())
+    o, x = torch.randn(batch, spec.obs_dim), torch.randn(batch, spec.horizon_steps, spec.action_dim)
+    times = []
+    with torch.inference_mode():
+        for r in range(repeats + 1):
+            t0 = time.perf_counter()
+            for lv in range(10, 0, -1):
+                level = torch.full((batch,), lv)
+                x = denoise_once(policy.model, tables, o, x, level, level - 1)
+            if r:  # the first is a warm-up
+                times.append(time.perf_counter() - t0)
+    return batch / statistics.median(times)
+
+
+def frame(policy: str, mode: str, steps: int) -> bytes:
+    obs = load_observations(DEFAULT_OBS)[100]
+    req = pb.ActRequest(
+        observation=[codec.encode(k, obs[k]) for k in KEYS], options=pb.ActOptions(policy=policy, mode=codec.MODES[mode], steps=steps)
+    )
+    body = req.SerializeToString()
+    return b"\0" + struct.pack(">I", len(body)) + body
+
+
+def ok_count(http: str) -> float:
+    text = httpx.get(http + "/metrics", timeout=10).text
+    return sum(
+        float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith("d3p_requests_total") and 'status="ok"' in line
+    )
+
+
+def run_h2load(grpc_port: int, http: str, data: Path, connections: int, duration: float) -> dict:
+    before = ok_count(http)
+    out = subprocess.run(
+        ["h2load", "-c", str(connections), "-m", "1", "-D", str(int(duration)), "-d", str(data), "-H", "content-type: application/grpc",
+         "-H", "te: trailers", f"http://127.0.0.1:{grpc_port}/d3p.v1.PolicyService/Act"],
+        capture_output=True, text=True, timeout=duration + 60,
+    ).stdout  # fmt: skip
+    ok = ok_count(http) - before
+    lat = next((line.split() for line in out.splitlines() if line.strip().startswith("time for request:")), [])
+    # h2load's "time for request" row: min max mean sd (+/- sd); it prints no percentiles.
+    return {
+        "ok": ok,
+        "rps": ok / duration,
+        "latency_mean_ms": _ms(lat[5]) if len(lat) > 5 else None,
+        "latency_max_ms": _ms(lat[4]) if len(lat) > 4 else None,
+    }
+
+
+def _ms(text: str) -> float:
+    return float(text[:-2]) if text.endswith("ms") else float(text[:-2]) / 1000 if text.endswith("us") else float(text[:-1]) * 1000
+
+
+def serve(args: list[str], grpc_port: int, http_port: int) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
+           "--max-inflight", "1024", "--log-level", "warning", *args]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if "ready" not in line:
+        raise RuntimeError(f"server did not start: {line!r}")
+    return proc
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=8.0, help="seconds of load per point")
+    ap.add_argument("--connections", type=int, default=64)
+    ap.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
+    args = ap.parse_args()
+    if shutil.which("h2load") is None:
+        raise SystemExit("grpc_load: h2load not found; install Debian's nghttp2-client")
+    tmp = Path(tempfile.mkdtemp())
+    frames = {"fixed-10": ("lift-bc", "fixed", 10), "d3p": ("lift", "d3p", 0)}
+    for name, spec in frames.items():
+        (tmp / f"{name}.bin").write_bytes(frame(*spec))
+    layouts = {"in-process": [], "engine-process": ["--engine-process"]}
+    samples: dict[tuple[str, str], list[float]] = {}
+    ceilings = []
+    for run in range(args.runs):
+        ceilings.append(ceiling_rps())
+        for layout, extra in layouts.items():
+            proc = serve(extra, 50095, 8095)
+            try:
+                for name in frames:
+                    run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, 1.0)  # warm-up
+                    r = run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, args.duration)
+                    samples.setdefault((layout, name), []).append(r["rps"])
+                    print(
+                        f"run {run + 1}: {layout:>14} {name:>8}: {r['rps']:7.0f} req/s  (mean latency {r['latency_mean_ms']} ms)",
+                        flush=True,
+                    )
+            finally:
+                proc.terminate()
+                proc.wait(timeout=30)
+    ceiling = statistics.median(ceilings)
+    rows = []
+    print(f"ceiling (fixed-10 chains at batch 64, in-process): {ceiling:.0f} req/s")
+    for (layout, name), v in samples.items():
+        rps = statistics.median(v)
+        rows.append({"layout": layout, "mode": name, "rps_median": rps, "rps_runs": v, "share_of_ceiling": rps / ceiling})
+        print(f"  {layout:>14} {name:>8}: {rps:7.0f} req/s = {rps / ceiling:.0%} of the ceiling  (runs {', '.join(f'{x:.0f}' for x in v)})")
+    for layout in layouts:
+        d, f = statistics.median(samples[(layout, "d3p")]), statistics.median(samples[(layout, "fixed-10")])
+        print(f"  {layout:>14}: d3p / fixed-10 = {d / f:.2f}×")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"command": " ".join(["python", *sys.argv]), "connections": args.connections, "duration_s": args.duration, "runs": args.runs}
+        args.out.write_text(json.dumps({"meta": meta, "ceiling_rps": ceiling, "ceiling_runs": ceilings, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
