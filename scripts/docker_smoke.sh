@@ -63,19 +63,24 @@ DOCKER_BUILDKIT=0 docker build --network host \
   || { tail -40 /tmp/d3p-docker-build.log; exit 1; }
 
 GRPC_PORT=${GRPC_PORT:-50061}; HTTP_PORT=${HTTP_PORT:-8061}
-name="d3p-smoke-$$"
-log "running $IMAGE (gRPC :$GRPC_PORT, HTTP :$HTTP_PORT)"
-docker run -d --name "$name" --network host -e D3P_GRPC_PORT=$GRPC_PORT -e D3P_HTTP_PORT=$HTTP_PORT "$IMAGE" >/dev/null
-cleanup() { docker rm -f "$name" >/dev/null 2>&1 || true; }
-trap cleanup EXIT
-for _ in $(seq 90); do
-  [ "$(docker inspect -f '{{.State.Running}}' "$name")" = true ] || { log "container exited:"; docker logs "$name" 2>&1 | tail -20; exit 1; }
-  [ "$(docker inspect -f '{{.State.Health.Status}}' "$name" 2>/dev/null)" = healthy ] && break
-  curl -fs "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null 2>&1 && break
-  sleep 1
-done
 PY=${PYTHON:-.venv/bin/python}
-"$PY" - "$GRPC_PORT" "$HTTP_PORT" <<'PYEOF'
+names=()
+cleanup() { for n in "${names[@]}"; do docker rm -f "$n" >/dev/null 2>&1 || true; done; }
+trap cleanup EXIT
+
+# Run the image with extra environment ($@), call it on both transports, stop it with SIGTERM.
+smoke() {
+  local name="d3p-smoke-$$-${#names[@]}"
+  names+=("$name")
+  log "running $IMAGE $* (gRPC :$GRPC_PORT, HTTP :$HTTP_PORT)"
+  docker run -d --name "$name" --network host -e D3P_GRPC_PORT=$GRPC_PORT -e D3P_HTTP_PORT=$HTTP_PORT "$@" "$IMAGE" >/dev/null
+  for _ in $(seq 90); do
+    [ "$(docker inspect -f '{{.State.Running}}' "$name")" = true ] || { log "container exited:"; docker logs "$name" 2>&1 | tail -20; exit 1; }
+    [ "$(docker inspect -f '{{.State.Health.Status}}' "$name" 2>/dev/null)" = healthy ] && break
+    curl -fs "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null 2>&1 && break
+    sleep 1
+  done
+  "$PY" - "$GRPC_PORT" "$HTTP_PORT" <<'PYEOF'
 import sys
 import numpy as np
 from d3p_client import PolicyClient
@@ -90,8 +95,13 @@ for url in (f"grpc://127.0.0.1:{grpc_port}", f"http://127.0.0.1:{http_port}"):
         assert r.nfe == 5 and r.actions.shape == (4, 7) and d.mode == "d3p" and b.mode == "fixed" and b.nfe == 10, (r, d, b)
         print(f"[docker-smoke] {url}: policy {info.name}, nfe {r.nfe}, latency {r.latency_ms:.1f} ms, d3p nfe {d.nfe}")
 PYEOF
-log "stopping (SIGTERM)"
-docker stop -t 20 "$name" >/dev/null
-code=$(docker inspect -f '{{.State.ExitCode}}' "$name")
-[ "$code" = 0 ] || { log "server exited with $code after SIGTERM"; docker logs "$name" | tail -20; exit 1; }
-log "ok: built, served, answered on both transports, drained on SIGTERM (exit 0)"
+  log "stopping (SIGTERM)"
+  docker stop -t 20 "$name" >/dev/null
+  local code
+  code=$(docker inspect -f '{{.State.ExitCode}}' "$name")
+  [ "$code" = 0 ] || { log "server exited with $code after SIGTERM"; docker logs "$name" | tail -20; exit 1; }
+}
+
+smoke
+smoke -e D3P_ENGINE_PROCESS=true
+log "ok: built, served (engine in-process and in its own process), answered on both transports, drained on SIGTERM (exit 0)"
