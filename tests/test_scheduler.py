@@ -7,8 +7,8 @@ import pytest
 from d3p_server.scheduler import QueueFull, Row, Scheduler, Status, StepOutcome
 
 
-def make_row(rid: str, policy: str = "p", top: int = 10, **kw) -> Row:
-    return Row(key=rid, policy=policy, mode="fixed", steps=top, top_level=top, **kw)
+def make_row(rid: str, policy: str = "p", top: int = 10, mode: str = "fixed", **kw) -> Row:
+    return Row(key=rid, policy=policy, mode=mode, steps=top, top_level=top, **kw)
 
 
 def step_all(s: Scheduler, stride: int = 1, now: float = 0.0) -> tuple[list[str], list[Row]]:
@@ -104,3 +104,76 @@ def test_timing_fields() -> None:
     plan = s.schedule(now=2.0)
     (row,) = s.update(plan, StepOutcome(next_levels=[0]), now=3.0)
     assert (row.arrival, row.first_step, row.finished_at) == (1.0, 2.0, 3.0)
+
+
+# --- load-adaptive NFE --------------------------------------------------------------------------
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _governor(clock: FakeClock, **kw):
+    from d3p_server.scheduler import NfeGovernor
+
+    return NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=64, clock=clock, **kw)
+
+
+def test_governor_law_predicts_latency_from_queue_depth_and_step_time() -> None:
+    clock = FakeClock()
+    g = _governor(clock)
+    assert g.target(inflight=300, policies=1) == 10  # no step measured yet: no cap
+    g.observe_step(0.005)
+    # T(c) = c · ⌈R/B⌉ · P · s must stay within 0.8 · 50 ms = 40 ms.
+    assert g.target(inflight=10, policies=1) == 8  # 8 · 1 · 5 ms = 40 ms
+    assert g.target(inflight=200, policies=1) == 2  # ⌈200/64⌉ = 4 seats: 2 · 4 · 5 ms = 40 ms
+    assert g.target(inflight=200, policies=2) == 1  # two policies take turns; never below 1
+    assert g.target(inflight=0, policies=0) == 10
+    g.observe_step(0.015)  # a moving average, not the last sample
+    assert g.step_s == pytest.approx(0.8 * 0.005 + 0.2 * 0.015)
+
+
+def test_governor_falls_at_once_and_rises_one_level_per_interval() -> None:
+    clock = FakeClock()
+    g = _governor(clock, rise_interval_s=0.05)
+    g.observe_step(0.005)
+    assert g.update(inflight=200, policies=1) == 2 and g.active_cap == 2
+    caps = []
+    for _ in range(12):  # the load is gone: recover one level per 50 ms, not all at once
+        clock.t += 0.0501
+        caps.append(g.update(inflight=0, policies=0))
+    assert caps == [3, 4, 5, 6, 7, 8, 9, 10, 10, 10, 10, 10] and g.active_cap == 0
+    clock.t += 0.001
+    assert g.update(inflight=200, policies=1) == 2  # a burst is met within one step
+
+
+def test_scheduler_caps_only_d3p_rows_within_their_bounds() -> None:
+    from d3p_server.scheduler import NfeGovernor
+
+    clock = FakeClock()
+    g = NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=4, clock=clock)
+    g.observe_step(0.005)
+    s = Scheduler(max_batch_size=4, max_inflight=64, governor=g)
+    rows = {
+        "d": make_row("d", mode="d3p"),
+        "lo": make_row("lo", mode="d3p", min_nfe=6),  # owed more than the cap: keeps its minimum
+        "hi": make_row("hi", mode="d3p", max_nfe=1),  # its own bound is tighter: untouched
+        "f": make_row("f"),  # fixed-10: never capped
+    }
+    for r in rows.values():  # the oldest four: the batch
+        s.add(r)
+    for i in range(12):  # 16 rows in flight: ⌈16/4⌉ = 4 seats → cap 2
+        s.add(make_row(f"x{i}", mode="d3p"))
+    plan = s.schedule(now=0.0)
+    assert [r.key for r in plan.rows] == ["d", "lo", "hi", "f"]
+    assert (rows["d"].nfe_cap, rows["d"].cap_applied) == (2, 2)
+    assert rows["lo"].nfe_cap == 6 and rows["hi"].nfe_cap == 0 and rows["f"].nfe_cap == 0 and rows["f"].cap_applied == 0
+
+
+def test_governor_refuses_a_nonpositive_objective() -> None:
+    from d3p_server.scheduler import NfeGovernor
+
+    with pytest.raises(ValueError):
+        NfeGovernor(slo_s=0, num_levels=10, max_batch_size=8)

@@ -511,3 +511,23 @@ def test_unseeded_rows_draw_distinct_noise_in_one_batch(tiny_checkpoint: Path) -
     assert all(not np.allclose(unseeded[i], unseeded[j]) for i in range(4) for j in range(i + 1, 4))
     local, _ = runner.policy.sample(obs[None], "fixed:3", generator=torch.Generator().manual_seed(5))
     np.testing.assert_allclose(done["s"], local[0], atol=1e-5)  # a seeded row in the same batch is exact
+
+
+@pytest.mark.parametrize("engine_process", [False, True])
+def test_latency_objective_caps_d3p_nfe_and_says_so(tiny_checkpoint: Path, engine_process: bool) -> None:
+    # An objective no step time can meet at 10 levels: every d3p chain after the first step is capped.
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], slo_p99_ms=0.5, engine_process=engine_process)
+    rng = np.random.default_rng(18)
+    try:
+        with PolicyClient(s.grpc_url) as c:
+            d3p = [c.act(random_obs(rng), mode="d3p", seed=i) for i in range(10)]
+            fixed = c.act(random_obs(rng), mode="fixed", steps=10)
+            owed = c.act(random_obs(rng), mode="d3p", min_nfe=5)
+        capped = [r for r in d3p if r.nfe_cap]
+        assert len(capped) >= 8
+        assert all(1 <= r.nfe_cap < 10 and r.nfe <= r.nfe_cap for r in capped)
+        assert fixed.nfe == 10 and fixed.nfe_cap == 0  # fixed-K rows keep their K
+        assert owed.nfe >= 5  # never below a request's own min_nfe
+        assert 1 <= metric(s.http_url, "d3p_nfe_cap") < 10
+    finally:
+        s.stop()

@@ -152,6 +152,7 @@ def result_from_pb(m: pb.ActResponse, latency_ms: float, attempts: int) -> ActRe
         checkpoint_digest=m.checkpoint_digest,
         request_id=m.request_id,
         attempts=attempts,
+        nfe_cap=m.nfe_cap,
     )
 
 

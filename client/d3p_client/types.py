@@ -51,6 +51,7 @@ class ActResult:
     request_id: str
     attempts: int = 1  # tries it took (retries on UNAVAILABLE)
     extra: dict = field(default_factory=dict)
+    nfe_cap: int = 0  # the cap the server's latency objective applied to this chain's NFE (0 = none)
 
 
 class ClientError(Exception):

@@ -115,6 +115,7 @@ def _engine_config(settings: ServerSettings) -> dict:
         "max_batch_size": settings.max_batch_size,
         "max_inflight": settings.max_inflight,
         "log_level": settings.log_level,
+        "slo_p99_ms": settings.slo_p99_ms,
     }
 
 
@@ -164,7 +165,7 @@ async def start_server(settings: ServerSettings) -> Server:
         runners = await asyncio.to_thread(_load_runners, settings)
         for r in runners.values():
             await asyncio.to_thread(r.warmup)
-        engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics)
+        engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics, settings.slo_p99_ms)
         engine.start()
         service = PolicyService(engine, settings.default_policy or next(iter(runners)), obs_bound=settings.obs_bound)
     try:

@@ -79,6 +79,7 @@ def response_to_pb(r: ChunkResult) -> pb.ActResponse:
         request_id=r.request_id,
         act_steps=r.act_steps,
         mode=codec.MODES[r.mode],
+        nfe_cap=r.nfe_cap,
     )
 
 

@@ -22,7 +22,7 @@ from .logutil import RateLimitedLog
 from .messages import ChunkResult, EngineRequest
 from .metrics import Metrics
 from .runner import PolicyRunner
-from .scheduler import Row, Scheduler, Status, StepOutcome, StepPlan
+from .scheduler import NfeGovernor, Row, Scheduler, Status, StepOutcome, StepPlan
 
 log = logging.getLogger("d3p.engine")
 
@@ -37,11 +37,20 @@ class Answer:
 
 
 class EngineCore:
-    def __init__(self, runners: dict[str, PolicyRunner], max_batch_size: int = 64, max_inflight: int = 256, metrics: Metrics | None = None):
+    def __init__(
+        self,
+        runners: dict[str, PolicyRunner],
+        max_batch_size: int = 64,
+        max_inflight: int = 256,
+        metrics: Metrics | None = None,
+        slo_p99_ms: float | None = None,
+    ):
         if not runners:
             raise ValueError("an engine needs at least one policy")
         self.runners = runners
-        self.scheduler = Scheduler(max_batch_size, max_inflight)
+        levels = max(r.num_levels for r in runners.values())
+        self.governor = NfeGovernor(slo_p99_ms / 1000, levels, max_batch_size) if slo_p99_ms else None
+        self.scheduler = Scheduler(max_batch_size, max_inflight, self.governor)
         self.metrics = metrics or Metrics()
         self._limited = RateLimitedLog(log)
 
@@ -76,7 +85,10 @@ class EngineCore:
 
     # --- the three verbs --------------------------------------------------------------------------
     def schedule(self) -> StepPlan:
-        return self.scheduler.schedule()
+        plan = self.scheduler.schedule()
+        if self.governor is not None:
+            self.metrics.nfe_cap.set(self.governor.active_cap)
+        return plan
 
     def execute(self, plan: StepPlan) -> StepOutcome:
         for row in plan.dropped:
@@ -86,7 +98,10 @@ class EngineCore:
         assert plan.policy is not None
         t0 = time.perf_counter()
         outcome = self.runners[plan.policy].execute(plan)
-        self.metrics.engine_step.labels(policy=plan.policy).observe(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        if self.governor is not None:
+            self.governor.observe_step(dt)
+        self.metrics.engine_step.labels(policy=plan.policy).observe(dt)
         self.metrics.batch_rows.labels(policy=plan.policy).observe(len(plan.rows))
         if outcome.error:
             log.error("step of %d rows of %s failed: %s", len(plan.rows), plan.policy, outcome.error)
@@ -132,6 +147,7 @@ class EngineCore:
             queue_ms=(first - row.arrival) * 1e3,
             compute_ms=(end - first) * 1e3,
             total_ms=(end - row.arrival) * 1e3,
+            nfe_cap=row.cap_applied,
         )
         self.metrics.observe_done(row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3)
         return Answer(row, result=result)

@@ -23,8 +23,15 @@ from .scheduler import QueueFull, Row
 class Engine:
     """Owns the engine core and the stepping thread."""
 
-    def __init__(self, runners: dict[str, PolicyRunner], max_batch_size: int = 64, max_inflight: int = 256, metrics: Metrics | None = None):
-        self.core = EngineCore(runners, max_batch_size, max_inflight, metrics)
+    def __init__(
+        self,
+        runners: dict[str, PolicyRunner],
+        max_batch_size: int = 64,
+        max_inflight: int = 256,
+        metrics: Metrics | None = None,
+        slo_p99_ms: float | None = None,
+    ):
+        self.core = EngineCore(runners, max_batch_size, max_inflight, metrics, slo_p99_ms)
         self.runners = self.core.runners
         self.scheduler = self.core.scheduler
         self.metrics = self.core.metrics

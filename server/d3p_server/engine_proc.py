@@ -39,10 +39,10 @@ def _row_out(a: Answer) -> RowOut:
     if r is None:
         assert a.error is not None
         return RowOut(a.row.key, a.error.status, str(a.error), b"", (0, 0), a.row.nfe, list(a.row.levels), 0, "", a.row.policy, a.row.mode,
-                      a.row.request_id, 0.0, 0.0, 0.0)  # fmt: skip
+                      a.row.request_id, 0.0, 0.0, 0.0, 0)  # fmt: skip
     actions = np.ascontiguousarray(r.actions, dtype="<f4")
     return RowOut(a.row.key, "ok", "", actions.tobytes(), (int(actions.shape[0]), int(actions.shape[1])), r.nfe, r.levels, r.act_steps,
-                  r.checkpoint_digest, r.policy, r.mode, r.request_id, r.queue_ms, r.compute_ms, r.total_ms)  # fmt: skip
+                  r.checkpoint_digest, r.policy, r.mode, r.request_id, r.queue_ms, r.compute_ms, r.total_ms, r.nfe_cap)  # fmt: skip
 
 
 class EngineProcess:
@@ -64,7 +64,7 @@ class EngineProcess:
                     self.core.add(self._row(row))
                 except (QueueFull, KeyError, ValueError) as e:  # the frontend checks first; never trust it blindly
                     refused.append(RowOut(row.key, "resource_exhausted" if isinstance(e, QueueFull) else "invalid_argument", str(e), b"",
-                                          (0, 0), 0, [], 0, "", row.policy, row.mode, row.request_id, 0.0, 0.0, 0.0))  # fmt: skip
+                                          (0, 0), 0, [], 0, "", row.policy, row.mode, row.request_id, 0.0, 0.0, 0.0, 0))  # fmt: skip
             for policy, key in msg.cancels:
                 self.core.cancel(policy, key)
             if refused:
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr, flush=True)
         return 2
-    core = EngineCore(runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics())
+    core = EngineCore(runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics(), cfg.get("slo_p99_ms"))
     ctx = zmq.Context()
     pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
     for s in (pull, push):

@@ -76,6 +76,7 @@ class ActResponseModel(BaseModel):
     request_id: str
     act_steps: int = Field(..., description="Ta: rows of the chunk to execute")
     mode: Literal["d3p", "fixed"]
+    nfe_cap: int = Field(0, ge=0, description="the NFE cap the latency objective applied to this chain (0 = none)")
 
 
 class ErrorBody(BaseModel):
@@ -113,6 +114,7 @@ def result_json(r: ChunkResult) -> dict[str, Any]:
         "request_id": r.request_id,
         "act_steps": r.act_steps,
         "mode": r.mode,
+        "nfe_cap": r.nfe_cap,
     }
 
 

@@ -88,6 +88,7 @@ class RowOut(msgspec.Struct, array_like=True):
     queue_ms: float
     compute_ms: float
     total_ms: float
+    nfe_cap: int
 
 
 class Done(msgspec.Struct, tag="done", array_like=True):
@@ -132,6 +133,7 @@ def result_of(out: RowOut) -> ChunkResult | ServerError:
         queue_ms=out.queue_ms,
         compute_ms=out.compute_ms,
         total_ms=out.total_ms,
+        nfe_cap=out.nfe_cap,
     )
 
 

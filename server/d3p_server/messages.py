@@ -38,3 +38,4 @@ class ChunkResult:
     queue_ms: float
     compute_ms: float
     total_ms: float
+    nfe_cap: int = 0  # the latency objective's cap on this chain's NFE (0 = none)

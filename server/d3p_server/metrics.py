@@ -43,6 +43,9 @@ class Metrics:
             ["policy"],
             registry=r,
         )
+        self.nfe_cap = Gauge(
+            "d3p_nfe_cap", "NFE cap the latency objective applies to d3p rows now (0 = none; needs --slo-p99-ms).", registry=r
+        )
         self.undecodable = Counter(
             "d3p_undecodable_requests_total", "Request bodies that are not the message they claim to be.", ["transport"], registry=r
         )

@@ -46,6 +46,13 @@ class _Batch:
     max_nfe: torch.Tensor | None
 
 
+def _capped(max_nfe: int, cap: int) -> int:
+    """A row's NFE bound under a cap (0 = none for either)."""
+    if not cap:
+        return max_nfe
+    return cap if not max_nfe else min(max_nfe, cap)
+
+
 class PolicyRunner:
     """A loaded checkpoint and the functions the engine calls on its rows."""
 
@@ -117,9 +124,13 @@ class PolicyRunner:
                 batch = self._batch = self._assemble(rows)
             level = torch.tensor([r.level for r in rows], dtype=torch.int64, device=self.device)
             nxt = self._propose(batch, level)
-            if batch.min_nfe is not None and batch.max_nfe is not None:
+            min_nfe, max_nfe = batch.min_nfe, batch.max_nfe
+            if any(r.nfe_cap for r in rows):  # the latency objective's cap, which changes step to step
+                max_nfe = torch.tensor([_capped(r.max_nfe, r.nfe_cap) for r in rows], dtype=torch.int64, device=self.device)
+                min_nfe = min_nfe if min_nfe is not None else torch.zeros_like(max_nfe)
+            if min_nfe is not None and max_nfe is not None:
                 nfe = torch.tensor([r.nfe for r in rows], dtype=torch.int64, device=self.device)
-                nxt = bound_next_level(level, nxt, nfe, batch.min_nfe, batch.max_nfe)
+                nxt = bound_next_level(level, nxt, nfe, min_nfe, max_nfe)
             batch.x = denoise_once(self.policy.model, self._tables, batch.obs, batch.x, level, nxt, eta=0.0)
             next_levels = nxt.tolist()
             done = [i for i, j in enumerate(next_levels) if j == 0]

@@ -55,6 +55,8 @@ class Row:
     obs: Any = None  # the raw observation (obs_dim,): request data the runner reads on the first step
     seed: int | None = None  # seeds the row's initial noise; None = drawn with the batch
     request_id: str = ""  # the client's id, echoed in the answer
+    nfe_cap: int = 0  # the latency objective's cap on this d3p row's NFE now (0 = none)
+    cap_applied: int = 0  # the lowest cap applied over the chain, echoed in the answer (0 = none)
 
     def __post_init__(self) -> None:
         if self.level < 0:
@@ -87,6 +89,66 @@ class QueueFull(Exception):
     """The server holds as many in-flight requests as it admits."""
 
 
+class NfeGovernor:
+    """Load-adaptive NFE: the cap on d3p rows' NFE that keeps a new request's predicted latency
+    within the latency objective (``--slo-p99-ms``), applied before admission control rejects anything.
+
+    Control law, evaluated before every engine step:
+
+        predicted latency at cap c:  T(c) = c · ⌈R / B⌉ · P · s
+        cap = the largest c in 1..N with T(c) ≤ headroom · SLO   (no cap when c = N fits)
+
+    with s the moving average of the engine step time, R the rows in flight, B the batch size and P
+    the policies with rows (they take turns). The cap falls at once and rises by at most one level
+    per ``rise_interval_s``, so a burst is met within a step and recovery does not oscillate. Only
+    d3p rows are capped, never below a row's own ``min_nfe`` nor above its ``max_nfe``; fixed-K rows
+    keep their K. The clock is injectable so the law is tested without timing.
+    """
+
+    def __init__(
+        self,
+        slo_s: float,
+        num_levels: int,
+        max_batch_size: int,
+        headroom: float = 0.8,
+        smoothing: float = 0.2,
+        rise_interval_s: float = 0.05,
+        clock=time.monotonic,
+    ):
+        if slo_s <= 0:
+            raise ValueError("the latency objective must be positive")
+        self.slo_s, self.num_levels, self.max_batch_size = slo_s, num_levels, max_batch_size
+        self.headroom, self.smoothing, self.rise_interval_s, self.clock = headroom, smoothing, rise_interval_s, clock
+        self.step_s: float | None = None
+        self.cap = num_levels  # num_levels = uncapped
+        self._last_rise = clock()
+
+    def observe_step(self, seconds: float) -> None:
+        self.step_s = seconds if self.step_s is None else (1 - self.smoothing) * self.step_s + self.smoothing * seconds
+
+    def target(self, inflight: int, policies: int) -> int:
+        """The largest cap whose predicted latency meets the objective (at least 1)."""
+        if self.step_s is None or inflight == 0:
+            return self.num_levels
+        per_level = -(-inflight // self.max_batch_size) * max(policies, 1) * self.step_s
+        return max(1, min(self.num_levels, int(self.headroom * self.slo_s / per_level)))
+
+    def update(self, inflight: int, policies: int) -> int:
+        target, now = self.target(inflight, policies), self.clock()
+        if target < self.cap:
+            self.cap = target
+            self._last_rise = now
+        elif target > self.cap and now - self._last_rise >= self.rise_interval_s:
+            self.cap += 1
+            self._last_rise = now
+        return self.cap
+
+    @property
+    def active_cap(self) -> int:
+        """The cap as rows carry it: 0 when uncapped."""
+        return 0 if self.cap >= self.num_levels else self.cap
+
+
 class Scheduler:
     """In-flight rows per policy, and the choice of the next step's batch.
 
@@ -95,11 +157,12 @@ class Scheduler:
     cancelled). Policies take turns, one step each, so one busy policy cannot starve another.
     """
 
-    def __init__(self, max_batch_size: int = 64, max_inflight: int = 256):
+    def __init__(self, max_batch_size: int = 64, max_inflight: int = 256, governor: NfeGovernor | None = None):
         if max_batch_size < 1 or max_inflight < 1:
             raise ValueError("max_batch_size and max_inflight must be >= 1")
         self.max_batch_size = max_batch_size
         self.max_inflight = max_inflight
+        self.governor = governor
         self._running: dict[str, OrderedDict[str, Row]] = {}
         self._turn: list[str] = []
         self._seq = itertools.count()
@@ -156,11 +219,26 @@ class Scheduler:
             if waiting:
                 # OrderedDict keeps arrival order: the oldest rows always get a seat.
                 batch = list(itertools.islice(waiting.values(), self.max_batch_size))
+                if self.governor is not None:
+                    self._apply_cap(batch)
                 new = [r for r in batch if r.first_step is None]
                 for r in new:
                     r.first_step = now
                 return StepPlan(policy, batch, dropped, new)
         return StepPlan(None, [], dropped)
+
+    def _apply_cap(self, batch: list[Row]) -> None:
+        assert self.governor is not None
+        cap = self.governor.update(self.inflight, sum(1 for rows in self._running.values() if rows))
+        active = self.governor.active_cap
+        for r in batch:
+            if r.mode != "d3p":
+                continue
+            if not active or (r.max_nfe and r.max_nfe <= active):
+                r.nfe_cap = 0  # uncapped, or the row's own bound is tighter
+                continue
+            r.nfe_cap = max(cap, r.min_nfe, r.nfe + 1)  # a chain capped midway still takes this step
+            r.cap_applied = r.nfe_cap if not r.cap_applied else min(r.cap_applied, r.nfe_cap)
 
     def update(self, plan: StepPlan, outcome: StepOutcome, now: float | None = None) -> list[Row]:
         """Advance the planned rows to their next levels; return the rows that are finished."""

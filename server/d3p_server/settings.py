@@ -45,6 +45,12 @@ class ServerSettings(BaseSettings):
         allow_inf_nan=False,
         description="largest accepted |observation| after the policy's normalisation (its training data spans [-1, 1]); beyond it: INVALID_ARGUMENT / 422",
     )
+    slo_p99_ms: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="latency objective: under load, cap d3p rows' NFE so predicted latency stays within it (unset = no cap)",
+    )
     engine_process: bool = Field(
         False, description="run the engine (scheduler, networks, torch) in its own process; this one serves the transports"
     )

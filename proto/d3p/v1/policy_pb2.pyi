@@ -74,7 +74,7 @@ class Timing(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., compute_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("actions", "nfe", "levels", "timing", "policy", "checkpoint_digest", "request_id", "act_steps", "mode")
+    __slots__ = ("actions", "nfe", "levels", "timing", "policy", "checkpoint_digest", "request_id", "act_steps", "mode", "nfe_cap")
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     NFE_FIELD_NUMBER: _ClassVar[int]
     LEVELS_FIELD_NUMBER: _ClassVar[int]
@@ -84,6 +84,7 @@ class ActResponse(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     ACT_STEPS_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
+    NFE_CAP_FIELD_NUMBER: _ClassVar[int]
     actions: Tensor
     nfe: int
     levels: _containers.RepeatedScalarFieldContainer[int]
@@ -93,7 +94,8 @@ class ActResponse(_message.Message):
     request_id: str
     act_steps: int
     mode: Mode
-    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., levels: _Optional[_Iterable[int]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., policy: _Optional[str] = ..., checkpoint_digest: _Optional[str] = ..., request_id: _Optional[str] = ..., act_steps: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ...) -> None: ...
+    nfe_cap: int
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., levels: _Optional[_Iterable[int]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., policy: _Optional[str] = ..., checkpoint_digest: _Optional[str] = ..., request_id: _Optional[str] = ..., act_steps: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., nfe_cap: _Optional[int] = ...) -> None: ...
 
 class TensorSpec(_message.Message):
     __slots__ = ("name", "shape", "dtype")
