@@ -290,6 +290,23 @@ def main() -> None:
         rss = " → ".join(f"{m:.1f}" for m in ovl["server_rss_mb"])
         out += ["", f"Server resident memory (MB), before the first round and after each: {rss}.", ""]
 
+    h2 = _load(ROOT / "results" / "serving" / "grpc_load.json")
+    if h2:
+        m = h2["meta"]
+        out += [
+            f"### Compiled load generator: h2load, {m['connections']} closed-loop connections ({m['duration_s']:.0f} s per point, median of {m['runs']} runs)",
+            "",
+            f"Ceiling: fixed-10 chains at batch 64 in-process, {h2['ceiling_rps']:.0f} req/s (median of the runs, measured in the same run).",
+            "",
+            "| engine layout | mode | req/s | share of the ceiling | runs |",
+            "|---|---|---|---|---|",
+        ]
+        for r in h2["rows"]:
+            out.append(
+                f"| {r['layout']} | {r['mode']} | {r['rps_median']:.0f} | {r['share_of_ceiling']:.0%} | {', '.join(f'{x:.0f}' for x in r['rps_runs'])} |"
+            )
+        out += ["", f"Command: `{m['command']}`", ""]
+
     notes = ROOT / "docs" / "results-notes.md"
     if notes.exists():
         out += [notes.read_text().strip(), ""]
