@@ -21,8 +21,8 @@ lint: $(STAMP)  ## ruff over the whole tree
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-typecheck: $(STAMP)  ## mypy over the math package
-	$(BIN)/mypy policy/d3p_policy server/d3p_server
+typecheck: $(STAMP)  ## mypy over the math, server and client packages
+	$(BIN)/mypy policy/d3p_policy server/d3p_server client/d3p_client
 
 unit: $(STAMP)  ## the test suite
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q

@@ -261,6 +261,8 @@ def test_streaming_session(server: ServerThread) -> None:
     with PolicyClient(server.grpc_url) as c, c.stream() as session:
         results = [session.act(random_obs(rng), mode="fixed", steps=k, seed=k) for k in (1, 5, 10)]
     assert [r.nfe for r in results] == [1, 5, 10]
+    with PolicyClient(server.grpc_url) as c, c.stream() as session, pytest.raises(TypeError):
+        session.act(random_obs(rng), stpes=3)  # type: ignore[call-arg]  # a typo is an error, not a silent default
 
 
 def test_metrics_exposed_and_parseable(server: ServerThread) -> None:

@@ -394,22 +394,36 @@ class StreamSession:
         except grpc.RpcError as e:
             self._answers.put(_grpc_error(e))
 
-    def act(self, obs: dict[str, Any], **options) -> ActResult:
+    def act(
+        self,
+        obs: dict[str, Any],
+        *,
+        policy: str = "",
+        mode: str = "",
+        steps: int = 0,
+        max_nfe: int = 0,
+        min_nfe: int = 0,
+        seed: int | None = None,
+        request_id: str = "",
+        timeout: float | None = None,
+    ) -> ActResult:
+        """The same options as ``PolicyClient.act`` (a misspelt one is a TypeError, not ignored)."""
         if self._closed:
             raise ClientError("stream session is closed")
+        timeout = self.timeout if timeout is None else timeout
         if self.client.kind != "grpc":
-            return self.client.act(obs, timeout=options.pop("timeout", self.timeout), **options)
-        timeout = options.pop("timeout", self.timeout)
-        req = self.client._prepare(
-            obs,
-            options.get("policy", ""),
-            options.get("mode", ""),
-            options.get("steps", 0),
-            options.get("max_nfe", 0),
-            options.get("min_nfe", 0),
-            options.get("seed"),
-            options.get("request_id", ""),
-        )
+            return self.client.act(
+                obs,
+                policy=policy,
+                mode=mode,
+                steps=steps,
+                max_nfe=max_nfe,
+                min_nfe=min_nfe,
+                seed=seed,
+                request_id=request_id,
+                timeout=timeout,
+            )
+        req = self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
         t0 = time.perf_counter()
         self._requests.put(req)
         try:
