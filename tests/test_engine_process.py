@@ -117,6 +117,7 @@ def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
     code = main(["--engine-process", "--policy", "x=/nonexistent", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err and "/nonexistent" in err[-1] and "Traceback" not in "\n".join(err)
+    assert err[-1].count("d3p-server:") == 1, err[-1]
 
 
 def _start(tiny_checkpoint: Path) -> tuple[subprocess.Popen, int, int, int]:

@@ -206,7 +206,8 @@ class EngineClient:
         while True:
             if self._proc.poll() is not None:
                 err = (self._proc.stderr.read() if self._proc.stderr else "").strip().splitlines()
-                raise ValueError(err[-1] if err else f"engine process exited with {self._proc.returncode} before it was ready")
+                last = err[-1].removeprefix("d3p-server: ") if err else ""
+                raise ValueError(last or f"engine process exited with {self._proc.returncode} before it was ready")
             if await self._pull.poll(100):
                 msg = from_engine.decode(await self._pull.recv())
                 if isinstance(msg, Ready):
