@@ -97,6 +97,39 @@ def _ms(text: str) -> float:
     return float(text[:-2]) if text.endswith("ms") else float(text[:-2]) / 1000 if text.endswith("us") else float(text[:-1]) * 1000
 
 
+ECHO = """
+import asyncio, sys, grpc
+async def act(request, context):
+    return request
+async def main():
+    server = grpc.aio.server()
+    handler = grpc.method_handlers_generic_handler("d3p.v1.PolicyService", {"Act": grpc.unary_unary_rpc_method_handler(act)})
+    server.add_generic_rpc_handlers((handler,))
+    server.add_insecure_port("127.0.0.1:" + sys.argv[1])
+    await server.start()
+    print("ready", flush=True)
+    await server.wait_for_termination()
+asyncio.run(main())
+"""
+
+
+def echo_rps(port: int, data: Path, connections: int, duration: float) -> float:
+    """The transport's own floor: a grpc.aio server that returns each raw request as its answer."""
+    proc = subprocess.Popen([sys.executable, "-c", ECHO, str(port)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and "ready" in proc.stdout.readline()
+        out = subprocess.run(
+            ["h2load", "-c", str(connections), "-m", "1", "-D", str(int(duration)), "-d", str(data), "-H", "content-type: application/grpc",
+             "-H", "te: trailers", f"http://127.0.0.1:{port}/d3p.v1.PolicyService/Act"],
+            capture_output=True, text=True, timeout=duration + 60,
+        ).stdout  # fmt: skip
+        done = next(line for line in out.splitlines() if line.startswith("requests:"))
+        return int(done.split()[7]) / duration  # "requests: N total, N started, N done, N succeeded, ..."
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def serve(args: list[str], grpc_port: int, http_port: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
            "--max-inflight", "1024", "--log-level", "warning", *args]  # fmt: skip
@@ -122,9 +155,11 @@ def main() -> None:
         (tmp / f"{name}.bin").write_bytes(frame(*spec))
     layouts = {"in-process": [], "engine-process": ["--engine-process"]}
     samples: dict[tuple[str, str], list[float]] = {}
-    ceilings = []
+    ceilings, echoes = [], []
     for run in range(args.runs):
         ceilings.append(ceiling_rps())
+        echoes.append(echo_rps(50096, tmp / "fixed-10.bin", args.connections, args.duration))
+        print(f"run {run + 1}: grpc.aio echo of the same frame: {echoes[-1]:7.0f} req/s", flush=True)
         for layout, extra in layouts.items():
             proc = serve(extra, 50095, 8095)
             try:
@@ -141,7 +176,8 @@ def main() -> None:
                 proc.wait(timeout=30)
     ceiling = statistics.median(ceilings)
     rows = []
-    print(f"ceiling (fixed-10 chains at batch 64, in-process): {ceiling:.0f} req/s")
+    echo = statistics.median(echoes)
+    print(f"ceiling (fixed-10 chains at batch 64, in-process): {ceiling:.0f} req/s; grpc.aio echo: {echo:.0f} req/s")
     for (layout, name), v in samples.items():
         rps = statistics.median(v)
         rows.append({"layout": layout, "mode": name, "rps_median": rps, "rps_runs": v, "share_of_ceiling": rps / ceiling})
@@ -152,7 +188,8 @@ def main() -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"command": " ".join(["python", *sys.argv]), "connections": args.connections, "duration_s": args.duration, "runs": args.runs}
-        args.out.write_text(json.dumps({"meta": meta, "ceiling_rps": ceiling, "ceiling_runs": ceilings, "rows": rows}, indent=2) + "\n")
+        doc = {"meta": meta, "ceiling_rps": ceiling, "ceiling_runs": ceilings, "echo_rps": echo, "echo_runs": echoes, "rows": rows}
+        args.out.write_text(json.dumps(doc, indent=2) + "\n")
 
 
 if __name__ == "__main__":

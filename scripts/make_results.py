@@ -296,7 +296,8 @@ def main() -> None:
         out += [
             f"### Compiled load generator: h2load, {m['connections']} closed-loop connections ({m['duration_s']:.0f} s per point, median of {m['runs']} runs)",
             "",
-            f"Ceiling: fixed-10 chains at batch 64 in-process, {h2['ceiling_rps']:.0f} req/s (median of the runs, measured in the same run).",
+            f"Ceiling: fixed-10 chains at batch 64 in-process, {h2['ceiling_rps']:.0f} req/s (median of the runs, measured in the same run)."
+            + (f" The transport's own floor, a grpc.aio echo of the same frame: {h2['echo_rps']:.0f} req/s." if "echo_rps" in h2 else ""),
             "",
             "| engine layout | mode | req/s | share of the ceiling | runs |",
             "|---|---|---|---|---|",
