@@ -79,7 +79,7 @@ class EngineProcess:
             raise KeyError(f"no policy {r.policy!r}")
         obs = np.frombuffer(r.obs, dtype="<f4")
         runner = self.core.runners[r.policy]
-        if obs.size != runner.policy.spec.obs_dim or r.mode not in ("d3p", "fixed") or not 1 <= r.steps <= runner.num_levels:
+        if obs.size != runner.obs_dim or r.mode not in ("d3p", "fixed") or not 1 <= r.steps <= runner.num_levels:
             raise ValueError(f"row {r.key}: observation of {obs.size} values, mode {r.mode!r}, steps {r.steps} do not fit {r.policy}")
         req = EngineRequest(r.policy, obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s)
         return self.core.row_for(r.key, req, r.arrival)

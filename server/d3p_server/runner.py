@@ -67,6 +67,7 @@ class PolicyRunner:
         self.description = description or prov.get("note") or f"{self.manifest['task']} policy, {prov.get('stage', 'unknown stage')}"
         sched = self.policy.schedule
         self.num_levels = sched.num_levels
+        self.obs_dim = self.policy.spec.obs_dim  # computed once: the engine process checks every row against it
         self._tables = (sched.level_timesteps().to(self.device), sched.level_alpha_bars().to(self.device))
         self._fixed = {k: FixedSteps(sched, k) for k in range(1, sched.num_levels + 1)}
         self._adaptor = AdaptorStrides(self.policy.adaptor) if self.policy.adaptor is not None else None
