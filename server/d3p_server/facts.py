@@ -25,17 +25,16 @@ class ObservationBound:
     transport's thread without torch and without overflowing.
     """
 
-    def __init__(self, normalization: dict, obs_sizes: list[tuple[str, int]], bound: float):
+    def __init__(self, normalization: dict, obs_slices: dict[str, slice], bound: float):
         """``normalization``: the manifest's section (obs_min, obs_max, obs_quat_slices, obs_quat_refs)."""
         self.bound = float(bound)
-        self.lo = np.asarray(normalization["obs_min"], np.float32).astype(np.float64)
-        hi = np.asarray(normalization["obs_max"], np.float32).astype(np.float64)
-        # The same scale as the torch normaliser: float32 range, constant dimensions scaled by 1.
-        span = (np.asarray(normalization["obs_max"], np.float32) - np.asarray(normalization["obs_min"], np.float32)).astype(np.float64)
-        self.scale = np.where(span > 1e-6, hi - self.lo, 1.0)
+        lo, hi = np.asarray(normalization["obs_min"], np.float32), np.asarray(normalization["obs_max"], np.float32)
+        span = hi - lo  # as the torch normaliser computes it: in float32, constant dimensions scaled by 1
+        self.lo = lo.astype(np.float64)
+        self.scale = np.where(span > 1e-6, span, 1.0).astype(np.float64)
         refs = np.asarray(normalization.get("obs_quat_refs") or [], np.float32).astype(np.float64).reshape(-1, 4)
         self.quats = [(int(a), int(b), refs[i]) for i, (a, b) in enumerate(normalization.get("obs_quat_slices") or [])]
-        self.names = obs_sizes
+        self.slices = obs_slices
 
     def normalized(self, flat: np.ndarray) -> np.ndarray:
         """flat (obs_dim,) float64 raw → the normalised values the network would see."""
@@ -53,7 +52,7 @@ class ObservationBound:
         if not len(bad):
             return
         i = int(bad[0])
-        key, start = self._locate(i)
+        key, start = next((k, s.start) for k, s in self.slices.items() if s.start <= i < s.stop)
         lo = self.lo[i] + (1 - self.bound) * self.scale[i] / 2
         hi = self.lo[i] + (1 + self.bound) * self.scale[i] / 2
         raise InvalidArgument(
@@ -61,14 +60,6 @@ class ObservationBound:
             f"element {i - start} = {flat[i]:.6g} is outside the range this policy accepts, [{lo:.6g}, {hi:.6g}] "
             f"({self.bound:g}× the half-range of its training data around its centre; server setting obs_bound)",
         )
-
-    def _locate(self, i: int) -> tuple[str, int]:
-        start = 0
-        for key, size in self.names:
-            if i < start + size:
-                return key, start
-            start += size
-        raise IndexError(i)
 
 
 @dataclass(frozen=True)
@@ -116,7 +107,7 @@ class PolicyFacts:
             adaptor_trained=bool(adaptor.get("trained", False)),
             digest=manifest["weights"]["sha256"],
             description=description or prov.get("note") or f"{manifest['task']} policy, {prov.get('stage', 'unknown stage')}",
-            bound=ObservationBound(manifest["normalization"], [(k, math.prod(shapes[k])) for k in keys], obs_bound),
+            bound=ObservationBound(manifest["normalization"], slices, obs_bound),
         )
 
     @property
