@@ -209,3 +209,25 @@ def test_sigterm_drains_both_processes_with_nothing_lost(tiny_checkpoint: Path) 
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_every_engine_status_becomes_its_error_in_the_frontend() -> None:
+    from d3p_server import errors, ipc
+
+    for status, cls in errors.BY_STATUS.items():
+        message = "observation['object']: bad" if cls is errors.InvalidArgument else f"a {status} answer"
+        out = ipc.RowOut("k", status, message, b"", (0, 0), 0, [], 0, "", "p", "d3p", "k", 0.0, 0.0, 0.0, 0)
+        err = ipc.result_of(out)
+        assert type(err) is cls and err.status == status and str(err) == message
+    assert (
+        ipc.result_of(
+            ipc.RowOut(
+                "k", "ok", "", np.zeros((4, 7), "<f4").tobytes(), (4, 7), 3, [10, 5, 1, 0], 4, "d", "p", "d3p", "r", 0.0, 0.0, 0.0, 0
+            )
+        ).nfe
+        == 3
+    )
+    err = ipc.result_of(
+        ipc.RowOut("k", "invalid_argument", "observation['x']: no", b"", (0, 0), 0, [], 0, "", "p", "d3p", "k", 0.0, 0.0, 0.0, 0)
+    )
+    assert err.field == "observation['x']"

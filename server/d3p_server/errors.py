@@ -97,6 +97,12 @@ class Internal(ServerError):
     status = "internal"
 
 
+# The error class of each status that travels as an answer (the engine process sends the status).
+BY_STATUS: dict[str, type[ServerError]] = {
+    c.status: c for c in (InvalidArgument, UnsupportedMediaType, NotFound, Overloaded, DeadlineExceeded, Unavailable, Cancelled, Internal)
+}
+
+
 def outcome_of(error: BaseException | None) -> str:
     """The ``status`` label of an answer: ok, the error's own status, cancelled, or internal."""
     if error is None:

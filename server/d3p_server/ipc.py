@@ -36,7 +36,7 @@ import numpy as np
 import zmq
 import zmq.asyncio
 
-from .errors import OUTCOMES, Internal, ServerError, Unavailable
+from .errors import BY_STATUS, Internal, InvalidArgument, ServerError, Unavailable
 from .messages import ChunkResult, EngineRequest
 from .metrics import Metrics
 from .scheduler import QueueFull
@@ -118,7 +118,10 @@ from_engine = msgspec.msgpack.Decoder(FromEngine)
 def result_of(out: RowOut) -> ChunkResult | ServerError:
     """A ``Done`` row as the frontend's answer: a chunk, or the error the engine named."""
     if out.status != "ok":
-        cls = next((c for c in _ERRORS if c.status == out.status), Internal)
+        cls = BY_STATUS.get(out.status, Internal)
+        if cls is InvalidArgument:  # "field: reason", as InvalidArgument formats it
+            field, _, reason = out.message.partition(": ")
+            return InvalidArgument(field, reason)
         return cls(out.message)
     actions = np.frombuffer(out.actions, dtype="<f4").reshape(out.shape)
     return ChunkResult(
@@ -135,16 +138,6 @@ def result_of(out: RowOut) -> ChunkResult | ServerError:
         total_ms=out.total_ms,
         nfe_cap=out.nfe_cap,
     )
-
-
-def _error_classes() -> list[type[ServerError]]:
-    from . import errors
-
-    return [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, ServerError) and c is not ServerError]
-
-
-_ERRORS = _error_classes()
-assert {c.status for c in _ERRORS} <= set(OUTCOMES)
 
 
 # --- the frontend's engine ---------------------------------------------------------------------
