@@ -216,18 +216,9 @@ def test_every_engine_status_becomes_its_error_in_the_frontend() -> None:
 
     for status, cls in errors.BY_STATUS.items():
         message = "observation['object']: bad" if cls is errors.InvalidArgument else f"a {status} answer"
-        out = ipc.RowOut("k", status, message, b"", (0, 0), 0, [], 0, "", "p", "d3p", "k", 0.0, 0.0, 0.0, 0)
-        err = ipc.result_of(out)
+        err = ipc.result_of(ipc.RowOut("k", status, message, "p", "d3p", "k"))
         assert type(err) is cls and err.status == status and str(err) == message
-    assert (
-        ipc.result_of(
-            ipc.RowOut(
-                "k", "ok", "", np.zeros((4, 7), "<f4").tobytes(), (4, 7), 3, [10, 5, 1, 0], 4, "d", "p", "d3p", "r", 0.0, 0.0, 0.0, 0
-            )
-        ).nfe
-        == 3
-    )
-    err = ipc.result_of(
-        ipc.RowOut("k", "invalid_argument", "observation['x']: no", b"", (0, 0), 0, [], 0, "", "p", "d3p", "k", 0.0, 0.0, 0.0, 0)
-    )
+    ok = ipc.RowOut("k", "ok", "", "p", "d3p", "r", actions=np.zeros((4, 7), "<f4").tobytes(), shape=(4, 7), nfe=3, levels=[10, 5, 1, 0])
+    assert ipc.result_of(ok).nfe == 3 and ipc.result_of(ok).actions.shape == (4, 7)
+    err = ipc.result_of(ipc.RowOut("k", "invalid_argument", "observation['x']: no", "p", "d3p", "k"))
     assert err.field == "observation['x']"

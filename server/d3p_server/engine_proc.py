@@ -38,11 +38,15 @@ def _row_out(a: Answer) -> RowOut:
     r = a.result
     if r is None:
         assert a.error is not None
-        return RowOut(a.row.key, a.error.status, str(a.error), b"", (0, 0), a.row.nfe, list(a.row.levels), 0, "", a.row.policy, a.row.mode,
-                      a.row.request_id, 0.0, 0.0, 0.0, 0)  # fmt: skip
+        return RowOut(
+            a.row.key, a.error.status, str(a.error), a.row.policy, a.row.mode, a.row.request_id, nfe=a.row.nfe, levels=list(a.row.levels)
+        )
     actions = np.ascontiguousarray(r.actions, dtype="<f4")
-    return RowOut(a.row.key, "ok", "", actions.tobytes(), (int(actions.shape[0]), int(actions.shape[1])), r.nfe, r.levels, r.act_steps,
-                  r.checkpoint_digest, r.policy, r.mode, r.request_id, r.queue_ms, r.compute_ms, r.total_ms, r.nfe_cap)  # fmt: skip
+    return RowOut(
+        a.row.key, "ok", "", r.policy, r.mode, r.request_id, actions=actions.tobytes(), shape=(int(actions.shape[0]), int(actions.shape[1])),
+        nfe=r.nfe, levels=r.levels, act_steps=r.act_steps, checkpoint_digest=r.checkpoint_digest, queue_ms=r.queue_ms,
+        compute_ms=r.compute_ms, total_ms=r.total_ms, nfe_cap=r.nfe_cap,
+    )  # fmt: skip
 
 
 class EngineProcess:
@@ -62,9 +66,10 @@ class EngineProcess:
             for row in msg.rows:
                 try:
                     self.core.add(self._row(row))
-                except (QueueFull, KeyError, ValueError) as e:  # the frontend checks first; never trust it blindly
-                    refused.append(RowOut(row.key, "resource_exhausted" if isinstance(e, QueueFull) else "invalid_argument", str(e), b"",
-                                          (0, 0), 0, [], 0, "", row.policy, row.mode, row.request_id, 0.0, 0.0, 0.0, 0))  # fmt: skip
+                except QueueFull as e:  # the frontend checks first; never trust it blindly
+                    refused.append(RowOut(row.key, "resource_exhausted", str(e), row.policy, row.mode, row.request_id))
+                except (KeyError, ValueError) as e:
+                    refused.append(RowOut(row.key, "invalid_argument", f"request: {e.args[0]}", row.policy, row.mode, row.request_id))
             for policy, key in msg.cancels:
                 self.core.cancel(policy, key)
             if refused:

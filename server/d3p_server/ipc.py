@@ -73,22 +73,24 @@ class MetricsRequest(msgspec.Struct, tag="metrics", array_like=True):
 
 
 class RowOut(msgspec.Struct, array_like=True):
+    """One answered row. An error carries only the first six fields."""
+
     key: str
     status: str  # errors.OUTCOMES key
     message: str
-    actions: bytes  # (Tp, Da) float32, empty unless status == "ok"
-    shape: tuple[int, int]
-    nfe: int
-    levels: list[int]
-    act_steps: int
-    checkpoint_digest: str
     policy: str
     mode: str
     request_id: str
-    queue_ms: float
-    compute_ms: float
-    total_ms: float
-    nfe_cap: int
+    actions: bytes = b""  # (Tp, Da) float32, empty unless status == "ok"
+    shape: tuple[int, int] = (0, 0)
+    nfe: int = 0
+    levels: list[int] = msgspec.field(default_factory=list)
+    act_steps: int = 0
+    checkpoint_digest: str = ""
+    queue_ms: float = 0.0
+    compute_ms: float = 0.0
+    total_ms: float = 0.0
+    nfe_cap: int = 0
 
 
 class Done(msgspec.Struct, tag="done", array_like=True):

@@ -52,7 +52,7 @@ class PolicyService:
     """Requests from every transport: validation against each policy's facts, admission, the await.
 
     ``policies`` are the loaded policies' facts (from their manifests); ``engine`` is anything with
-    ``submit``, ``cancel``, ``full``, ``metrics`` and ``scheduler.max_inflight``.
+    ``submit``, ``cancel``, ``full``, ``metrics`` and ``max_inflight`` (``EngineLike``).
     """
 
     def __init__(self, engine: EngineLike, default_policy: str, obs_bound: float = 20.0, policies: dict[str, PolicyFacts] | None = None):
