@@ -8,16 +8,18 @@ connections of one stream each, so the load generator costs the server's cores l
 counts HTTP 200 for gRPC errors too, so answered requests are read from the server's own
 ``d3p_requests_total{status="ok"}``.
 
-For each server layout (the engine as a thread in the server process, and ``--engine-process``),
-fixed-10 (``lift-bc``) and d3p (``lift``) are measured in the same run, next to the ceiling: a
-fixed-10 chain at batch 64 timed in-process (64 / its time = the most a server could answer).
-Rows report medians over ``--runs``; run it on an otherwise idle machine.
+Fixed-10 (``lift-bc``) and d3p (``lift``) are measured in the same run, next to the ceiling: a
+fixed-10 chain at batch 64 timed in-process (64 / its time = the most a server could answer), and
+the transport's floor: a grpc.aio echo of the same frame on the same event loop (uvloop). For each
+point the CPU seconds of the frontend and the engine process per answered request are read from
+/proc. Rows report medians over ``--runs``; run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import struct
@@ -98,7 +100,7 @@ def _ms(text: str) -> float:
 
 
 ECHO = """
-import asyncio, sys, grpc
+import asyncio, sys, grpc, uvloop
 async def act(request, context):
     return request
 async def main():
@@ -109,7 +111,7 @@ async def main():
     await server.start()
     print("ready", flush=True)
     await server.wait_for_termination()
-asyncio.run(main())
+uvloop.run(main())
 """
 
 
@@ -130,14 +132,21 @@ def echo_rps(port: int, data: Path, connections: int, duration: float) -> float:
         proc.wait()
 
 
-def serve(args: list[str], grpc_port: int, http_port: int) -> subprocess.Popen:
+def serve(args: list[str], grpc_port: int, http_port: int) -> tuple[subprocess.Popen, int]:
+    """Start d3p-server; returns (the process, its engine process's pid)."""
     cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
            "--max-inflight", "1024", "--log-level", "warning", *args]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline() if proc.stdout else ""
     if "ready" not in line:
         raise RuntimeError(f"server did not start: {line!r}")
-    return proc
+    return proc, int(line.split()[-1])  # d3p-server ready: grpc :P  http :Q  engine pid N
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> None:
@@ -146,6 +155,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=8.0, help="seconds of load per point")
     ap.add_argument("--connections", type=int, default=64)
     ap.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
+    ap.add_argument("--server-arg", action="append", default=[], help="extra d3p-server flag, e.g. --server-arg=--slo-p99-ms=50")
     args = ap.parse_args()
     if shutil.which("h2load") is None:
         raise SystemExit("grpc_load: h2load not found; install Debian's nghttp2-client")
@@ -153,42 +163,67 @@ def main() -> None:
     frames = {"fixed-10": ("lift-bc", "fixed", 10), "d3p": ("lift", "d3p", 0)}
     for name, spec in frames.items():
         (tmp / f"{name}.bin").write_bytes(frame(*spec))
-    layouts = {"in-process": [], "engine-process": ["--engine-process"]}
-    samples: dict[tuple[str, str], list[float]] = {}
+    samples: dict[str, list[dict]] = {}
     ceilings, echoes = [], []
     for run in range(args.runs):
         ceilings.append(ceiling_rps())
         echoes.append(echo_rps(50096, tmp / "fixed-10.bin", args.connections, args.duration))
-        print(f"run {run + 1}: grpc.aio echo of the same frame: {echoes[-1]:7.0f} req/s", flush=True)
-        for layout, extra in layouts.items():
-            proc = serve(extra, 50095, 8095)
-            try:
-                for name in frames:
-                    run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, 1.0)  # warm-up
-                    r = run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, args.duration)
-                    samples.setdefault((layout, name), []).append(r["rps"])
-                    print(
-                        f"run {run + 1}: {layout:>14} {name:>8}: {r['rps']:7.0f} req/s  (mean latency {r['latency_mean_ms']} ms)",
-                        flush=True,
-                    )
-            finally:
-                proc.terminate()
-                proc.wait(timeout=30)
+        print(f"run {run + 1}: ceiling {ceilings[-1]:7.0f} req/s; grpc.aio echo of the same frame: {echoes[-1]:7.0f} req/s", flush=True)
+        proc, engine_pid = serve(args.server_arg, 50095, 8095)
+        try:
+            for name in frames:
+                run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, 1.0)  # warm-up
+                cpu0 = cpu_s(proc.pid), cpu_s(engine_pid)
+                r = run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, args.duration)
+                cpu1 = cpu_s(proc.pid), cpu_s(engine_pid)
+                r["frontend_cpu_ms_per_request"] = 1000 * (cpu1[0] - cpu0[0]) / max(r["ok"], 1)
+                r["engine_cpu_ms_per_request"] = 1000 * (cpu1[1] - cpu0[1]) / max(r["ok"], 1)
+                samples.setdefault(name, []).append(r)
+                print(
+                    f"run {run + 1}: {name:>8}: {r['rps']:7.0f} req/s  (mean latency {r['latency_mean_ms']} ms; CPU per request: "
+                    f"frontend {r['frontend_cpu_ms_per_request']:.3f} ms, engine {r['engine_cpu_ms_per_request']:.3f} ms)",
+                    flush=True,
+                )
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
     ceiling = statistics.median(ceilings)
-    rows = []
     echo = statistics.median(echoes)
+    rows = []
     print(f"ceiling (fixed-10 chains at batch 64, in-process): {ceiling:.0f} req/s; grpc.aio echo: {echo:.0f} req/s")
-    for (layout, name), v in samples.items():
+    for name, runs in samples.items():
+        v = [r["rps"] for r in runs]
         rps = statistics.median(v)
-        rows.append({"layout": layout, "mode": name, "rps_median": rps, "rps_runs": v, "share_of_ceiling": rps / ceiling})
-        print(f"  {layout:>14} {name:>8}: {rps:7.0f} req/s = {rps / ceiling:.0%} of the ceiling  (runs {', '.join(f'{x:.0f}' for x in v)})")
-    for layout in layouts:
-        d, f = statistics.median(samples[(layout, "d3p")]), statistics.median(samples[(layout, "fixed-10")])
-        print(f"  {layout:>14}: d3p / fixed-10 = {d / f:.2f}×")
+        row = {
+            "mode": name,
+            "rps_median": rps,
+            "rps_runs": v,
+            "share_of_ceiling": rps / ceiling,
+            "share_of_ceiling_runs": [x / c for x, c in zip(v, ceilings)],
+            "latency_mean_ms_median": statistics.median(r["latency_mean_ms"] for r in runs),
+            "latency_max_ms_median": statistics.median(r["latency_max_ms"] for r in runs),
+            "frontend_cpu_ms_per_request": statistics.median(r["frontend_cpu_ms_per_request"] for r in runs),
+            "engine_cpu_ms_per_request": statistics.median(r["engine_cpu_ms_per_request"] for r in runs),
+        }
+        rows.append(row)
+        print(
+            f"  {name:>8}: {rps:7.0f} req/s = {rps / ceiling:.0%} of the ceiling  (runs {', '.join(f'{x:.0f}' for x in v)}; "
+            f"CPU/request frontend {row['frontend_cpu_ms_per_request']:.3f} ms, engine {row['engine_cpu_ms_per_request']:.3f} ms)"
+        )
+    ratios = [d["rps"] / f["rps"] for d, f in zip(samples["d3p"], samples["fixed-10"])]
+    print(f"  d3p / fixed-10 = {statistics.median(ratios):.2f}× (per run: {', '.join(f'{x:.2f}' for x in ratios)})")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"command": " ".join(["python", *sys.argv]), "connections": args.connections, "duration_s": args.duration, "runs": args.runs}
-        doc = {"meta": meta, "ceiling_rps": ceiling, "ceiling_runs": ceilings, "echo_rps": echo, "echo_runs": echoes, "rows": rows}
+        doc = {
+            "meta": meta,
+            "ceiling_rps": ceiling,
+            "ceiling_runs": ceilings,
+            "echo_rps": echo,
+            "echo_runs": echoes,
+            "rows": rows,
+            "d3p_over_fixed_runs": ratios,
+        }
         args.out.write_text(json.dumps(doc, indent=2) + "\n")
 
 

@@ -103,5 +103,4 @@ PYEOF
 }
 
 smoke
-smoke -e D3P_ENGINE_PROCESS=true
-log "ok: built, served (engine in-process and in its own process), answered on both transports, drained on SIGTERM (exit 0)"
+log "ok: built, served (frontend + engine process), answered on both transports, drained on SIGTERM (exit 0)"

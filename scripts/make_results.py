@@ -299,13 +299,17 @@ def main() -> None:
             f"Ceiling: fixed-10 chains at batch 64 in-process, {h2['ceiling_rps']:.0f} req/s (median of the runs, measured in the same run)."
             + (f" The transport's own floor, a grpc.aio echo of the same frame: {h2['echo_rps']:.0f} req/s." if "echo_rps" in h2 else ""),
             "",
-            "| engine layout | mode | req/s | share of the ceiling | runs |",
-            "|---|---|---|---|---|",
+            "| mode | req/s | share of the ceiling | runs | mean latency (ms) | frontend CPU / request (ms) | engine CPU / request (ms) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in h2["rows"]:
             out.append(
-                f"| {r['layout']} | {r['mode']} | {r['rps_median']:.0f} | {r['share_of_ceiling']:.0%} | {', '.join(f'{x:.0f}' for x in r['rps_runs'])} |"
+                f"| {r['mode']} | {r['rps_median']:.0f} | {r['share_of_ceiling']:.0%} | {', '.join(f'{x:.0f}' for x in r['rps_runs'])} "
+                f"| {r['latency_mean_ms_median']:.1f} | {r['frontend_cpu_ms_per_request']:.3f} | {r['engine_cpu_ms_per_request']:.3f} |"
             )
+        ratios = h2.get("d3p_over_fixed_runs") or []
+        if ratios:
+            out += ["", f"d3p / fixed-10 throughput, per run: {', '.join(f'{x:.2f}×' for x in ratios)}."]
         out += ["", f"Command: `{m['command']}`", ""]
 
     notes = ROOT / "docs" / "results-notes.md"

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import uvloop
 
 from d3p_policy import AdaptorConfig, DiffusionPolicy, NetworkConfig, Normalizer, PolicySpec, save_checkpoint
 
@@ -77,7 +78,7 @@ class ServerThread:
 
         settings = {"grpc_port": 0, "http_port": 0, **settings}
         self.settings = ServerSettings(host="127.0.0.1", **settings)
-        self.loop = asyncio.new_event_loop()
+        self.loop = uvloop.new_event_loop()  # the loop d3p-server runs on
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
         self.server = asyncio.run_coroutine_threadsafe(start_server(self.settings), self.loop).result(timeout=60)
@@ -89,6 +90,12 @@ class ServerThread:
     @property
     def http_url(self) -> str:
         return f"http://127.0.0.1:{self.server.http_port}"
+
+    def inspect(self):
+        """What the engine process holds (``ipc.State``: rows, runner state per policy, paused)."""
+        state = asyncio.run_coroutine_threadsafe(self.server.engine.inspect(), self.loop).result(timeout=10)
+        assert state is not None, "the engine process did not answer Inspect"
+        return state
 
     def drain(self) -> asyncio.Future:
         return asyncio.run_coroutine_threadsafe(self.server.drain_and_stop(), self.loop)

@@ -1,4 +1,4 @@
-"""The engine in its own process (``--engine-process``): same answers, one /metrics, deadlines,
+"""The engine in its own process: same answers, one /metrics, deadlines,
 malformed IPC frames, a load error, drain on SIGTERM and the engine killed under load."""
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def flat(obs: dict) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def proc_server(tiny_checkpoint: Path):
-    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], engine_process=True, max_batch_size=16)
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], max_batch_size=16)
     yield s
     s.stop()
 
@@ -114,7 +114,7 @@ def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
     for k in list(os.environ):
         if k.startswith("D3P_"):
             monkeypatch.delenv(k)
-    code = main(["--engine-process", "--policy", "x=/nonexistent", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"])
+    code = main(["--policy", "x=/nonexistent", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err and "/nonexistent" in err[-1] and "Traceback" not in "\n".join(err)
     assert err[-1].count("d3p-server:") == 1, err[-1]
@@ -122,7 +122,7 @@ def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
 
 def _start(tiny_checkpoint: Path) -> tuple[subprocess.Popen, int, int, int]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "d3p_server.app", "--engine-process", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
+        [sys.executable, "-m", "d3p_server.app", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
          "--grpc-port", "0", "--http-port", "0", "--max-batch-size", "8", "--log-level", "warning"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -222,3 +222,56 @@ def test_every_engine_status_becomes_its_error_in_the_frontend() -> None:
     assert ipc.result_of(ok).nfe == 3 and ipc.result_of(ok).actions.shape == (4, 7)
     err = ipc.result_of(ipc.RowOut("k", "invalid_argument", "observation['x']: no", "p", "d3p", "k"))
     assert err.field == "observation['x']"
+
+
+def test_admission_screens_a_batch_of_arrivals_row_by_row(tiny_checkpoint: Path) -> None:
+    """The engine screens arrivals in one pass per policy; only the offending rows are refused,
+    each with an error naming its field, and the rest are admitted."""
+    from d3p_server.core import EngineCore
+    from d3p_server.errors import InvalidArgument, Overloaded
+    from d3p_server.messages import EngineRequest
+    from d3p_server.runner import PolicyRunner
+
+    core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 3)
+    good = flat(random_obs(np.random.default_rng(4)))[0].astype("<f4")
+    nan, huge = good.copy(), good.copy()
+    nan[1] = np.nan
+    huge[12] = 3.0e38  # robot0_eef_pos element 2 (object is the first 10 values)
+
+    def req(obs: np.ndarray, policy: str = "tiny") -> EngineRequest:
+        return EngineRequest(policy, obs.tobytes(), "fixed", 2)
+
+    now = time.monotonic()
+    arrivals = [("a", req(good), now), ("b", req(nan), now), ("c", req(huge), now), ("d", req(good[:5]), now), ("e", req(good), now)]
+    refused = dict(core.admit(arrivals))
+    assert sorted(refused) == ["b", "c", "d"]
+    assert all(isinstance(e, InvalidArgument) for e in refused.values())
+    assert str(refused["b"]) == "observation['object']: contains NaN or Inf"
+    assert str(refused["c"]).startswith("observation['robot0_eef_pos']: element 2 = 3e+38 is outside the range")
+    assert "do not fit tiny" in str(refused["d"])
+    assert core.scheduler.inflight == 2
+    more = dict(core.admit([("f", req(good), now), ("g", req(good), now)]))  # the limit is 3
+    assert list(more) == ["g"] and isinstance(more["g"], Overloaded)
+
+
+def test_float32_and_float64_requests_give_the_same_chunk(proc_server: ServerThread) -> None:
+    """Float32 tensors of the spec's shapes take the fast path (bytes joined, screened by the
+    engine); float64 ones are decoded and checked in the frontend. Same seed, same chunk."""
+    import grpc
+
+    from d3p.v1 import codec
+    from d3p.v1 import policy_pb2 as pb
+    from d3p.v1 import policy_pb2_grpc as pb_grpc
+
+    obs = random_obs(np.random.default_rng(9))
+    opts = pb.ActOptions(mode=pb.MODE_FIXED, steps=5, seed=11)
+    with grpc.insecure_channel(f"127.0.0.1:{proc_server.server.grpc_port}") as ch:
+        stub = pb_grpc.PolicyServiceStub(ch)
+        a32, a64 = (
+            codec.decode(stub.Act(pb.ActRequest(observation=[codec.encode(k, v.astype(dt)) for k, v in obs.items()], options=opts)).actions)
+            for dt in (np.float32, np.float64)
+        )
+        shuffled = pb.ActRequest(observation=[codec.encode(k, obs[k]) for k in reversed(list(obs))], options=opts)  # any key order
+        a_rev = codec.decode(stub.Act(shuffled).actions)
+    np.testing.assert_array_equal(a32, a64)
+    np.testing.assert_array_equal(a32, a_rev)

@@ -453,6 +453,30 @@ def test_the_bound_normalises_as_the_checkpoint_does(name: str) -> None:
     for a, b in policy.normalizer.quat_slices:  # flip half the quaternions: the hemisphere rule must agree
         x[::2, a:b] *= -1
     want = policy.normalizer.normalize_obs(torch.as_tensor(x)).numpy()
-    got = np.stack([facts.bound.normalized(row.astype(np.float64)) for row in x])
+    got = facts.bound.normalized(x)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
     assert facts.obs_dim == policy.spec.obs_dim and facts.num_levels == policy.schedule.num_levels
+
+
+def test_the_fast_observation_path_takes_only_exact_float32_tensors(tiny_checkpoint: Path) -> None:
+    """``PolicyFacts.float32_observation`` joins the bytes of float32 tensors of exactly the spec's
+    keys and shapes (any order); anything else is None, i.e. decoded and checked the careful way."""
+    from d3p_policy import read_manifest
+    from d3p_server.facts import PolicyFacts
+
+    facts = PolicyFacts.from_manifest("tiny", read_manifest(tiny_checkpoint), 20.0)
+    obs = random_obs(np.random.default_rng(2))
+    tensors = [codec.encode(k, v) for k, v in obs.items()]
+    want = np.concatenate([obs[k].ravel() for k in facts.obs_keys]).astype("<f4").tobytes()
+    assert facts.float32_observation(tensors) == want
+    assert facts.float32_observation(tensors[::-1]) == want
+    cases = {
+        "float64": [codec.encode(k, v.astype(np.float64)) if k == "object" else codec.encode(k, v) for k, v in obs.items()],
+        "a key missing": tensors[1:],
+        "a key twice": [tensors[0], *tensors[:-1]],
+        "an unknown key": [*tensors[:-1], codec.encode("other", obs["robot0_gripper_qpos"])],
+        "another shape": [codec.encode("object", obs["object"].reshape(2, 5)), *tensors[1:]],
+        "bytes short": [pb.Tensor(name="object", shape=[10], dtype=pb.DTYPE_FLOAT32, data=b"\0" * 36), *tensors[1:]],
+    }
+    for what, ts in cases.items():
+        assert facts.float32_observation(ts) is None, what

@@ -230,9 +230,10 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
         body = {"observation": {k: v.tolist() for k, v in obs.items()}, "options": {"timeout_ms": 200}}
         th = threading.Thread(target=lambda: answers.append(httpx.post(s.http_url + "/v1/act", json=body, timeout=5)))
         th.start()
-        wait_for(lambda: s.server.engine.inflight == 2, what="both requests admitted")
-        # Both rows' deadlines pass while the engine holds them; it drops them on its next step.
-        wait_for(lambda: all(r.deadline is not None and r.deadline < time.monotonic() for r in s.server.engine.rows()), what="deadlines")
+        wait_for(lambda: s.inspect().rows == 2, what="both requests admitted by the engine")
+        # Both rows' deadlines (200 ms from arrival) pass while the engine holds them; it drops
+        # them on its next step.
+        time.sleep(0.3)
         s.server.engine.resume()
         th.join(timeout=5)
         r = answers[0]
@@ -251,7 +252,8 @@ def test_deadline_and_cancel_free_their_rows(tiny_checkpoint: Path) -> None:
             wait_for(lambda: metric(s.http_url, "d3p_requests_total", status="cancelled") >= 1, what="the server to see the cancel")
         s.server.engine.resume()
         wait_for(lambda: s.server.engine.inflight == 0, what="the cancelled row to be freed")
-        assert not s.server.engine.runners["tiny"]._states  # dropped rows leave no state behind
+        state = s.inspect()
+        assert state.rows == 0 and state.row_states == {"tiny": 0}  # dropped rows leave no state behind
     finally:
         s.stop()
 
@@ -402,7 +404,7 @@ def test_sigterm_stops_the_process_cleanly(tiny_checkpoint: Path) -> None:
     try:
         line = proc.stdout.readline()
         assert "ready" in line, proc.stderr.read()
-        http_port = int(line.rsplit(":", 1)[1])
+        http_port = int(line.split()[5].lstrip(":"))  # d3p-server ready: grpc :P  http :Q  engine pid N
         assert httpx.get(f"http://127.0.0.1:{http_port}/readyz").status_code == 200
         proc.terminate()
         assert proc.wait(timeout=20) == 0
@@ -515,10 +517,9 @@ def test_unseeded_rows_draw_distinct_noise_in_one_batch(tiny_checkpoint: Path) -
     np.testing.assert_allclose(done["s"], local[0], atol=1e-5)  # a seeded row in the same batch is exact
 
 
-@pytest.mark.parametrize("engine_process", [False, True])
-def test_latency_objective_caps_d3p_nfe_and_says_so(tiny_checkpoint: Path, engine_process: bool) -> None:
+def test_latency_objective_caps_d3p_nfe_and_says_so(tiny_checkpoint: Path) -> None:
     # An objective no step time can meet at 10 levels: every d3p chain after the first step is capped.
-    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], slo_p99_ms=0.5, engine_process=engine_process)
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], slo_p99_ms=0.5)
     rng = np.random.default_rng(18)
     try:
         with PolicyClient(s.grpc_url) as c:

@@ -74,14 +74,15 @@ def ddim_step(
     ``NoiseSchedule.level_alpha_bars``; eta: scalar or (B,). Noise is standard normal clamped to ±3
     (DPPO), drawn from ``generator`` unless given.
     """
-    if torch.any(level_to >= level_from):
-        raise ValueError("every row must move to a lower level (level_to < level_from)")
-    if torch.any(level_to < 0):
+    if torch.any((level_to >= level_from) | (level_to < 0)):  # one check on the hot path; the message says which
+        if torch.any(level_to >= level_from):
+            raise ValueError("every row must move to a lower level (level_to < level_from)")
         raise ValueError("levels must be >= 0")
     ab = level_alpha_bars.to(x.device)
     eta_t = torch.as_tensor(eta, dtype=x.dtype, device=x.device).expand(x.shape[0])
     mean, std, x0 = ddim_transition(x, eps, ab[level_from], ab[level_to], eta_t, std_min)
-    if torch.any(std > 0):
+    deterministic = isinstance(eta, float | int) and eta == 0  # std is 0 for every row: no need to look
+    if not deterministic and torch.any(std > 0):
         if noise is None:
             noise = torch.randn(x.shape, generator=generator, dtype=x.dtype, device="cpu").to(x.device)
         x_next = mean + _rows(std, x) * noise.clamp(-NOISE_CLAMP, NOISE_CLAMP)

@@ -1,5 +1,5 @@
-"""``d3p-server``: gRPC and HTTP over one engine — a thread in this process, or (``--engine-process``)
-its own process, so that this one (the frontend) never imports torch.
+"""``d3p-server``: gRPC and HTTP in this process (the frontend, which never imports torch) over one
+engine in a process of its own (scheduler, networks, torch), talking over ZeroMQ (``ipc``).
 
     d3p-server                                   # the bundled Lift policy on :50051 (gRPC) and :8000 (HTTP)
     d3p-server --policy lift=checkpoints/lift-bc --policy square=checkpoints/square-bc --max-batch-size 32
@@ -19,9 +19,9 @@ import contextlib
 import logging
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Coroutine, Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 import grpc
 import uvicorn
@@ -35,14 +35,10 @@ from .auth import TokenInterceptor, token_middleware
 from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
+from .ipc import EngineClient
 from .metrics import Metrics
 from .service import PolicyService
 from .settings import ServerSettings, describe_validation_error
-
-if TYPE_CHECKING:
-    from .engine import Engine
-    from .ipc import EngineClient
-    from .runner import PolicyRunner
 
 log = logging.getLogger("d3p.server")
 SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -61,7 +57,7 @@ class Server:
     """A running server: what tests and ``main`` hold on to."""
 
     settings: ServerSettings
-    engine: Engine | EngineClient
+    engine: EngineClient
     service: PolicyService
     grpc_server: grpc.aio.Server
     http_server: uvicorn.Server
@@ -116,58 +112,29 @@ def _engine_config(settings: ServerSettings) -> dict:
         "max_inflight": settings.max_inflight,
         "log_level": settings.log_level,
         "slo_p99_ms": settings.slo_p99_ms,
+        "obs_bound": settings.obs_bound,
     }
-
-
-def _load_runners(settings: ServerSettings) -> dict[str, PolicyRunner]:
-    from d3p_policy import resolve_device
-
-    from .runner import PolicyRunner
-
-    device = resolve_device(settings.device)
-    runners = {}
-    for name, path in settings.policy_map().items():
-        runners[name] = PolicyRunner(name, path, device=device)
-        log.info("loaded policy %s from %s on %s (sha256 %s…)", name, path, device, runners[name].digest[:12])
-    return runners
 
 
 async def start_server(settings: ServerSettings) -> Server:
     """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones."""
     metrics = Metrics()
     holder: dict = {}
-    engine: Engine | EngineClient
-    if settings.engine_process:
-        from .ipc import EngineClient
 
-        def on_death(code: int) -> None:
-            if "server" in holder:
-                asyncio.ensure_future(holder["server"].engine_died(code))
+    def on_death(code: int) -> None:
+        if "server" in holder:
+            asyncio.ensure_future(holder["server"].engine_died(code))
 
-        engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death)
-        await engine.start()
-        try:
-            policies = {
-                n: PolicyFacts.from_manifest(n, m, settings.obs_bound, engine.descriptions.get(n, "")) for n, m in engine.manifests.items()
-            }
-            service = PolicyService(
-                engine, settings.default_policy or next(iter(policies)), obs_bound=settings.obs_bound, policies=policies
-            )
-        except BaseException:
-            engine.kill()
-            raise
-    else:
-        import torch
-
-        from .engine import Engine
-
-        torch.set_num_threads(settings.threads)
-        runners = await asyncio.to_thread(_load_runners, settings)
-        for r in runners.values():
-            await asyncio.to_thread(r.warmup)
-        engine = Engine(runners, settings.max_batch_size, settings.max_inflight, metrics, settings.slo_p99_ms)
-        engine.start()
-        service = PolicyService(engine, settings.default_policy or next(iter(runners)), obs_bound=settings.obs_bound)
+    engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death)
+    await engine.start()
+    try:
+        policies = {
+            n: PolicyFacts.from_manifest(n, m, settings.obs_bound, engine.descriptions.get(n, "")) for n, m in engine.manifests.items()
+        }
+        service = PolicyService(engine, settings.default_policy or next(iter(policies)), policies)
+    except BaseException:
+        engine.kill()
+        raise
     try:
         return await _start_transports(settings, engine, service, metrics, holder)
     except BaseException:
@@ -176,7 +143,7 @@ async def start_server(settings: ServerSettings) -> Server:
 
 
 async def _start_transports(
-    settings: ServerSettings, engine: Engine | EngineClient, service: PolicyService, metrics: Metrics, holder: dict
+    settings: ServerSettings, engine: EngineClient, service: PolicyService, metrics: Metrics, holder: dict
 ) -> Server:
     def denied(transport: str):
         return lambda: metrics.count(transport, "", "", "unauthenticated")
@@ -264,10 +231,7 @@ def parse_args(argv: list[str] | None = None) -> ServerSettings:
             continue
         flag = "--" + name.replace("_", "-")
         text = f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})"
-        if f.annotation is bool:  # a switch: --engine-process, or D3P_ENGINE_PROCESS=true
-            p.add_argument(flag, dest=name, action="store_const", const=True, default=None, help=text)
-        else:
-            p.add_argument(flag, dest=name, default=None, help=text)
+        p.add_argument(flag, dest=name, default=None, help=text)
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     return ServerSettings(**overrides)  # flags over D3P_* environment variables over defaults
@@ -278,31 +242,25 @@ async def serve(settings: ServerSettings) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
-    pid = f"  engine pid {getattr(server.engine, 'pid', 0)}" if settings.engine_process else ""
-    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}{pid}", flush=True)
+    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}  engine pid {server.engine.pid}", flush=True)
     await server.wait_stopped()
     return server.exit_code
 
 
-def check_settings(settings: ServerSettings) -> None:
-    """What can be refused before anything loads: the policy list, each checkpoint's manifest,
-    the device. Raises ValueError naming the problem."""
-    from d3p_policy import CheckpointError, read_manifest, resolve_device
-
-    for name, path in settings.policy_map().items():
-        try:
-            read_manifest(path)
-        except CheckpointError as e:
-            raise ValueError(f"policy {name}: {e}") from None
-    resolve_device(settings.device)
+def _run(main: Coroutine[Any, Any, int]) -> int:
+    """Run on uvloop where it is installed: the frontend's cost per request is mostly event-loop and
+    gRPC machinery, and uvloop's loop costs about a third less CPU per call (docs/serving.md)."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    return uvloop.run(main)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Serve until SIGTERM. A configuration problem is one line on stderr and exit status 2."""
     try:
-        settings = parse_args(argv)
-        if not settings.engine_process:  # the engine process checks for itself (the frontend has no torch)
-            check_settings(settings)
+        settings = parse_args(argv)  # checkpoints and the device are the engine process's to check
     except ValidationError as e:
         print(f"d3p-server: {describe_validation_error(e)}", file=sys.stderr)
         return 2
@@ -311,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        return asyncio.run(serve(settings))
+        return _run(serve(settings))
     except (ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr)
         return 2

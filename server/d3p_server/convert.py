@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 from google.protobuf.message import DecodeError, Message
 
 from d3p.v1 import codec
@@ -13,8 +14,10 @@ from d3p.v1 import policy_pb2 as pb
 
 from .errors import InvalidArgument
 from .logutil import RateLimitedLog
-from .messages import ChunkResult
-from .service import Options
+from .messages import ChunkResult, EngineRequest
+from .service import Options, PolicyService
+
+_F32 = np.dtype("<f4")
 
 
 def options_from_pb(o: pb.ActOptions) -> Options:
@@ -51,6 +54,18 @@ def observation_from_pb(tensors, shapes: Mapping[str, Sequence[int]] | None = No
     return obs
 
 
+def request_from_pb(service: PolicyService, request: pb.ActRequest, opts: Options) -> EngineRequest:
+    """An ``ActRequest`` as the engine's request. Float32 tensors of exactly the spec's keys and
+    shapes take the fast path (their bytes joined, values screened by the engine); anything else is
+    decoded and checked in full here, which converts float64 and names what is wrong.
+    ``opts``: ``options_from_pb(request.options)``, which the caller keeps for its metric labels."""
+    f = service.facts(opts.policy)
+    flat = f.float32_observation(request.observation)
+    if flat is None:
+        return service.validate(observation_from_pb(request.observation, f.obs_shapes), opts)
+    return service.request(f, flat, opts)
+
+
 def parse(message_type: type[Message], data: bytes, transport: str, metrics=None, limited: RateLimitedLog | None = None) -> Any:
     """Bytes → a message of ``message_type``, or InvalidArgument (counted, and logged through
     ``limited``: one line per interval however many arrive)."""
@@ -69,8 +84,11 @@ def parse(message_type: type[Message], data: bytes, transport: str, metrics=None
 
 
 def response_to_pb(r: ChunkResult) -> pb.ActResponse:
+    a = r.actions
+    if a.dtype != _F32 or not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a, dtype=_F32)
     return pb.ActResponse(
-        actions=codec.encode("actions", r.actions.astype("float32")),
+        actions=pb.Tensor(name="actions", shape=a.shape, dtype=pb.DTYPE_FLOAT32, data=a.tobytes()),
         nfe=r.nfe,
         levels=r.levels,
         timing=pb.Timing(queue_ms=r.queue_ms, compute_ms=r.compute_ms, total_ms=r.total_ms),

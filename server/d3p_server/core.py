@@ -4,9 +4,9 @@
     outcome = core.execute(plan)          # the tensors: adaptor, one batched forward, per-row DDIM step
     answers = core.update(plan, outcome)  # every row that ended, with its chunk or its error
 
-Both drivers use it: ``Engine`` (a thread in the server process) and the engine process
-(``engine_proc``), which feeds it rows from IPC. Each answer is checked here: a chunk with NaN or
-Inf becomes an error, so no driver can send one.
+The engine process (``engine_proc``) drives it with the rows that arrive over IPC; tests drive it
+directly. Both ends are checked here: arriving observations are screened against each policy's
+bound (``admit``), and a chunk with NaN or Inf becomes an error, so no answer carries one.
 """
 
 from __future__ import annotations
@@ -17,12 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import Cancelled, DeadlineExceeded, Internal, ServerError
+from .errors import Cancelled, DeadlineExceeded, Internal, InvalidArgument, Overloaded, ServerError
+from .facts import PolicyFacts
 from .logutil import RateLimitedLog
 from .messages import ChunkResult, EngineRequest
 from .metrics import Metrics
 from .runner import PolicyRunner
-from .scheduler import NfeGovernor, Row, Scheduler, Status, StepOutcome, StepPlan
+from .scheduler import NfeGovernor, QueueFull, Row, Scheduler, Status, StepOutcome, StepPlan
 
 log = logging.getLogger("d3p.engine")
 
@@ -44,10 +45,12 @@ class EngineCore:
         max_inflight: int = 256,
         metrics: Metrics | None = None,
         slo_p99_ms: float | None = None,
+        obs_bound: float = 20.0,
     ):
         if not runners:
             raise ValueError("an engine needs at least one policy")
         self.runners = runners
+        self.facts = {n: PolicyFacts.from_manifest(n, r.manifest, obs_bound) for n, r in runners.items()}
         levels = max(r.num_levels for r in runners.values())
         self.governor = NfeGovernor(slo_p99_ms / 1000, levels, max_batch_size) if slo_p99_ms else None
         self.scheduler = Scheduler(max_batch_size, max_inflight, self.governor)
@@ -55,8 +58,48 @@ class EngineCore:
         self._limited = RateLimitedLog(log)
 
     # --- admission --------------------------------------------------------------------------------
-    def row_for(self, key: str, req: EngineRequest, arrival: float) -> Row:
-        """The scheduler's row for a validated request (``arrival``: time.monotonic() of arrival)."""
+    def admit(self, arrivals: list[tuple[str, EngineRequest, float]]) -> list[tuple[str, ServerError]]:
+        """Admit requests that arrived together, as (engine key, request, time.monotonic() of
+        arrival). Each policy's observations are screened in one vectorised pass (NaN, Inf, values
+        outside the bound); returns (key, error) for every request refused, InvalidArgument or
+        Overloaded (beyond the in-flight limit)."""
+        refused: list[tuple[str, ServerError]] = []
+        by_policy: dict[str, list[tuple[str, EngineRequest, float]]] = {}
+        for item in arrivals:
+            key, req, _ = item
+            problem = self._misfit(req)
+            if problem:
+                refused.append((key, InvalidArgument("request", problem)))
+            else:
+                by_policy.setdefault(req.policy, []).append(item)
+        for policy, items in by_policy.items():
+            obs = np.frombuffer(b"".join([req.obs for _, req, _ in items]), "<f4").reshape(len(items), -1)
+            errors = self.facts[policy].bound.screen(obs)
+            for i, (key, req, arrival) in enumerate(items):
+                if i in errors:
+                    refused.append((key, errors[i]))
+                    continue
+                try:
+                    self.scheduler.add(self._row(key, req, arrival, obs[i]))
+                except QueueFull as e:
+                    refused.append((key, Overloaded(str(e))))
+                    continue
+                self.metrics.child(self.metrics.inflight, policy).inc()
+        return refused
+
+    def _misfit(self, req: EngineRequest) -> str:
+        """What makes a request unfit for its policy's tensors ("" if nothing): the frontend checked
+        this already, but a process boundary is no reason to trust it."""
+        runner = self.runners.get(req.policy)
+        if runner is None:
+            return f"no policy {req.policy!r}"
+        if len(req.obs) != 4 * runner.obs_dim or req.mode not in ("d3p", "fixed") or not 1 <= req.steps <= runner.num_levels:
+            return f"observation of {len(req.obs)} bytes, mode {req.mode!r}, steps {req.steps} do not fit {req.policy}"
+        if req.mode == "d3p" and not runner.has_adaptor:
+            return f"policy {req.policy} has no adaptor"
+        return ""
+
+    def _row(self, key: str, req: EngineRequest, arrival: float, obs: np.ndarray) -> Row:
         return Row(
             key=key,
             policy=req.policy,
@@ -67,15 +110,10 @@ class EngineCore:
             max_nfe=req.max_nfe,
             deadline=None if req.timeout_s is None else arrival + req.timeout_s,
             arrival=arrival,
-            obs=req.obs,
+            obs=obs,
             seed=req.seed,
             request_id=req.request_id or key,
         )
-
-    def add(self, row: Row) -> None:
-        """Admit a row; raises QueueFull beyond the in-flight limit."""
-        self.scheduler.add(row)
-        self.metrics.inflight.labels(policy=row.policy).inc()
 
     def cancel(self, policy: str, key: str) -> None:
         self.scheduler.cancel(policy, key)
@@ -101,8 +139,8 @@ class EngineCore:
         dt = time.perf_counter() - t0
         if self.governor is not None:
             self.governor.observe_step(dt)
-        self.metrics.engine_step.labels(policy=plan.policy).observe(dt)
-        self.metrics.batch_rows.labels(policy=plan.policy).observe(len(plan.rows))
+        self.metrics.child(self.metrics.engine_step, plan.policy).observe(dt)
+        self.metrics.child(self.metrics.batch_rows, plan.policy).observe(len(plan.rows))
         if outcome.error:
             log.error("step of %d rows of %s failed: %s", len(plan.rows), plan.policy, outcome.error)
         return outcome
@@ -114,7 +152,7 @@ class EngineCore:
         return [self._answer(row, actions) for row, actions in ended]
 
     def _answer(self, row: Row, actions: np.ndarray | None) -> Answer:
-        self.metrics.inflight.labels(policy=row.policy).dec()
+        self.metrics.child(self.metrics.inflight, row.policy).dec()
         rid = row.request_id
         if row.status is Status.DONE and actions is None:
             row.status, row.error = Status.FAILED, "the runner returned no chunk for a finished row"

@@ -23,12 +23,11 @@ import zmq
 from prometheus_client import generate_latest
 
 from .core import Answer, EngineCore
-from .ipc import Done, MetricsRequest, MetricsText, Ready, RowIn, RowOut, Stop, Submit, encode, to_engine
+from .ipc import Done, Inspect, MetricsRequest, MetricsText, Pause, Ready, Resume, RowIn, RowOut, State, Stop, Submit, encode, to_engine
 from .logutil import RateLimitedLog
 from .messages import EngineRequest
 from .metrics import Metrics
 from .runner import PolicyRunner
-from .scheduler import QueueFull
 
 log = logging.getLogger("d3p.engine")
 IDLE_POLL_MS = 100
@@ -53,58 +52,66 @@ class EngineProcess:
     def __init__(self, core: EngineCore, pull: zmq.Socket, push: zmq.Socket, parent: int):
         self.core, self.pull, self.push, self.parent = core, pull, push, parent
         self.stopping = False
+        self.paused = False
         self.limited = RateLimitedLog(log)
 
-    def handle(self, frame: bytes) -> None:
-        try:
-            msg = to_engine.decode(frame)
-        except (msgspec.DecodeError, msgspec.ValidationError) as e:
-            self.limited.warning("malformed", f"refused a malformed IPC frame ({len(frame)} bytes): {e}")
-            return
-        if isinstance(msg, Submit):
-            refused = []
-            for row in msg.rows:
-                try:
-                    self.core.add(self._row(row))
-                except QueueFull as e:  # the frontend checks first; never trust it blindly
-                    refused.append(RowOut(row.key, "resource_exhausted", str(e), row.policy, row.mode, row.request_id))
-                except (KeyError, ValueError) as e:
-                    refused.append(RowOut(row.key, "invalid_argument", f"request: {e.args[0]}", row.policy, row.mode, row.request_id))
-            for policy, key in msg.cancels:
-                self.core.cancel(policy, key)
+    def handle(self, *frames: bytes) -> None:
+        """Act on frames that arrived together. The rows of all their ``Submit`` messages are
+        admitted at once (one screening pass per policy), then their cancels are applied."""
+        rows: list[RowIn] = []
+        cancels: list[tuple[str, str]] = []
+        for frame in frames:
+            try:
+                msg = to_engine.decode(frame)
+            except (msgspec.DecodeError, msgspec.ValidationError) as e:
+                self.limited.warning("malformed", f"refused a malformed IPC frame ({len(frame)} bytes): {e}")
+                continue
+            if isinstance(msg, Submit):
+                rows += msg.rows
+                cancels += msg.cancels
+            elif isinstance(msg, Stop):
+                self.stopping, self.paused = True, False
+            elif isinstance(msg, Pause | Resume):
+                self.paused = isinstance(msg, Pause)
+            elif isinstance(msg, Inspect):
+                states = {n: r.held_rows for n, r in self.core.runners.items()}
+                self.push.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
+            elif isinstance(msg, MetricsRequest):
+                self.push.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
+        if rows:
+            arrivals = [
+                (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
+                for r in rows
+            ]
+            refused = dict(self.core.admit(arrivals))
             if refused:
-                self.push.send(encode(Done(refused)))
-        elif isinstance(msg, Stop):
-            self.stopping = True
-        elif isinstance(msg, MetricsRequest):
-            self.push.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
-
-    def _row(self, r: RowIn):
-        if r.policy not in self.core.runners:
-            raise KeyError(f"no policy {r.policy!r}")
-        obs = np.frombuffer(r.obs, dtype="<f4")
-        runner = self.core.runners[r.policy]
-        if obs.size != runner.obs_dim or r.mode not in ("d3p", "fixed") or not 1 <= r.steps <= runner.num_levels:
-            raise ValueError(f"row {r.key}: observation of {obs.size} values, mode {r.mode!r}, steps {r.steps} do not fit {r.policy}")
-        req = EngineRequest(r.policy, obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s)
-        return self.core.row_for(r.key, req, r.arrival)
+                out = [
+                    RowOut(r.key, refused[r.key].status, str(refused[r.key]), r.policy, r.mode, r.request_id)
+                    for r in rows
+                    if r.key in refused
+                ]
+                self.push.send(encode(Done(out)))
+        for policy, key in cancels:
+            self.core.cancel(policy, key)
 
     def run(self) -> None:
         poller = zmq.Poller()
         poller.register(self.pull, zmq.POLLIN)
         while True:
-            busy = self.core.has_work()
+            busy = self.core.has_work() and not self.paused
             if poller.poll(0 if busy else IDLE_POLL_MS):
+                frames = []
                 while True:  # drain everything that arrived before this step
                     try:
-                        self.handle(self.pull.recv(zmq.NOBLOCK))
+                        frames.append(self.pull.recv(zmq.NOBLOCK))
                     except zmq.Again:
                         break
+                self.handle(*frames)
             elif not busy and os.getppid() != self.parent:
                 log.error("the frontend process is gone: exiting")
                 return
-            if not self.core.has_work():
-                if self.stopping:
+            if not self.core.has_work() or self.paused:
+                if self.stopping and not self.core.has_work():
                     return
                 continue
             plan = self.core.schedule()
@@ -125,14 +132,19 @@ def main(argv: list[str] | None = None) -> int:
         device = resolve_device(cfg.get("device", "auto"))
         runners = {}
         for name, path in cfg["policies"].items():
-            runners[name] = PolicyRunner(name, path, device=device)
+            try:
+                runners[name] = PolicyRunner(name, path, device=device)
+            except (CheckpointError, ValueError, OSError) as e:
+                raise ValueError(f"policy {name}: {e}") from None
             log.info("loaded policy %s from %s on %s (sha256 %s…)", name, path, device, runners[name].digest[:12])
         for r in runners.values():
             r.warmup()
     except (CheckpointError, ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr, flush=True)
         return 2
-    core = EngineCore(runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics(), cfg.get("slo_p99_ms"))
+    core = EngineCore(
+        runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics(), cfg.get("slo_p99_ms"), float(cfg.get("obs_bound", 20.0))
+    )
     ctx = zmq.Context()
     pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
     for s in (pull, push):

@@ -16,7 +16,7 @@ from google.protobuf.message import Message
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
-from .convert import info_to_pb, observation_from_pb, options_from_pb, parse, response_to_pb
+from .convert import info_to_pb, options_from_pb, parse, request_from_pb, response_to_pb
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
 from .logutil import RateLimitedLog
 from .service import Options, PolicyService
@@ -44,8 +44,8 @@ class PolicyServicer:
             self.service.shed()
             request = parse(pb.ActRequest, data, "grpc", self.metrics, self.limited)
             opts = options_from_pb(request.options)
-            obs = observation_from_pb(request.observation, self.service.facts(opts.policy).obs_shapes)
-            result = await self.service.act(obs, opts, timeout_s=context.time_remaining())
+            req = request_from_pb(self.service, request, opts)
+            result = await self.service.act(req, timeout_s=context.time_remaining())
             return response_to_pb(result)
         except (ServerError, asyncio.CancelledError) as e:
             error = e

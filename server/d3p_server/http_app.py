@@ -31,7 +31,7 @@ from pydantic.json_schema import models_json_schema
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1.codec import clip
 
-from .convert import observation_from_pb, options_from_pb, parse, response_to_pb
+from .convert import options_from_pb, parse, request_from_pb, response_to_pb
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
 from .logutil import RateLimitedLog
 from .messages import ChunkResult
@@ -224,7 +224,7 @@ def create_app(
         if ctype == PROTOBUF:
             msg = parse(pb.ActRequest, body, "http", counters, limited)
             opts = request.state.options = options_from_pb(msg.options)
-            obs = observation_from_pb(msg.observation, service.facts(opts.policy).obs_shapes)
+            req = request_from_pb(service, msg, opts)
         else:
             try:
                 model = ActRequestModel.model_validate_json(body)
@@ -234,13 +234,13 @@ def create_app(
                 raise InvalidArgument(clip(field), err["msg"]) from None
             o = model.options
             opts = request.state.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
-            obs = _json_observation(model.observation)
+            req = service.validate(_json_observation(model.observation), opts)
             timeout_ms = o.timeout_ms
         header_timeout = request.headers.get("x-d3p-timeout-ms")
         if header_timeout is not None:
             timeout_ms = _timeout_header(header_timeout)
         timeout_s = timeout_ms / 1000 if timeout_ms is not None else default_timeout_s
-        result = await service.act(obs, opts, timeout_s=timeout_s)
+        result = await service.act(req, timeout_s=timeout_s)
         if PROTOBUF in request.headers.get("accept", ""):
             return Response(response_to_pb(result).SerializeToString(), media_type=PROTOBUF)
         return JSONResponse(result_json(result))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import logging
 import os
@@ -26,7 +27,6 @@ import sys
 import tempfile
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -72,6 +72,18 @@ class MetricsRequest(msgspec.Struct, tag="metrics", array_like=True):
     id: int
 
 
+class Pause(msgspec.Struct, tag="pause", array_like=True):
+    """Hold stepping; admission goes on (for swapping weights, and for tests that hold requests)."""
+
+
+class Resume(msgspec.Struct, tag="resume", array_like=True):
+    pass
+
+
+class Inspect(msgspec.Struct, tag="inspect", array_like=True):
+    id: int
+
+
 class RowOut(msgspec.Struct, array_like=True):
     """One answered row. An error carries only the first six fields."""
 
@@ -108,8 +120,17 @@ class MetricsText(msgspec.Struct, tag="metrics_text", array_like=True):
     text: str
 
 
-ToEngine = Submit | Stop | MetricsRequest
-FromEngine = Ready | Done | MetricsText
+class State(msgspec.Struct, tag="state", array_like=True):
+    """The engine's answer to ``Inspect``: what it holds."""
+
+    id: int
+    rows: int  # admitted, not yet answered
+    row_states: dict[str, int]  # policy -> rows whose tensors the runner keeps
+    paused: bool
+
+
+ToEngine = Submit | Stop | MetricsRequest | Pause | Resume | Inspect
+FromEngine = Ready | Done | MetricsText | State
 
 _encoder = msgspec.msgpack.Encoder()
 encode = _encoder.encode
@@ -163,8 +184,9 @@ class EngineClient:
         self._rows: list[RowIn] = []
         self._cancels: list[tuple[str, str]] = []
         self._flush_scheduled = False
-        self._metrics_waiters: dict[int, asyncio.Future] = {}
-        self._metrics_ids = 0
+        self._waiters: dict[int, asyncio.Future] = {}  # Inspect / MetricsRequest id -> its answer
+        self._ids = itertools.count(1)  # engine keys and request ids: unique per frontend
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
         self._dir = tempfile.mkdtemp(prefix="d3p-ipc-")
         self._ctx = zmq.asyncio.Context()
@@ -214,6 +236,7 @@ class EngineClient:
         self.manifests = {k: json.loads(v) for k, v in msg.manifests.items()}
         self.descriptions = msg.descriptions
         self.alive = True
+        self._loop = asyncio.get_running_loop()
         self._tasks = [asyncio.create_task(self._read())]
         # Daemon threads: neither may hold the process open at exit.
         loop = asyncio.get_running_loop()
@@ -265,10 +288,9 @@ class EngineClient:
             raise Unavailable("the engine process is not running")
         if len(self._futures) >= self.max_inflight:
             raise QueueFull(f"{len(self._futures)} requests in flight (limit {self.max_inflight})")
-        key = uuid.uuid4().hex
-        fut = asyncio.get_running_loop().create_future()
+        key = str(next(self._ids))
+        fut = self._loop.create_future() if self._loop is not None else asyncio.get_running_loop().create_future()
         self._futures[key] = (req.policy, fut)
-        obs = np.ascontiguousarray(req.obs, dtype="<f4").tobytes()
         self._rows.append(
             RowIn(
                 key,
@@ -281,7 +303,7 @@ class EngineClient:
                 req.timeout_s,
                 time.monotonic(),
                 req.request_id,
-                obs,
+                req.obs,
             )
         )
         self._schedule_flush()
@@ -294,18 +316,53 @@ class EngineClient:
 
     async def metrics_text(self) -> str:
         """The engine process's metrics in Prometheus text format ("" if it does not answer)."""
+        answer = await self._ask(MetricsRequest, timeout_s=2.0)
+        return answer.text if isinstance(answer, MetricsText) else ""
+
+    async def inspect(self) -> State | None:
+        """What the engine holds (rows, runner state, paused), or None if it does not answer."""
+        answer = await self._ask(Inspect, timeout_s=5.0)
+        return answer if isinstance(answer, State) else None
+
+    def pause(self) -> None:
+        """Hold the engine's stepping; admission goes on. Safe from any thread: returns once sent."""
+        self._send_from_any_thread(Pause())
+
+    def resume(self) -> None:
+        self._send_from_any_thread(Resume())
+
+    async def _ask(self, message: type[MetricsRequest] | type[Inspect], timeout_s: float) -> Any:
         if not self.alive:
-            return ""
-        self._metrics_ids += 1
+            return None
+        n = next(self._ids)
         fut = asyncio.get_running_loop().create_future()
-        self._metrics_waiters[self._metrics_ids] = fut
-        self._push.send(encode(MetricsRequest(self._metrics_ids)))
+        self._waiters[n] = fut
+        self._push.send(encode(message(n)))
         try:
-            return await asyncio.wait_for(fut, timeout=2.0)
+            return await asyncio.wait_for(fut, timeout=timeout_s)
         except TimeoutError:
-            return ""
+            return None
         finally:
-            self._metrics_waiters.pop(self._metrics_ids, None)
+            self._waiters.pop(n, None)
+
+    def _send_from_any_thread(self, message: Pause | Resume) -> None:
+        # One thread sends on a ZeroMQ socket: the event loop's. Another thread hands it over and waits.
+        loop = self._loop
+        if loop is None or not self.alive:
+            raise Unavailable("the engine process is not running")
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is loop:
+            self._flush()  # rows already submitted go first
+            self._push.send(encode(message))
+            return
+
+        async def send() -> None:
+            self._send_from_any_thread(message)
+
+        asyncio.run_coroutine_threadsafe(send(), loop).result(timeout=10)
 
     # --- internals --------------------------------------------------------------------------------
     def _schedule_flush(self) -> None:
@@ -340,10 +397,10 @@ class EngineClient:
                         entry[1].set_exception(answer)
                     else:
                         entry[1].set_result(answer)
-            elif isinstance(msg, MetricsText):
-                waiter = self._metrics_waiters.get(msg.id)
+            elif isinstance(msg, MetricsText | State):
+                waiter = self._waiters.get(msg.id)
                 if waiter is not None and not waiter.done():
-                    waiter.set_result(msg.text)
+                    waiter.set_result(msg)
 
     def _exited(self, code: int) -> None:
         self.alive = False

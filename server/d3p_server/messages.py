@@ -13,7 +13,7 @@ class EngineRequest:
     """A validated request, transport-independent."""
 
     policy: str
-    obs: np.ndarray  # (obs_dim,) float32, keys already concatenated in the policy's order
+    obs: bytes  # (obs_dim,) float32 little-endian, keys concatenated in the policy's order
     mode: str  # "d3p" | "fixed"
     steps: int
     min_nfe: int = 0

@@ -12,6 +12,7 @@ BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512)
 class Metrics:
     def __init__(self, registry: CollectorRegistry | None = None):
         self.registry = registry or CollectorRegistry()
+        self._children: dict = {}
         r = self.registry
         # Counted once per Act request by the transport that answered it, errors included; the
         # labels are bounded: loaded policy names or "", "d3p"/"fixed"/"", service.OUTCOMES.
@@ -50,10 +51,19 @@ class Metrics:
             "d3p_undecodable_requests_total", "Request bodies that are not the message they claim to be.", ["transport"], registry=r
         )
 
+    def child(self, metric, *values: str):
+        """``metric.labels(*values)``, looked up once: every label set here is bounded (policy
+        names, modes, outcomes), and the hot path asks for the same few on every request."""
+        key = (metric, values)
+        c = self._children.get(key)
+        if c is None:
+            c = self._children[key] = metric.labels(*values)
+        return c
+
     def count(self, transport: str, policy: str, mode: str, status: str) -> None:
-        self.requests.labels(transport=transport, policy=policy, mode=mode, status=status).inc()
+        self.child(self.requests, transport, policy, mode, status).inc()
 
     def observe_done(self, policy: str, mode: str, nfe: int, queue_s: float, total_s: float) -> None:
-        self.latency.labels(policy=policy, mode=mode).observe(total_s)
-        self.queue.labels(policy=policy, mode=mode).observe(queue_s)
-        self.nfe.labels(policy=policy, mode=mode).observe(nfe)
+        self.child(self.latency, policy, mode).observe(total_s)
+        self.child(self.queue, policy, mode).observe(queue_s)
+        self.child(self.nfe, policy, mode).observe(nfe)

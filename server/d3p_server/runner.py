@@ -23,8 +23,8 @@ from .scheduler import StepOutcome, StepPlan
 
 @dataclass
 class RowState:
-    """A row's tensors, owned by the runner from its first step to its last (keyed by row key).
-    ``x`` is current only while the row is *not* in the kept batch."""
+    """The tensors of a row that left the kept batch unfinished (another policy's rows or a higher
+    priority took its place); it takes them back when it is planned again."""
 
     obs: torch.Tensor  # (obs_dim,) normalised, on the runner's device
     x: torch.Tensor  # (Tp, Da) current chunk at the row's level
@@ -72,7 +72,9 @@ class PolicyRunner:
         self._fixed = {k: FixedSteps(sched, k) for k in range(1, sched.num_levels + 1)}
         self._adaptor = AdaptorStrides(self.policy.adaptor) if self.policy.adaptor is not None else None
         self._batch: _Batch | None = None
-        self._states: dict[str, RowState] = {}  # every row between its first and last step, by key
+        # Every row between its first and last step, by key: None while its tensors live in the kept
+        # batch (the common case), its own RowState while it is out of it.
+        self._states: dict[str, RowState | None] = {}
         self._noise = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little") >> 1)  # unseeded rows
 
     # --- facts ------------------------------------------------------------------------------------
@@ -86,23 +88,24 @@ class PolicyRunner:
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
-    def init_states(self, rows: list) -> list[RowState]:
+    def init_states(self, rows: list) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalise the rows' flat observations (obs_dim,) together and draw each X^N: from the
         request's own seed when it has one (so a seeded request gets the chunk ``DiffusionPolicy.sample``
-        gives for that seed), and in one draw for all unseeded rows otherwise."""
+        gives for that seed), and in one draw for all unseeded rows otherwise.
+        Returns (obs (n, obs_dim), x (n, Tp, Da)) on the runner's device."""
         spec = self.policy.spec
-        raw = torch.as_tensor(np.stack([np.asarray(r.obs, dtype=np.float32) for r in rows])).to(self.device)
+        raw = torch.as_tensor(np.stack([r.obs for r in rows]), dtype=torch.float32).to(self.device)
         obs = self.policy.normalizer.normalize_obs(raw)
-        unseeded = [i for i, r in enumerate(rows) if r.seed is None]
-        noise = initial_noise(len(unseeded), spec.horizon_steps, spec.action_dim, self._noise) if unseeded else None
-        xs: list[torch.Tensor] = [torch.empty(0)] * len(rows)
-        for n, i in enumerate(unseeded):
-            assert noise is not None
-            xs[i] = noise[n]
+        x = initial_noise(len(rows), spec.horizon_steps, spec.action_dim, self._noise)  # seeded rows overwritten below
         for i, r in enumerate(rows):
             if r.seed is not None:
-                xs[i] = initial_noise(1, spec.horizon_steps, spec.action_dim, torch.Generator().manual_seed(int(r.seed)))[0]
-        return [RowState(obs=obs[i], x=xs[i].to(self.device)) for i in range(len(rows))]
+                x[i] = initial_noise(1, spec.horizon_steps, spec.action_dim, torch.Generator().manual_seed(int(r.seed)))[0]
+        return obs, x.to(self.device)
+
+    @property
+    def held_rows(self) -> int:
+        """Rows whose tensors this runner keeps (admitted, not yet finished or dropped)."""
+        return len(self._states)
 
     def forget(self, keys) -> None:
         """Drop the state of rows that will not step again (dropped, failed)."""
@@ -116,13 +119,15 @@ class PolicyRunner:
         Rows that reach level 0 leave with their chunks in ``StepOutcome.actions``."""
         rows = plan.rows
         try:
-            if plan.new:
-                for r, st in zip(plan.new, self.init_states(plan.new)):
-                    self._states[r.key] = st
+            fresh = None
+            if plan.new:  # their tensors, batched, join this step's batch directly
+                fresh = ([r.key for r in plan.new], *self.init_states(plan.new))
+                for r in plan.new:
+                    self._states[r.key] = None
             keys = tuple(r.key for r in rows)
             batch = self._batch
             if batch is None or batch.keys != keys:
-                batch = self._batch = self._assemble(rows)
+                batch = self._batch = self._assemble(rows, fresh)
             level = torch.tensor([r.level for r in rows], dtype=torch.int64, device=self.device)
             nxt = self._propose(batch, level)
             min_nfe, max_nfe = batch.min_nfe, batch.max_nfe
@@ -157,11 +162,12 @@ class PolicyRunner:
             nxt[idx] = rule(batch.obs[idx], batch.x[idx], level[idx])
         return nxt
 
-    def _assemble(self, rows: list) -> _Batch:
-        """Stack the planned rows' tensors: from the previous batch, a row's own state, or (new rows)
-        its observation and seed. Rows of the previous batch that are not planned take theirs back.
+    def _assemble(self, rows: list, fresh: tuple[list[str], torch.Tensor, torch.Tensor] | None = None) -> _Batch:
+        """Stack the planned rows' tensors: from the previous batch, this step's new rows (``fresh``:
+        their keys and batched tensors), or a row's own ``RowState``. Rows of the previous batch that
+        are not planned take theirs back.
 
-        Kept rows are gathered from the previous batch with one index per tensor, so a step where
+        Everything is gathered with one concatenation and one index per tensor, so a step where
         rows join and leave costs a few tensor ops, not a few per row.
         """
         old = self._batch
@@ -170,22 +176,31 @@ class PolicyRunner:
         if old is not None:
             for k, i in where.items():
                 if k not in planned and k in self._states:
-                    self._states[k].x = old.x[i]  # leaves the batch unfinished (rare): keep its chunk
-        new_obs: list[torch.Tensor] = []
-        new_x: list[torch.Tensor] = []
-        index: list[int] = []
+                    self._states[k] = RowState(obs=old.obs[i], x=old.x[i])  # leaves the batch unfinished (rare)
+        obs_parts: list[torch.Tensor] = [old.obs] if old is not None and where else []
+        x_parts: list[torch.Tensor] = [old.x] if old is not None and where else []
         base = len(where)
+        if fresh is not None:
+            where.update({k: base + i for i, k in enumerate(fresh[0])})
+            obs_parts.append(fresh[1])
+            x_parts.append(fresh[2])
+            base += len(fresh[0])
+        back_obs: list[torch.Tensor] = []
+        back_x: list[torch.Tensor] = []
+        index: list[int] = []
         for r in rows:
             pos = where.get(r.key)
-            if pos is None:
+            if pos is None:  # rejoins from its own state
                 st = self._states[r.key]
-                index.append(base + len(new_obs))
-                new_obs.append(st.obs)
-                new_x.append(st.x)
-            else:
-                index.append(pos)
-        obs_parts = ([old.obs] if old is not None and where else []) + ([torch.stack(new_obs)] if new_obs else [])
-        x_parts = ([old.x] if old is not None and where else []) + ([torch.stack(new_x)] if new_x else [])
+                assert st is not None
+                pos = base + len(back_obs)
+                back_obs.append(st.obs)
+                back_x.append(st.x)
+                self._states[r.key] = None  # its tensors live in the batch again
+            index.append(pos)
+        if back_obs:
+            obs_parts.append(torch.stack(back_obs))
+            x_parts.append(torch.stack(back_x))
         if len(obs_parts) == 1 and index == list(range(obs_parts[0].shape[0])):
             obs, x = obs_parts[0], x_parts[0]  # the same rows in the same order
         else:

@@ -1,4 +1,4 @@
-"""Transport-independent request handling: resolve the policy and mode, validate, submit, await.
+"""Transport-independent request handling: resolve the policy and mode, check options, submit, await.
 
 gRPC and HTTP both call ``PolicyService.act`` with decoded observations, so their requests meet in
 one engine and are batched together, and they report the same errors.
@@ -25,7 +25,7 @@ if TYPE_CHECKING:  # the request path imports no torch; the engine is passed in
 
 
 class EngineLike(Protocol):
-    """What the service needs of an engine: the in-process ``Engine`` or the ``ipc.EngineClient``."""
+    """What the service needs of an engine: ``ipc.EngineClient``, or a test's stand-in."""
 
     metrics: Metrics
     max_inflight: int
@@ -55,10 +55,7 @@ class PolicyService:
     ``submit``, ``cancel``, ``full``, ``metrics`` and ``max_inflight`` (``EngineLike``).
     """
 
-    def __init__(self, engine: EngineLike, default_policy: str, obs_bound: float = 20.0, policies: dict[str, PolicyFacts] | None = None):
-        if policies is None:  # the in-process engine: its runners hold the manifests
-            runners = getattr(engine, "runners")  # noqa: B009
-            policies = {name: PolicyFacts.from_manifest(name, r.manifest, obs_bound, r.description) for name, r in runners.items()}
+    def __init__(self, engine: EngineLike, default_policy: str, policies: dict[str, PolicyFacts]):
         self.policies = policies
         if default_policy not in self.policies:
             raise ValueError(f"default policy {default_policy!r} is not loaded; loaded: {sorted(self.policies)}")
@@ -94,9 +91,9 @@ class PolicyService:
         return [self.info(n) for n in sorted(self.policies)]
 
     # --- validation -------------------------------------------------------------------------------
-    def validate(self, obs: dict[str, np.ndarray], opts: Options) -> EngineRequest:
-        """Check a request against its policy; returns the engine's request or raises InvalidArgument."""
-        f = self.facts(opts.policy)
+    def request(self, f: PolicyFacts, obs: bytes, opts: Options) -> EngineRequest:
+        """The engine's request for policy ``f`` from a flat float32 observation and the options;
+        raises InvalidArgument for an option out of range. Values are the engine's to screen."""
         n = f.num_levels
         mode = opts.mode or f.default_mode
         if mode not in ("d3p", "fixed"):
@@ -115,6 +112,22 @@ class PolicyService:
             raise InvalidArgument("options.seed", "must be in [0, 2^63)")
         if len(opts.request_id) > 128:
             raise InvalidArgument("options.request_id", "at most 128 characters")
+        return EngineRequest(
+            policy=f.name,
+            obs=obs,
+            mode=mode,
+            steps=steps if mode == "fixed" else n,
+            min_nfe=opts.min_nfe,
+            max_nfe=opts.max_nfe,
+            seed=opts.seed,
+            request_id=opts.request_id,
+        )
+
+    def validate(self, obs: dict[str, np.ndarray], opts: Options) -> EngineRequest:
+        """Check decoded arrays (any float dtype, from JSON or a float64 tensor) against their policy,
+        values included, and convert them to the engine's float32; raises InvalidArgument."""
+        f = self.facts(opts.policy)
+        req = self.request(f, b"", opts)  # the options first, as on the fast path
         if len(obs) != len(f.obs_keys) or any(k not in f.obs_slices for k in obs):
             unknown = sorted(k for k in obs if k not in f.obs_slices)
             if unknown:
@@ -131,20 +144,9 @@ class PolicyService:
             if a.shape != want:
                 raise InvalidArgument(f"observation[{key!r}]", f"shape must be {list(want)}, got {list(a.shape)}")
             flat[f.obs_slices[key]] = a.ravel()
-        if not np.isfinite(flat).all():
-            key = next(k for k in f.obs_keys if not np.isfinite(flat[f.obs_slices[k]]).all())
-            raise InvalidArgument(f"observation[{key!r}]", "contains NaN or Inf")
-        f.bound.check(flat)
-        return EngineRequest(
-            policy=f.name,
-            obs=flat.astype(np.float32),
-            mode=mode,
-            steps=steps if mode == "fixed" else n,
-            min_nfe=opts.min_nfe,
-            max_nfe=opts.max_nfe,
-            seed=opts.seed,
-            request_id=opts.request_id,
-        )
+        f.bound.check(flat)  # here, in float64: a value that float32 cannot hold is named as such
+        req.obs = flat.astype("<f4").tobytes()
+        return req
 
     # --- the call ---------------------------------------------------------------------------------
     def shed(self, policy: str = "") -> None:
@@ -162,12 +164,12 @@ class PolicyService:
             raise Overloaded(f"server at its limit of {self.engine.max_inflight} requests in flight")
 
     # --- the call -------------------------------------------------------------------------------
-    async def act(self, obs: dict[str, np.ndarray], opts: Options, timeout_s: float | None = None) -> ChunkResult:
-        """Validate, admit and await one chunk. Raises InvalidArgument, NotFound, Overloaded,
-        DeadlineExceeded or Unavailable; a cancelled await frees the row."""
+    async def act(self, req: EngineRequest, timeout_s: float | None = None) -> ChunkResult:
+        """Admit and await one chunk. Raises Overloaded, DeadlineExceeded or Unavailable, or the
+        engine's InvalidArgument (an observation value out of range), DeadlineExceeded or Internal;
+        a cancelled await frees the row."""
         if not self.accepting:
             raise Unavailable("server is shutting down")
-        req = self.validate(obs, opts)
         if timeout_s is not None:
             if not math.isfinite(timeout_s) or timeout_s <= 0:
                 raise DeadlineExceeded("deadline already passed on arrival")

@@ -51,9 +51,6 @@ class ServerSettings(BaseSettings):
         allow_inf_nan=False,
         description="latency objective: under load, cap d3p rows' NFE so predicted latency stays within it (unset = no cap)",
     )
-    engine_process: bool = Field(
-        False, description="run the engine (scheduler, networks, torch) in its own process; this one serves the transports"
-    )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="debug | info | warning | error")
 
