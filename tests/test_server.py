@@ -267,6 +267,39 @@ def test_streaming_session(server: ServerThread) -> None:
         session.act(random_obs(rng), stpes=3)  # type: ignore[call-arg]  # a typo is an error, not a silent default
 
 
+def test_async_client_has_the_sync_clients_calls(server: ServerThread) -> None:
+    """One core under both clients: list_policies, stream, and the float32 conversion with
+    check_inputs=False, with the same answers as the blocking client."""
+    rng = np.random.default_rng(21)
+    obs = random_obs(rng)
+    as64 = {k: v.astype(np.float64) for k, v in obs.items()}
+    with PolicyClient(server.grpc_url) as c, c.stream() as session:
+        want = [session.act(obs, mode="fixed", steps=k, seed=k).actions for k in (2, 4)]
+        names = [p.name for p in c.list_policies()]
+
+    async def run() -> tuple[list, list, list]:
+        streamed, listed, unchecked = [], [], []
+        for url in (server.grpc_url, server.http_url):
+            async with AsyncPolicyClient(url) as c, c.stream() as session:
+                streamed.append([(await session.act(obs, mode="fixed", steps=k, seed=k)).actions for k in (2, 4)])
+                listed.append([p.name for p in await c.list_policies()])
+                with pytest.raises(TypeError):
+                    await session.act(obs, stpes=3)  # type: ignore[call-arg]
+            async with AsyncPolicyClient(url, check_inputs=False) as c:
+                req = await c._prepare(as64, "", "fixed", 2, 0, 0, 2, "")
+                assert {t.dtype for t in req.observation} == {pb.DTYPE_FLOAT32}  # converted, though not checked
+                unchecked.append((await c.act(as64, mode="fixed", steps=2, seed=2)).actions)
+        return streamed, listed, unchecked
+
+    streamed, listed, unchecked = asyncio.run(run())
+    for got in streamed:
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+    assert listed == [names, names] and names == ["tiny"]
+    for a in unchecked:  # float64 in, converted to float32 by the client: the same chunk
+        np.testing.assert_allclose(a, want[0], atol=1e-6)
+
+
 def test_metrics_exposed_and_parseable(server: ServerThread) -> None:
     with PolicyClient(server.http_url) as c:
         c.act(random_obs(np.random.default_rng(9)), mode="fixed", steps=4)
@@ -322,6 +355,16 @@ def test_tls_round_trip(tiny_checkpoint: Path, tmp_path: Path) -> None:
                 assert c.act(obs, mode="fixed", steps=2).nfe == 2
         with PolicyClient(f"https://localhost:{s.server.http_port}", retry=RetryPolicy(attempts=1)) as c, pytest.raises(Unavailable):
             c.info()  # an untrusted certificate is refused
+
+        async def run_async() -> list[int]:
+            nfes = []
+            # tls=True upgrades a plain scheme, on both transports, in the async client as in the sync one
+            for url in (f"grpc://localhost:{s.server.grpc_port}", f"http://localhost:{s.server.http_port}"):
+                async with AsyncPolicyClient(url, tls=True, root_certificates=cert.read_bytes()) as c:
+                    nfes.append((await c.act(obs, mode="fixed", steps=3)).nfe)
+            return nfes
+
+        assert asyncio.run(run_async()) == [3, 3]
     finally:
         s.stop()
 

@@ -5,7 +5,7 @@ client = PolicyClient("grpc://localhost:50051")
 result = client.act(obs)          # result.actions (Tp, Da), result.nfe, result.timing
 """
 
-from .client import AsyncPolicyClient, PolicyClient, RetryPolicy, StreamSession
+from .client import AsyncPolicyClient, AsyncStreamSession, PolicyClient, RetryPolicy, StreamSession
 from .types import (
     ActResult,
     ClientError,
@@ -23,6 +23,7 @@ from .types import (
 
 __version__ = "0.1.0"
 __all__ = [
+    "AsyncStreamSession",
     "ActResult",
     "AsyncPolicyClient",
     "ClientError",

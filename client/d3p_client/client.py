@@ -13,6 +13,7 @@ the exceptions in ``d3p_client.types``. Observations are checked against ``info(
 from __future__ import annotations
 
 import asyncio
+import itertools
 import queue
 import threading
 import time
@@ -97,35 +98,63 @@ def info_from_json(d: dict) -> PolicyInfo:
     )
 
 
-def check_observation(info: PolicyInfo, obs: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Arrays of the right keys, shapes and finite values, or InvalidInput naming the field."""
-    want = {s.name: s for s in info.observation}
-    extra = sorted(set(obs) - set(want))
-    if extra:
-        raise InvalidInput(f"observation[{extra[0]!r}]: unknown key; policy {info.name} takes {list(want)}", f"observation[{extra[0]!r}]")
-    out = {}
-    for name, s in want.items():
-        f = f"observation[{name!r}]"
-        if name not in obs:
-            raise InvalidInput(f"{f}: missing", f)
-        a = np.asarray(obs[name], dtype=np.float32)
-        if a.shape != s.shape:
-            raise InvalidInput(f"{f}: shape must be {list(s.shape)}, got {list(a.shape)}", f)
-        if not np.all(np.isfinite(a)):
-            raise InvalidInput(f"{f}: contains NaN or Inf", f)
-        out[name] = a
-    return out
+_F32 = np.dtype("<f4")
 
 
-def build_request(
-    obs: dict[str, np.ndarray], policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int, seed: int | None, request_id: str
-) -> pb.ActRequest:
+class ObservationEncoder:
+    """Observations → ``Tensor`` messages for one policy, from its spec (``info().observation``).
+
+    Built once per policy, so a call does only what depends on the data: each array is taken as it
+    is when it is already little-endian float32 (converted otherwise), checked for its shape and
+    finite values when ``check`` is set, and its bytes wrapped in a Tensor with the spec's shape.
+    """
+
+    def __init__(self, info: PolicyInfo | None):
+        self.info = info
+        self.specs = [(s.name, s.shape, list(s.shape)) for s in info.observation] if info is not None else []
+        self.names = {s.name for s in info.observation} if info is not None else set()
+
+    def tensors(self, obs: dict[str, Any], check: bool) -> list[pb.Tensor]:
+        """InvalidInput names the field: an unknown or missing key, a wrong shape, NaN or Inf."""
+        if not check or self.info is None:  # as given, in float32: the server checks
+            return [_tensor(k, _as_f32(v), None) for k, v in obs.items()]
+        if len(obs) != len(self.specs) or not self.names.issuperset(obs):
+            extra = sorted(set(obs) - self.names)
+            if extra:
+                f = f"observation[{extra[0]!r}]"
+                raise InvalidInput(f"{f}: unknown key; policy {self.info.name} takes {[n for n, _, _ in self.specs]}", f)
+        out = []
+        for name, shape, shape_list in self.specs:
+            v = obs.get(name)
+            if v is None:
+                f = f"observation[{name!r}]"
+                raise InvalidInput(f"{f}: missing", f)
+            a = _as_f32(v)
+            if a.shape != shape:
+                f = f"observation[{name!r}]"
+                raise InvalidInput(f"{f}: shape must be {shape_list}, got {list(a.shape)}", f)
+            if not np.isfinite(a).all():
+                f = f"observation[{name!r}]"
+                raise InvalidInput(f"{f}: contains NaN or Inf", f)
+            out.append(_tensor(name, a, shape_list))
+        return out
+
+
+def _as_f32(v: Any) -> np.ndarray:
+    return v if type(v) is np.ndarray and v.dtype == _F32 else np.asarray(v, dtype=_F32)
+
+
+def _tensor(name: str, a: np.ndarray, shape: list[int] | None) -> pb.Tensor:
+    return pb.Tensor(name=name, shape=shape if shape is not None else a.shape, dtype=pb.DTYPE_FLOAT32, data=a.tobytes())
+
+
+def _options(policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int, seed: int | None, request_id: str) -> pb.ActOptions:
     if mode not in _MODES:
         raise InvalidInput(f"options.mode: must be 'd3p', 'fixed' or '', got {mode!r}", "options.mode")
     opts = pb.ActOptions(policy=policy, mode=_MODES[mode], steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, request_id=request_id)
     if seed is not None:
         opts.seed = seed
-    return pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()], options=opts)
+    return opts
 
 
 def http_act_payload(req: pb.ActRequest, timeout_s: float) -> tuple[bytes, dict[str, str]]:
@@ -140,11 +169,17 @@ def parse_act_response(content: bytes) -> pb.ActResponse:
 
 
 def result_from_pb(m: pb.ActResponse, latency_ms: float, attempts: int) -> ActResult:
+    t = m.actions
+    if t.dtype == pb.DTYPE_FLOAT32 and len(t.shape) == 2 and len(t.data) == 4 * t.shape[0] * t.shape[1]:
+        actions = np.frombuffer(t.data, dtype=_F32).reshape(t.shape[0], t.shape[1]).copy()  # the common case, checked
+    else:
+        actions = np.array(codec.decode(t, "actions"), dtype=np.float32)  # anything else: decoded with its checks
+    timing = m.timing
     return ActResult(
-        actions=np.array(codec.decode(m.actions, "actions"), dtype=np.float32),
+        actions=actions,
         nfe=m.nfe,
         levels=tuple(m.levels),
-        timing=Timing(m.timing.queue_ms, m.timing.compute_ms, m.timing.total_ms),
+        timing=Timing(timing.queue_ms, timing.compute_ms, timing.total_ms),
         latency_ms=latency_ms,
         policy=m.policy,
         mode=_MODE_NAMES.get(m.mode, ""),
@@ -211,8 +246,74 @@ def _parse_url(url: str) -> tuple[str, str, bool]:
     raise ValueError(f"URL must start with grpc://, grpcs://, http:// or https://, got {url!r}")
 
 
+# --- what both clients share ---------------------------------------------------------------------
+class _ClientCore:
+    """The blocking and the asyncio client over one core: the URL and options, the policy-info cache
+    and per-policy encoders, request building and the retry schedule. Subclasses do the I/O."""
+
+    def __init__(
+        self,
+        url: str,
+        timeout: float,
+        token: str | None,
+        tls: bool | None,
+        root_certificates: bytes | str | None,
+        retry: RetryPolicy | None,
+        check_inputs: bool,
+    ):
+        self.kind, self.target, scheme_tls = _parse_url(url)
+        self.tls = scheme_tls if tls is None else tls
+        self.timeout = timeout
+        self.token = token
+        self.retry = retry or RetryPolicy()
+        self.check_inputs = check_inputs
+        self._roots = root_certificates.encode() if isinstance(root_certificates, str) else root_certificates
+        self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        self._info: dict[str, PolicyInfo] = {}
+        self._encoders: dict[str, ObservationEncoder] = {}
+        self._id_prefix = uuid.uuid4().hex[:8]  # request ids: unique per client, no syscall per call
+        self._ids = itertools.count(1)
+
+    def _grpc_credentials(self) -> grpc.ChannelCredentials | None:
+        return grpc.ssl_channel_credentials(root_certificates=self._roots) if self.tls else None
+
+    def _http_options(self) -> dict[str, Any]:
+        """``base_url``, ``verify`` and ``headers`` for an httpx client (https when ``tls``)."""
+        base = self.target
+        if self.tls and base.startswith("http://"):
+            base = "https://" + base[len("http://") :]
+        verify: Any = True
+        if self._roots is not None:
+            import ssl
+
+            verify = ssl.create_default_context(cadata=self._roots.decode())
+        headers = {"authorization": f"Bearer {self.token}"} if self.token else {}
+        return {"base_url": base, "verify": verify, "headers": headers, "timeout": self.timeout}
+
+    def _remember(self, policy: str, info: PolicyInfo) -> PolicyInfo:
+        self._info[policy] = info
+        self._info.setdefault(info.name, info)
+        return info
+
+    def _request(
+        self, obs: dict[str, Any], info: PolicyInfo | None, policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int,
+        seed: int | None, request_id: str,
+    ) -> pb.ActRequest:  # fmt: skip
+        enc = self._encoders.get(policy)
+        if enc is None or enc.info is not info:
+            enc = self._encoders[policy] = ObservationEncoder(info)
+        rid = request_id or f"{self._id_prefix}-{next(self._ids)}"
+        return pb.ActRequest(
+            observation=enc.tensors(obs, self.check_inputs), options=_options(policy, mode, steps, max_nfe, min_nfe, seed, rid)
+        )
+
+    def _backoff_s(self, attempt: int) -> float:
+        """The wait after failed try ``attempt`` (1-based): doubling from ``backoff_s``, capped."""
+        return min(self.retry.backoff_s * 2 ** (attempt - 1), self.retry.max_backoff_s)
+
+
 # --- the synchronous client --------------------------------------------------------------------
-class PolicyClient:
+class PolicyClient(_ClientCore):
     """Blocking client for control loops. Thread-safe for ``act``; one ``stream()`` per thread."""
 
     def __init__(
@@ -225,32 +326,13 @@ class PolicyClient:
         retry: RetryPolicy | None = None,
         check_inputs: bool = True,
     ):
-        self.kind, self.target, scheme_tls = _parse_url(url)
-        self.tls = scheme_tls if tls is None else tls
-        self.timeout = timeout
-        self.token = token
-        self.retry = retry or RetryPolicy()
-        self.check_inputs = check_inputs
-        self._info: dict[str, PolicyInfo] = {}
-        roots = root_certificates.encode() if isinstance(root_certificates, str) else root_certificates
+        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs)
         if self.kind == "grpc":
-            if self.tls:
-                self._channel = grpc.secure_channel(self.target, grpc.ssl_channel_credentials(root_certificates=roots))
-            else:
-                self._channel = grpc.insecure_channel(self.target)
+            creds = self._grpc_credentials()
+            self._channel = grpc.secure_channel(self.target, creds) if creds else grpc.insecure_channel(self.target)
             self._stub = pb_grpc.PolicyServiceStub(self._channel)
-            self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         else:
-            base = self.target
-            if self.tls and base.startswith("http://"):
-                base = "https://" + base[len("http://") :]
-            verify: Any = True
-            if roots is not None:
-                import ssl
-
-                verify = ssl.create_default_context(cadata=roots.decode())
-            headers = {"authorization": f"Bearer {token}"} if token else {}
-            self._http = httpx.Client(base_url=base, timeout=timeout, verify=verify, headers=headers)
+            self._http = httpx.Client(**self._http_options())
 
     def close(self) -> None:
         if self.kind == "grpc":
@@ -264,18 +346,26 @@ class PolicyClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # --- retries ----------------------------------------------------------------------------------
     def _with_retries(self, fn):
-        delay = self.retry.backoff_s
         for attempt in range(1, self.retry.attempts + 1):
             try:
                 return fn(), attempt
             except Unavailable:
                 if attempt == self.retry.attempts:
                     raise
-                time.sleep(delay)
-                delay = min(delay * 2, self.retry.max_backoff_s)
+                time.sleep(self._backoff_s(attempt))
         raise AssertionError("unreachable")
+
+    def _http_call(self, method: str, path: str, **kw) -> httpx.Response:
+        try:
+            r = self._http.request(method, path, **kw)
+        except httpx.TimeoutException as e:
+            raise DeadlineExceeded(f"no answer within the timeout: {e}") from None
+        except httpx.TransportError as e:
+            raise Unavailable(f"cannot reach {self.target}: {e}") from None
+        if r.status_code != 200:
+            raise _http_error(r)
+        return r
 
     # --- calls ------------------------------------------------------------------------------------
     def info(self, policy: str = "", refresh: bool = False) -> PolicyInfo:
@@ -295,16 +385,12 @@ class PolicyClient:
         else:
 
             def call():
-                path = f"/v1/policies/{policy}" if policy else "/v1/policies"
-                r = self._http_call("GET", path)
                 if policy:
-                    return info_from_json(r.json())
-                return next(info_from_json(p) for p in r.json()["policies"] if p["is_default"])
+                    return info_from_json(self._http_call("GET", f"/v1/policies/{policy}").json())
+                return next(info_from_json(p) for p in self._http_call("GET", "/v1/policies").json()["policies"] if p["is_default"])
 
         info, _ = self._with_retries(call)
-        self._info[policy] = info
-        self._info.setdefault(info.name, info)
-        return info
+        return self._remember(policy, info)
 
     def list_policies(self) -> list[PolicyInfo]:
         if self.kind == "grpc":
@@ -315,23 +401,9 @@ class PolicyClient:
             return [info_from_pb(p) for p in resp.policies]
         return [info_from_json(p) for p in self._http_call("GET", "/v1/policies").json()["policies"]]
 
-    def _http_call(self, method: str, path: str, **kw) -> httpx.Response:
-        try:
-            r = self._http.request(method, path, **kw)
-        except httpx.TimeoutException as e:
-            raise DeadlineExceeded(f"no answer within the timeout: {e}") from None
-        except httpx.TransportError as e:
-            raise Unavailable(f"cannot reach {self.target}: {e}") from None
-        if r.status_code != 200:
-            raise _http_error(r)
-        return r
-
     def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id) -> pb.ActRequest:
-        if self.check_inputs:
-            obs = check_observation(self.info(policy), obs)
-        else:
-            obs = {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
-        return build_request(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id or uuid.uuid4().hex[:16])
+        info = self.info(policy) if self.check_inputs else None
+        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
 
     def act(
         self,
@@ -413,16 +485,9 @@ class StreamSession:
         timeout = self.timeout if timeout is None else timeout
         if self.client.kind != "grpc":
             return self.client.act(
-                obs,
-                policy=policy,
-                mode=mode,
-                steps=steps,
-                max_nfe=max_nfe,
-                min_nfe=min_nfe,
-                seed=seed,
-                request_id=request_id,
+                obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
                 timeout=timeout,
-            )
+            )  # fmt: skip
         req = self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
         t0 = time.perf_counter()
         self._requests.put(req)
@@ -450,8 +515,9 @@ class StreamSession:
 
 
 # --- asyncio -----------------------------------------------------------------------------------
-class AsyncPolicyClient:
-    """The asyncio twin of ``PolicyClient`` (grpc.aio / httpx.AsyncClient); same options and errors."""
+class AsyncPolicyClient(_ClientCore):
+    """The asyncio twin of ``PolicyClient`` (grpc.aio / httpx.AsyncClient): the same options, calls
+    (``info``, ``list_policies``, ``act``, ``stream``) and errors, over the same core."""
 
     def __init__(
         self,
@@ -459,29 +525,17 @@ class AsyncPolicyClient:
         timeout: float = 2.0,
         token: str | None = None,
         tls: bool | None = None,
-        root_certificates: bytes | None = None,
+        root_certificates: bytes | str | None = None,
         retry: RetryPolicy | None = None,
         check_inputs: bool = True,
     ):
-        self.kind, self.target, scheme_tls = _parse_url(url)
-        self.tls = scheme_tls if tls is None else tls
-        self.timeout = timeout
-        self.retry = retry or RetryPolicy()
-        self.check_inputs = check_inputs
-        self._info: dict[str, PolicyInfo] = {}
+        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs)
         if self.kind == "grpc":
-            creds = grpc.ssl_channel_credentials(root_certificates=root_certificates) if self.tls else None
+            creds = self._grpc_credentials()
             self._channel = grpc.aio.secure_channel(self.target, creds) if creds else grpc.aio.insecure_channel(self.target)
             self._stub = pb_grpc.PolicyServiceStub(self._channel)
-            self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         else:
-            verify: Any = True
-            if root_certificates is not None:
-                import ssl
-
-                verify = ssl.create_default_context(cadata=root_certificates.decode())
-            headers = {"authorization": f"Bearer {token}"} if token else {}
-            self._http = httpx.AsyncClient(base_url=self.target, timeout=timeout, verify=verify, headers=headers)
+            self._http = httpx.AsyncClient(**self._http_options())
 
     async def close(self) -> None:
         if self.kind == "grpc":
@@ -496,15 +550,13 @@ class AsyncPolicyClient:
         await self.close()
 
     async def _with_retries(self, fn):
-        delay = self.retry.backoff_s
         for attempt in range(1, self.retry.attempts + 1):
             try:
                 return await fn(), attempt
             except Unavailable:
                 if attempt == self.retry.attempts:
                     raise
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, self.retry.max_backoff_s)
+                await asyncio.sleep(self._backoff_s(attempt))
         raise AssertionError("unreachable")
 
     async def _http_call(self, method: str, path: str, **kw) -> httpx.Response:
@@ -541,8 +593,20 @@ class AsyncPolicyClient:
                 return next(info_from_json(p) for p in r.json()["policies"] if p["is_default"])
 
         info, _ = await self._with_retries(call)
-        self._info[policy] = info
-        return info
+        return self._remember(policy, info)
+
+    async def list_policies(self) -> list[PolicyInfo]:
+        if self.kind == "grpc":
+            try:
+                resp = await self._stub.ListPolicies(pb.ListPoliciesRequest(), timeout=self.timeout, metadata=self._metadata)
+            except grpc.RpcError as e:
+                raise _grpc_error(e) from None
+            return [info_from_pb(p) for p in resp.policies]
+        return [info_from_json(p) for p in (await self._http_call("GET", "/v1/policies")).json()["policies"]]
+
+    async def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id) -> pb.ActRequest:
+        info = await self.info(policy) if self.check_inputs else None
+        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
 
     async def act(
         self,
@@ -557,9 +621,8 @@ class AsyncPolicyClient:
         request_id: str = "",
         timeout: float | None = None,
     ) -> ActResult:
-        if self.check_inputs:
-            obs = check_observation(await self.info(policy), obs)
-        req = build_request(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id or uuid.uuid4().hex[:16])
+        """One action chunk for one observation."""
+        req = await self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
         t = self.timeout if timeout is None else timeout
         if self.kind == "grpc":
 
@@ -578,6 +641,69 @@ class AsyncPolicyClient:
         t0 = time.perf_counter()
         msg, attempts = await self._with_retries(call)
         return result_from_pb(msg, (time.perf_counter() - t0) * 1e3, attempts)
+
+    def stream(self, timeout: float | None = None) -> AsyncStreamSession:
+        """A long-lived session for one control loop: one gRPC stream (HTTP: one kept-alive connection)."""
+        return AsyncStreamSession(self, self.timeout if timeout is None else timeout)
+
+
+class AsyncStreamSession:
+    """``await session.act(obs)`` in order over one gRPC bidirectional stream; ``async with`` closes it."""
+
+    def __init__(self, client: AsyncPolicyClient, timeout: float):
+        self.client = client
+        self.timeout = timeout
+        self._closed = False
+        self._call = client._stub.StreamAct(metadata=client._metadata) if client.kind == "grpc" else None
+
+    async def act(
+        self,
+        obs: dict[str, Any],
+        *,
+        policy: str = "",
+        mode: str = "",
+        steps: int = 0,
+        max_nfe: int = 0,
+        min_nfe: int = 0,
+        seed: int | None = None,
+        request_id: str = "",
+        timeout: float | None = None,
+    ) -> ActResult:
+        """The same options as ``AsyncPolicyClient.act``."""
+        if self._closed:
+            raise ClientError("stream session is closed")
+        timeout = self.timeout if timeout is None else timeout
+        if self._call is None:
+            return await self.client.act(
+                obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
+                timeout=timeout,
+            )  # fmt: skip
+        req = await self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        t0 = time.perf_counter()
+        try:
+            await self._call.write(req)
+            m = await asyncio.wait_for(self._call.read(), timeout)
+        except TimeoutError:
+            await self.close()
+            raise DeadlineExceeded(f"no answer on the stream within {timeout} s; session closed") from None
+        except grpc.RpcError as e:
+            self._closed = True
+            raise _grpc_error(e) from None
+        if m is grpc.aio.EOF:
+            self._closed = True
+            raise Unavailable("stream closed by the server")
+        return result_from_pb(m, (time.perf_counter() - t0) * 1e3, 1)
+
+    async def close(self) -> None:
+        if not self._closed and self._call is not None:
+            self._call.cancel()
+        self._closed = True
+
+    async def __aenter__(self) -> AsyncStreamSession:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
 
 
 def iter_chunks(result: ActResult) -> Iterator[np.ndarray]:

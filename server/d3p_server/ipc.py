@@ -34,7 +34,6 @@ from typing import Any
 import msgspec
 import numpy as np
 import zmq
-import zmq.asyncio
 
 from .errors import BY_STATUS, Internal, InvalidArgument, ServerError, Unavailable
 from .messages import ChunkResult, EngineRequest
@@ -189,15 +188,16 @@ class EngineClient:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
         self._dir = tempfile.mkdtemp(prefix="d3p-ipc-")
-        self._ctx = zmq.asyncio.Context()
-        # Sends are non-blocking writes into ZeroMQ's queue: a plain socket does them without the
-        # asyncio wrapper's per-send bookkeeping (measured: 8% of the frontend's samples under load).
-        self._sync_ctx = zmq.Context()
-        self._push = self._sync_ctx.socket(zmq.PUSH)
+        # Plain sockets, not pyzmq's asyncio wrapper: sends are non-blocking writes into ZeroMQ's
+        # queue, and the event loop watches the receiving socket's file descriptor and drains every
+        # frame waiting when it turns readable, with no future per frame (measured: the wrapper's
+        # bookkeeping was 8% of the frontend's samples under load).
+        self._ctx = zmq.Context()
+        self._push = self._ctx.socket(zmq.PUSH)
         self._push.setsockopt(zmq.SNDHWM, 0)  # never drop or block: admission control bounds what is queued
         self._pull = self._ctx.socket(zmq.PULL)
+        self._ready: asyncio.Future | None = None
         self._proc: subprocess.Popen | None = None
-        self._tasks: list[asyncio.Task] = []
 
     # --- lifecycle --------------------------------------------------------------------------------
     async def start(self, timeout_s: float = 300.0) -> None:
@@ -215,6 +215,9 @@ class EngineClient:
             s.setsockopt(zmq.LINGER, 0)
         self._push.bind(inp)
         self._pull.bind(out)
+        self._loop = asyncio.get_running_loop()
+        self._ready = self._loop.create_future()
+        self._loop.add_reader(int(self._pull.getsockopt(zmq.FD)), self._drain)
         cfg = {**self.config, "in": inp, "out": out, "parent": os.getpid()}
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
@@ -225,10 +228,10 @@ class EngineClient:
                 err = (self._proc.stderr.read() if self._proc.stderr else "").strip().splitlines()
                 last = err[-1].removeprefix("d3p-server: ") if err else ""
                 raise ValueError(last or f"engine process exited with {self._proc.returncode} before it was ready")
-            if await self._pull.poll(100):
-                msg = from_engine.decode(await self._pull.recv())
-                if isinstance(msg, Ready):
-                    break
+            done, _ = await asyncio.wait([self._ready], timeout=0.1)
+            if done:
+                msg = self._ready.result()
+                break
             if time.monotonic() > deadline:
                 self._proc.kill()
                 raise ValueError(f"engine process not ready after {timeout_s:g} s")
@@ -236,8 +239,7 @@ class EngineClient:
         self.manifests = {k: json.loads(v) for k, v in msg.manifests.items()}
         self.descriptions = msg.descriptions
         self.alive = True
-        self._loop = asyncio.get_running_loop()
-        self._tasks = [asyncio.create_task(self._read())]
+        self._drain()  # anything that arrived with Ready
         # Daemon threads: neither may hold the process open at exit.
         loop = asyncio.get_running_loop()
         proc = self._proc
@@ -256,16 +258,15 @@ class EngineClient:
                 await asyncio.sleep(0.01)
             if self._proc.poll() is None:
                 self._proc.kill()
-        for t in self._tasks:
-            t.cancel()
         self._close()
 
     def _close(self) -> None:
+        if self._loop is not None and not self._pull.closed:
+            self._loop.remove_reader(int(self._pull.getsockopt(zmq.FD)))
         # Sockets first: a context with open sockets blocks its term(), and so interpreter exit.
         self._push.close(linger=0)
         self._pull.close(linger=0)
         self._ctx.term()
-        self._sync_ctx.term()
         with contextlib.suppress(OSError):
             for name in ("in", "out"):
                 Path(self._dir, name).unlink(missing_ok=True)
@@ -379,9 +380,14 @@ class EngineClient:
         self._rows, self._cancels = [], []
         self._push.send(msg, copy=False)  # queued by ZeroMQ (no high-water mark): returns at once
 
-    async def _read(self) -> None:
-        while True:
-            frame = await self._pull.recv()
+    def _drain(self) -> None:
+        """Every frame waiting from the engine, now (the event loop calls this when the socket's
+        descriptor turns readable; ZeroMQ signals edges, so it reads until nothing is left)."""
+        while not self._pull.closed:
+            try:
+                frame = self._pull.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
             try:
                 msg = from_engine.decode(frame)
             except msgspec.DecodeError as e:
@@ -401,6 +407,8 @@ class EngineClient:
                 waiter = self._waiters.get(msg.id)
                 if waiter is not None and not waiter.done():
                     waiter.set_result(msg)
+            elif isinstance(msg, Ready) and self._ready is not None and not self._ready.done():
+                self._ready.set_result(msg)
 
     def _exited(self, code: int) -> None:
         self.alive = False
