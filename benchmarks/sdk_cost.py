@@ -12,7 +12,8 @@ of this process, gRPC's own included) is divided by the calls. Variants, measure
 - ``bare stub``: the generated stub with a pre-built ``ActRequest`` (protobuf encode and decode);
 - ``PolicyClient.act``: the SDK from an observation dict (checks, encode, call, decode);
 - ``PolicyClient.act, check_inputs=False``;
-- ``AsyncPolicyClient.act``: the asyncio client, awaited one call at a time.
+- ``AsyncPolicyClient.act``: the asyncio client, awaited one call at a time, on asyncio's loop and
+  on uvloop's.
 
 Rows report the median over ``--runs``; run it on an otherwise idle machine.
 """
@@ -30,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import grpc
+import uvloop
 
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
@@ -74,7 +76,7 @@ def cpu_per_call_ms(fn: Callable[[], object], calls: int) -> float:
     return (time.process_time() - c0) / calls * 1000
 
 
-def async_cpu_per_call_ms(url: str, obs: dict, calls: int) -> float:
+def async_cpu_per_call_ms(url: str, obs: dict, calls: int, loop: str = "asyncio") -> float:
     async def run() -> float:
         async with AsyncPolicyClient(url, timeout=5) as c:
             for _ in range(100):
@@ -84,7 +86,7 @@ def async_cpu_per_call_ms(url: str, obs: dict, calls: int) -> float:
                 await c.act(obs, mode="fixed", steps=10)
             return (time.process_time() - c0) / calls * 1000
 
-    return asyncio.run(run())
+    return uvloop.run(run()) if loop == "uvloop" else asyncio.run(run())
 
 
 def main() -> None:
@@ -118,6 +120,7 @@ def main() -> None:
                 for name, fn in variants.items():
                     samples.setdefault(name, []).append(cpu_per_call_ms(fn, args.calls))
                 samples.setdefault("AsyncPolicyClient.act", []).append(async_cpu_per_call_ms(url, obs, args.calls))
+                samples.setdefault("AsyncPolicyClient.act on uvloop", []).append(async_cpu_per_call_ms(url, obs, args.calls, "uvloop"))
                 print(f"run {run + 1}: " + ", ".join(f"{k} {v[-1]:.3f}" for k, v in samples.items()) + " ms CPU per call", flush=True)
             unchecked.close()
     finally:

@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/serving.py --only latency --repeats 5
 
 1. ``latency``: one client, ``act`` over gRPC and HTTP, d3p and fixed-10, against the compute floor
-   (NFE × the batch-1 forward + DDIM step time measured in-process). Median of ``--repeats`` runs.
+   (NFE × the batch-1 forward + DDIM step time measured in-process) and each transport's own round
+   trip (an echo server on the same library, same run). Median of ``--repeats`` runs.
 2. ``throughput``: closed-loop clients (back to back) at 1, 8, 32, 64, 128, against the same
    server with continuous batching and with batching off (max batch 1: one request at a time).
 3. ``overload``: open-loop Poisson arrivals at 2× the sustainable rate measured in (2); admitted
@@ -16,7 +17,7 @@ Every server is a separate ``d3p-server`` process on loopback, with the bundled 
 from __future__ import annotations
 
 import argparse
-import asyncio
+import functools
 import json
 import os
 import statistics
@@ -26,10 +27,14 @@ import time
 from argparse import Namespace
 from pathlib import Path
 
+import grpc
 import httpx
 import numpy as np
 import torch
+import uvloop
 
+from d3p.v1 import codec
+from d3p.v1 import policy_pb2 as pb
 from d3p_client import PolicyClient
 from d3p_loadtest.run import DEFAULT_OBS, closed_loop, load_observations, open_loop
 from d3p_policy import load_checkpoint
@@ -96,6 +101,11 @@ def _empty_call_ms(c: PolicyClient, repeats: int, calls: int) -> float:
         def call() -> None:
             c._http.get("/healthz").raise_for_status()
 
+    return _median_p50_ms(call, repeats, calls)
+
+
+def _median_p50_ms(call, repeats: int, calls: int) -> float:
+    """The median over ``repeats`` runs of the p50 of ``calls`` sequential calls (after 20 warm-up calls)."""
     p50s = []
     for _ in range(repeats):
         for _ in range(20):
@@ -109,8 +119,76 @@ def _empty_call_ms(c: PolicyClient, repeats: int, calls: int) -> float:
     return statistics.median(p50s)
 
 
+GRPC_ECHO = """
+import sys, grpc, uvloop
+async def act(request, context):
+    return request
+async def main():
+    server = grpc.aio.server()
+    handler = grpc.method_handlers_generic_handler("d3p.v1.PolicyService", {"Act": grpc.unary_unary_rpc_method_handler(act)})
+    server.add_generic_rpc_handlers((handler,))
+    server.add_insecure_port("127.0.0.1:" + sys.argv[1])
+    await server.start()
+    print("ready", flush=True)
+    await server.wait_for_termination()
+uvloop.run(main())
+"""
+
+HTTP_ECHO = """
+import sys, uvicorn
+async def app(scope, receive, send):
+    if scope["type"] == "lifespan":
+        while (await receive())["type"] != "lifespan.shutdown":
+            await send({"type": "lifespan.startup.complete"})
+        return
+    body, more = b"", True
+    while more:
+        m = await receive()
+        body, more = body + m.get("body", b""), m.get("more_body", False)
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-type", b"application/x-protobuf")]})
+    await send({"type": "http.response.body", "body": body})
+print("ready", flush=True)
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", loop="uvloop")
+"""
+
+
+def echo_rtt_ms(repeats: int, calls: int) -> dict[str, float]:
+    """Each transport's own round trip, p50: the Act request's bytes sent to an echo server on the
+    same library and event loop as d3p-server (grpc.aio; uvicorn), from the same client library
+    (a grpcio channel; httpx). What a served call cannot go below."""
+    obs = load_observations(DEFAULT_OBS)[0]
+    body = pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()]).SerializeToString()
+    out = {}
+    for transport, code, port in (("grpc", GRPC_ECHO, 50089), ("http", HTTP_ECHO, 8089)):
+        proc = subprocess.Popen([sys.executable, "-c", code, str(port)], stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout is not None and "ready" in proc.stdout.readline()
+            if transport == "grpc":
+                channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+                grpc.channel_ready_future(channel).result(timeout=10)
+                out[transport] = _median_p50_ms(
+                    functools.partial(channel.unary_unary("/d3p.v1.PolicyService/Act"), body, timeout=5), repeats, calls
+                )
+                channel.close()
+            else:
+                with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5) as http:
+                    for _ in range(50):  # uvicorn prints before it listens: wait for the socket
+                        try:
+                            http.post("/", content=body)
+                            break
+                        except httpx.TransportError:
+                            time.sleep(0.1)
+                    post = functools.partial(http.post, "/", content=body, headers={"content-type": "application/x-protobuf"})
+                    out[transport] = _median_p50_ms(post, repeats, calls)
+        finally:
+            proc.kill()
+            proc.wait()
+    return out
+
+
 def bench_latency(repeats: int, calls: int) -> dict:
     floor = compute_floor_ms()
+    echo = echo_rtt_ms(repeats, calls)
     obs = load_observations(DEFAULT_OBS)
     srv = ServerProcess(50091, 8091)
     rows = []
@@ -142,17 +220,18 @@ def bench_latency(repeats: int, calls: int) -> dict:
                         "server_ms_p50": statistics.median(server50), "compute_floor_ms": mean_nfe * floor,
                         "overhead_ms_p50": statistics.median(p50s) - mean_nfe * floor,
                         "transport_overhead_ms_p50": statistics.median(p50s) - statistics.median(server50),
-                        "empty_call_ms_p50": empty,
+                        "empty_call_ms_p50": empty, "echo_rtt_ms_p50": echo[transport],
+                        "overhead_over_echo_ms_p50": statistics.median(p50s) - mean_nfe * floor - echo[transport],
                     })  # fmt: skip
     finally:
         srv.stop()
-    return {"step_floor_ms": floor, "repeats": repeats, "calls_per_repeat": calls, "rows": rows}
+    return {"step_floor_ms": floor, "echo_rtt_ms_p50": echo, "repeats": repeats, "calls_per_repeat": calls, "rows": rows}
 
 
 def _closed(url: str, clients: int, duration: float) -> dict:
     args = Namespace(url=url, clients=clients, call_hz=0.0, duration=duration, max_requests=10_000_000, mode="fixed", steps=10, max_nfe=0,
                      policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS)  # fmt: skip
-    return asyncio.run(closed_loop(args))
+    return uvloop.run(closed_loop(args))  # as d3p-loadtest runs it
 
 
 def bench_throughput(duration: float, clients_list: list[int], runs: int) -> dict:
@@ -206,7 +285,7 @@ def bench_overload(sustainable_rps: float, duration: float) -> dict:
         for _ in range(3):
             args = Namespace(url="grpc://127.0.0.1:50093", rate=2 * sustainable_rps, duration=duration, max_requests=10_000_000, mode="fixed", steps=10,
                              max_nfe=0, policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS, connections=16)  # fmt: skip
-            reports.append(asyncio.run(open_loop(args)))
+            reports.append(uvloop.run(open_loop(args)))
             rss.append(srv.rss_mb())
         metrics = httpx.get("http://127.0.0.1:8093/metrics").text
     finally:
@@ -263,7 +342,8 @@ def main() -> None:
         print(f"batch-1 step floor {r['step_floor_ms']:.3f} ms")
         for row in r["rows"]:
             print(f"  {row['transport']:>4} {row['mode']:>8}: p50 {row['latency_ms_p50']:.2f} ms  p99 {row['latency_ms_p99']:.2f} ms  floor {row['compute_floor_ms']:.2f} ms  "
-                  f"server p50 {row['server_ms_p50']:.2f} ms  transport overhead p50 {row['transport_overhead_ms_p50']:.2f} ms  (empty call {row['empty_call_ms_p50']:.2f} ms)")  # fmt: skip
+                  f"server p50 {row['server_ms_p50']:.2f} ms  echo {row['echo_rtt_ms_p50']:.2f} ms  p50 - floor - echo {row['overhead_over_echo_ms_p50']:.2f} ms  "
+                  f"(empty call {row['empty_call_ms_p50']:.2f} ms)")  # fmt: skip
     sustainable = None
     if "throughput" in only:
         r = bench_throughput(args.duration, args.clients or [1, 8, 32, 64, 128], args.runs)

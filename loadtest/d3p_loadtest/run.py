@@ -188,6 +188,16 @@ def print_table(r: dict[str, Any]) -> None:
         print(f"    {e}")
 
 
+def _run(main):
+    """On uvloop where it is installed: the load generator shares the machine's cores with the
+    server, and uvloop's loop costs the clients less CPU per call (benchmarks/sdk_cost.py)."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    return uvloop.run(main)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="d3p-loadtest", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="kind", required=True)
@@ -212,11 +222,11 @@ def main(argv: list[str] | None = None) -> int:
             s.add_argument("--connections", type=int, default=8, help="client connections the arrivals share")
     args = p.parse_args(argv)
     try:
-        asyncio.run(preflight(args))
+        _run(preflight(args))
     except (ValueError, OSError, ClientError) as e:  # a bad URL or file, or no server there: one line
         print(f"d3p-loadtest: {e}", file=sys.stderr)
         return 2
-    report = asyncio.run(closed_loop(args) if args.kind == "closed" else open_loop(args))
+    report = _run(closed_loop(args) if args.kind == "closed" else open_loop(args))
     print_table(report)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

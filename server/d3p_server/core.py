@@ -26,6 +26,7 @@ from .runner import PolicyRunner
 from .scheduler import NfeGovernor, QueueFull, Row, Scheduler, Status, StepOutcome, StepPlan
 
 log = logging.getLogger("d3p.engine")
+FLUSH_EVERY = 256  # engine steps between histogram flushes under continuous load
 
 
 @dataclass
@@ -56,6 +57,10 @@ class EngineCore:
         self.scheduler = Scheduler(max_batch_size, max_inflight, self.governor)
         self.metrics = metrics or Metrics()
         self._limited = RateLimitedLog(log)
+        # Histogram observations wait here until the driver calls flush_metrics (when idle, before
+        # answering a metrics request, or every FLUSH_EVERY), so they stay off a request's path.
+        self._steps: list[tuple[str, float, int]] = []
+        self._done: list[tuple[str, str, int, float, float]] = []
 
     # --- admission --------------------------------------------------------------------------------
     def admit(self, arrivals: list[tuple[str, EngineRequest, float]]) -> list[tuple[str, ServerError]]:
@@ -139,8 +144,7 @@ class EngineCore:
         dt = time.perf_counter() - t0
         if self.governor is not None:
             self.governor.observe_step(dt)
-        self.metrics.child(self.metrics.engine_step, plan.policy).observe(dt)
-        self.metrics.child(self.metrics.batch_rows, plan.policy).observe(len(plan.rows))
+        self._steps.append((plan.policy, dt, len(plan.rows)))
         if outcome.error:
             log.error("step of %d rows of %s failed: %s", len(plan.rows), plan.policy, outcome.error)
         return outcome
@@ -149,7 +153,21 @@ class EngineCore:
         ended = [(row, None) for row in plan.dropped]
         if plan.rows:
             ended += [(row, outcome.actions.get(row.key)) for row in self.scheduler.update(plan, outcome)]
-        return [self._answer(row, actions) for row, actions in ended]
+        answers = [self._answer(row, actions) for row, actions in ended]
+        if len(self._steps) >= FLUSH_EVERY:
+            self.flush_metrics()
+        return answers
+
+    def flush_metrics(self) -> None:
+        """Observe the held step and answer histograms (step time, batch rows, latency, queue, NFE)."""
+        m = self.metrics
+        for policy, dt, rows in self._steps:
+            m.child(m.engine_step, policy).observe(dt)
+            m.child(m.batch_rows, policy).observe(rows)
+        for done in self._done:
+            m.observe_done(*done)
+        self._steps.clear()
+        self._done.clear()
 
     def _answer(self, row: Row, actions: np.ndarray | None) -> Answer:
         self.metrics.child(self.metrics.inflight, row.policy).dec()
@@ -187,5 +205,5 @@ class EngineCore:
             total_ms=(end - row.arrival) * 1e3,
             nfe_cap=row.cap_applied,
         )
-        self.metrics.observe_done(row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3)
+        self._done.append((row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3))
         return Answer(row, result=result)

@@ -77,6 +77,7 @@ class EngineProcess:
                 states = {n: r.held_rows for n, r in self.core.runners.items()}
                 self.push.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
             elif isinstance(msg, MetricsRequest):
+                self.core.flush_metrics()
                 self.push.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
         if rows:
             arrivals = [
@@ -111,6 +112,7 @@ class EngineProcess:
                 log.error("the frontend process is gone: exiting")
                 return
             if not self.core.has_work() or self.paused:
+                self.core.flush_metrics()  # idle: the histograms catch up off any request's path
                 if self.stopping and not self.core.has_work():
                     return
                 continue
