@@ -198,7 +198,9 @@ def main() -> None:
             "mode": name,
             "rps_median": rps,
             "rps_runs": v,
-            "share_of_ceiling": rps / ceiling,
+            # Each run's rate over the ceiling measured in that run, then the median: the machine's
+            # speed drifts between runs, so a ratio is only meaningful side by side.
+            "share_of_ceiling": statistics.median(x / c for x, c in zip(v, ceilings)),
             "share_of_ceiling_runs": [x / c for x, c in zip(v, ceilings)],
             "latency_mean_ms_median": statistics.median(r["latency_mean_ms"] for r in runs),
             "latency_max_ms_median": statistics.median(r["latency_max_ms"] for r in runs),
@@ -207,7 +209,7 @@ def main() -> None:
         }
         rows.append(row)
         print(
-            f"  {name:>8}: {rps:7.0f} req/s = {rps / ceiling:.0%} of the ceiling  (runs {', '.join(f'{x:.0f}' for x in v)}; "
+            f"  {name:>8}: {rps:7.0f} req/s; {row['share_of_ceiling']:.0%} of the ceiling (median of per-run shares; runs {', '.join(f'{x:.0f}' for x in v)}; "
             f"CPU/request frontend {row['frontend_cpu_ms_per_request']:.3f} ms, engine {row['engine_cpu_ms_per_request']:.3f} ms)"
         )
     ratios = [d["rps"] / f["rps"] for d, f in zip(samples["d3p"], samples["fixed-10"])]

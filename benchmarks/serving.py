@@ -58,10 +58,14 @@ class ServerProcess:
             raise RuntimeError(f"server did not start: {line!r}")
 
     def rss_mb(self) -> float:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-        return float("nan")
+        """Resident memory of the frontend and its engine process together (Linux /proc)."""
+        pids = [self.proc.pid, *map(int, Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text().split())]
+        total = 0
+        for pid in pids:
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        return total / 1024
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -324,7 +328,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
     ap.add_argument("--runs", type=int, default=3, help="throughput: full sweeps; rows report medians")
     ap.add_argument("--clients", type=int, action="append", default=None, help="throughput: client counts (default 1 8 32 64 128)")
-    ap.add_argument("--server-arg", action="append", default=[], help="extra d3p-server flag, e.g. --server-arg=--engine-process")
+    ap.add_argument("--server-arg", action="append", default=[], help="extra d3p-server flag, e.g. --server-arg=--slo-p99-ms=50")
     args = ap.parse_args()
     SERVER_ARGS.extend(args.server_arg)
     args.out.mkdir(parents=True, exist_ok=True)

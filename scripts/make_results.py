@@ -246,15 +246,23 @@ def main() -> None:
             "",
         ]
         out += [f"Compute floor: NFE × {lat['step_floor_ms']:.3f} ms (one batch-1 forward + DDIM step, in-process, one thread).", ""]
+        echo = lat.get("echo_rtt_ms_p50")
+        if echo:
+            out += [
+                f"Each transport's own round trip, measured in the same run (the request's bytes to an echo server on the same library and "
+                f"event loop): gRPC {echo['grpc']:.2f} ms, HTTP {echo['http']:.2f} ms p50. The target of issue 10 is p50 − floor ≤ that + 0.2 ms.",
+                "",
+            ]
         out += [
-            "| transport | mode | NFE | p50 ms | p99 ms | server p50 ms | floor ms | transport overhead p50 ms | empty call p50 ms |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| transport | mode | NFE | p50 ms | p99 ms | server p50 ms | floor ms | p50 − floor ms | p50 − floor − echo ms | empty call p50 ms |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in lat["rows"]:
             empty = f"{r['empty_call_ms_p50']:.2f}" if "empty_call_ms_p50" in r else "—"
+            over = f"{r['overhead_over_echo_ms_p50']:.2f}" if "overhead_over_echo_ms_p50" in r else "—"
             out.append(
                 f"| {r['transport']} | {r['mode']} | {r['nfe_mean']:.1f} | {r['latency_ms_p50']:.2f} | {r['latency_ms_p99']:.2f} | "
-                f"{r['server_ms_p50']:.2f} | {r['compute_floor_ms']:.2f} | {r['transport_overhead_ms_p50']:.2f} | {empty} |"
+                f"{r['server_ms_p50']:.2f} | {r['compute_floor_ms']:.2f} | {r['overhead_ms_p50']:.2f} | {over} | {empty} |"
             )
         out += ["", f"Command: `{lat['meta']['command']}`", ""]
     if thr:
@@ -277,7 +285,10 @@ def main() -> None:
                 )
         out += ["", f"Command: `{thr['meta']['command']}`", ""]
     if ovl:
-        out += [f"### Overload: Poisson arrivals at {ovl['offered_rps']:.0f} req/s (2× the best batched throughput)", ""]
+        out += [
+            f"### Overload: Poisson arrivals at {ovl['offered_rps']:.0f} req/s (2× the best batched throughput), from d3p-loadtest open",
+            "",
+        ]
         out += [
             "| round | sent | answered | rejected | deadline | errors | admitted p50 ms | admitted p99 ms | server-side p99 ms |",
             "|---|---|---|---|---|---|---|---|---|",
@@ -288,7 +299,7 @@ def main() -> None:
                 f"{r['latency_ms_p50']:.1f} | {r['latency_ms_p99']:.1f} | {r['server_ms_p99']:.1f} |"
             )
         rss = " → ".join(f"{m:.1f}" for m in ovl["server_rss_mb"])
-        out += ["", f"Server resident memory (MB), before the first round and after each: {rss}.", ""]
+        out += ["", f"Server resident memory (MB, frontend and engine process), before the first round and after each: {rss}.", ""]
 
     h2 = _load(ROOT / "results" / "serving" / "grpc_load.json")
     if h2:
@@ -296,8 +307,13 @@ def main() -> None:
         out += [
             f"### Compiled load generator: h2load, {m['connections']} closed-loop connections ({m['duration_s']:.0f} s per point, median of {m['runs']} runs)",
             "",
-            f"Ceiling: fixed-10 chains at batch 64 in-process, {h2['ceiling_rps']:.0f} req/s (median of the runs, measured in the same run)."
-            + (f" The transport's own floor, a grpc.aio echo of the same frame: {h2['echo_rps']:.0f} req/s." if "echo_rps" in h2 else ""),
+            f"Ceiling: fixed-10 chains at batch 64 in-process, measured in each run ({', '.join(f'{c:.0f}' for c in h2['ceiling_runs'])} req/s: "
+            f"this machine's speed drifts). The share of the ceiling is the median of each run's rate over that run's ceiling."
+            + (
+                f" The transport's own floor, a grpc.aio echo of the same frame: {h2['echo_rps']:.0f} req/s (median)."
+                if "echo_rps" in h2
+                else ""
+            ),
             "",
             "| mode | req/s | share of the ceiling | runs | mean latency (ms) | frontend CPU / request (ms) | engine CPU / request (ms) |",
             "|---|---|---|---|---|---|---|",
@@ -310,6 +326,19 @@ def main() -> None:
         ratios = h2.get("d3p_over_fixed_runs") or []
         if ratios:
             out += ["", f"d3p / fixed-10 throughput, per run: {', '.join(f'{x:.2f}×' for x in ratios)}."]
+        out += ["", f"Command: `{m['command']}`", ""]
+
+    sdk = _load(ROOT / "results" / "serving" / "sdk_cost.json")
+    if sdk:
+        m = sdk["meta"]
+        out += [
+            f"### Client CPU per call (`benchmarks/sdk_cost.py`, median of {m['runs']} runs × {m['calls']} calls, against an echo server in another process)",
+            "",
+            "| variant | client CPU per call (ms) | runs |",
+            "|---|---|---|",
+        ]
+        for r in sdk["rows"]:
+            out.append(f"| {r['variant']} | {r['cpu_ms_per_call_median']:.3f} | {', '.join(f'{x:.3f}' for x in r['runs'])} |")
         out += ["", f"Command: `{m['command']}`", ""]
 
     notes = ROOT / "docs" / "results-notes.md"
