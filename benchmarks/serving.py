@@ -32,6 +32,7 @@ import httpx
 import numpy as np
 import torch
 import uvloop
+from grpc_load import ECHO as GRPC_ECHO  # the same grpc.aio echo as the load benchmark's floor
 
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
@@ -122,21 +123,6 @@ def _median_p50_ms(call, repeats: int, calls: int) -> float:
         p50s.append(float(np.percentile(lat, 50)))
     return statistics.median(p50s)
 
-
-GRPC_ECHO = """
-import sys, grpc, uvloop
-async def act(request, context):
-    return request
-async def main():
-    server = grpc.aio.server()
-    handler = grpc.method_handlers_generic_handler("d3p.v1.PolicyService", {"Act": grpc.unary_unary_rpc_method_handler(act)})
-    server.add_generic_rpc_handlers((handler,))
-    server.add_insecure_port("127.0.0.1:" + sys.argv[1])
-    await server.start()
-    print("ready", flush=True)
-    await server.wait_for_termination()
-uvloop.run(main())
-"""
 
 HTTP_ECHO = """
 import sys, uvicorn
