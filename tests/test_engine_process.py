@@ -85,12 +85,12 @@ def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.
         def __init__(self) -> None:
             self.sent: list = []
 
-        def send(self, data, copy: bool = True) -> None:
+        def send(self, data) -> None:
             self.sent.append(ipc.from_engine.decode(data))
 
     core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 8)
     push = Capture()
-    proc = EngineProcess(core, None, push, os.getppid())  # type: ignore[arg-type]
+    proc = EngineProcess(core, push, os.getppid())  # type: ignore[arg-type]
     for frame in (b"", b"\xff\xfe", msgspec.msgpack.encode({"tag": "submit"}), msgspec.msgpack.encode(["exec", "import os"])):
         proc.handle(frame)  # refused, logged, never raised
     assert not core.has_work() and not push.sent

@@ -1,5 +1,5 @@
 """``d3p-server``: gRPC and HTTP in this process (the frontend, which never imports torch) over one
-engine in a process of its own (scheduler, networks, torch), talking over ZeroMQ (``ipc``).
+engine in a process of its own (scheduler, networks, torch), talking over a Unix socket pair (``ipc``).
 
     d3p-server                                   # the bundled Lift policy on :50051 (gRPC) and :8000 (HTTP)
     d3p-server --policy lift=checkpoints/lift-bc --policy square=checkpoints/square-bc --max-batch-size 32

@@ -1,11 +1,12 @@
-"""The engine process: ``EngineCore`` fed from ZeroMQ, started by the frontend (``ipc.EngineClient``).
+"""The engine process: ``EngineCore`` fed over its end of the frontend's socket pair, started by
+the frontend (``ipc.EngineClient``), which passes the socket's descriptor in the config.
 
     python -m d3p_server.engine_proc CONFIG_JSON
 
-The loop: drain every message waiting on the input socket, run one step, send that step's answers
-as one ``Done``. While rows are in flight it polls without sleeping; when idle it blocks on the
-socket (up to 100 ms at a time, to notice a parent that died), so a lone request starts its first
-step as soon as it arrives. A load error is one line on stderr and exit status 2, which the
+The loop: drain every message waiting on the socket, run one step, send that step's answers as one
+``Done``. While rows are in flight it polls without sleeping; when idle it blocks on the socket (up
+to 100 ms at a time, to notice a parent that died), so a lone request starts its first step as
+soon as it arrives. The engine exits when the frontend's end closes. A load error is one line on stderr and exit status 2, which the
 frontend reports.
 """
 
@@ -14,16 +15,33 @@ from __future__ import annotations
 import json
 import logging
 import os
+import select
+import socket
 import sys
 import time
 
 import msgspec
 import numpy as np
-import zmq
 from prometheus_client import generate_latest
 
 from .core import Answer, EngineCore
-from .ipc import Done, Inspect, MetricsRequest, MetricsText, Pause, Ready, Resume, RowIn, RowOut, State, Stop, Submit, encode, to_engine
+from .ipc import (
+    SOCKET_BUFFER,
+    Done,
+    Inspect,
+    MetricsRequest,
+    MetricsText,
+    Pause,
+    Ready,
+    Resume,
+    RowIn,
+    RowOut,
+    State,
+    Stop,
+    Submit,
+    encode,
+    to_engine,
+)
 from .logutil import RateLimitedLog
 from .messages import EngineRequest
 from .metrics import Metrics
@@ -49,8 +67,8 @@ def _row_out(a: Answer) -> RowOut:
 
 
 class EngineProcess:
-    def __init__(self, core: EngineCore, pull: zmq.Socket, push: zmq.Socket, parent: int):
-        self.core, self.pull, self.push, self.parent = core, pull, push, parent
+    def __init__(self, core: EngineCore, sock: socket.socket, parent: int):
+        self.core, self.sock, self.parent = core, sock, parent
         self.stopping = False
         self.paused = False
         self.limited = RateLimitedLog(log)
@@ -75,10 +93,10 @@ class EngineProcess:
                 self.paused = isinstance(msg, Pause)
             elif isinstance(msg, Inspect):
                 states = {n: r.held_rows for n, r in self.core.runners.items()}
-                self.push.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
+                self.sock.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
             elif isinstance(msg, MetricsRequest):
                 self.core.flush_metrics()
-                self.push.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
+                self.sock.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
         if rows:
             arrivals = [
                 (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
@@ -91,22 +109,28 @@ class EngineProcess:
                     for r in rows
                     if r.key in refused
                 ]
-                self.push.send(encode(Done(out)))
+                self.sock.send(encode(Done(out)))
         for policy, key in cancels:
             self.core.cancel(policy, key)
 
     def run(self) -> None:
-        poller = zmq.Poller()
-        poller.register(self.pull, zmq.POLLIN)
+        poller = select.poll()
+        poller.register(self.sock, select.POLLIN)
         while True:
             busy = self.core.has_work() and not self.paused
             if poller.poll(0 if busy else IDLE_POLL_MS):
                 frames = []
                 while True:  # drain everything that arrived before this step
                     try:
-                        frames.append(self.pull.recv(zmq.NOBLOCK))
-                    except zmq.Again:
+                        frame = self.sock.recv(SOCKET_BUFFER, socket.MSG_DONTWAIT)
+                    except BlockingIOError:
                         break
+                    except OSError:
+                        frame = b""
+                    if not frame:
+                        log.error("the frontend closed its end of the socket: exiting")
+                        return
+                    frames.append(frame)
                 self.handle(*frames)
             elif not busy and os.getppid() != self.parent:
                 log.error("the frontend process is gone: exiting")
@@ -119,7 +143,11 @@ class EngineProcess:
             plan = self.core.schedule()
             answers = self.core.update(plan, self.core.execute(plan))
             if answers:
-                self.push.send(encode(Done([_row_out(a) for a in answers])), copy=False)
+                try:
+                    self.sock.send(encode(Done([_row_out(a) for a in answers])))
+                except OSError as e:
+                    log.error("cannot answer the frontend (%s): exiting", e)
+                    return
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,23 +175,17 @@ def main(argv: list[str] | None = None) -> int:
     core = EngineCore(
         runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics(), cfg.get("slo_p99_ms"), float(cfg.get("obs_bound", 20.0))
     )
-    ctx = zmq.Context()
-    pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
-    for s in (pull, push):
-        s.setsockopt(zmq.LINGER, 1000)
-    pull.connect(cfg["in"])
-    push.connect(cfg["out"])
-    proc = EngineProcess(core, pull, push, int(cfg["parent"]))
-    push.send(
+    sock = socket.socket(fileno=int(cfg["fd"]))
+    sock.setblocking(True)
+    proc = EngineProcess(core, sock, int(cfg["parent"]))
+    sock.send(
         encode(Ready(os.getpid(), {n: json.dumps(r.manifest) for n, r in runners.items()}, {n: r.description for n, r in runners.items()}))
     )
     t0 = time.monotonic()
     log.info("engine process %d ready (%d policies)", os.getpid(), len(runners))
     proc.run()
     log.info("engine process %d stopping after %.0f s", os.getpid(), time.monotonic() - t0)
-    pull.close()
-    push.close()
-    ctx.term()
+    sock.close()
     return 0
 
 

@@ -1,39 +1,38 @@
-"""The frontend ↔ engine-process wire: msgspec/msgpack messages over ZeroMQ ipc:// sockets.
+"""The frontend ↔ engine-process wire: msgspec/msgpack messages over a Unix SOCK_SEQPACKET pair.
 
 No pickle: every message is one of the Structs below, decoded against its type (a malformed frame
 is refused, never executed). Observations and chunks travel as raw little-endian float32 bytes.
 
-    frontend  PUSH ──Submit / Stop / MetricsRequest──▶ PULL  engine process
-              PULL ◀──Ready / Done / MetricsText────── PUSH
+    frontend  ──Submit / Stop / MetricsRequest / Pause / Resume / Inspect──▶  engine process
+              ◀──Ready / Done / MetricsText / State─────────────────────────
 
-The frontend binds both sockets and starts the engine process, which connects. Submissions made in
-one event-loop iteration go out as one ``Submit``; every engine step's answers come back as one
-``Done``, so the IPC cost is per step and per loop iteration, not per row.
+The frontend makes the socket pair and starts the engine process with one end (``pass_fds``). The
+kernel keeps each message whole and in order. Submissions made in one event-loop iteration go out
+as one ``Submit``; every engine step's answers come back as one ``Done``, so the IPC cost is per
+step and per loop iteration, not per row.
 
-``EngineClient`` is the frontend's engine: the same ``submit``/``cancel``/``full``/``inflight``
-surface as the in-process ``Engine``, so ``PolicyService`` does not know which one it has.
+``EngineClient`` is the frontend's engine: ``submit``/``cancel``/``full``/``inflight``, which is
+all ``PolicyService`` needs of one.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import collections
 import itertools
 import json
 import logging
 import os
+import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
-import zmq
 
 from .errors import BY_STATUS, Internal, InvalidArgument, ServerError, Unavailable
 from .messages import ChunkResult, EngineRequest
@@ -41,6 +40,7 @@ from .metrics import Metrics
 from .scheduler import QueueFull
 
 log = logging.getLogger("d3p.ipc")
+SOCKET_BUFFER = 4 << 20  # bytes each way; also the largest message (a Done of 64 rows is ~40 KB)
 
 
 # --- messages ----------------------------------------------------------------------------------
@@ -187,15 +187,15 @@ class EngineClient:
         self._ids = itertools.count(1)  # engine keys and request ids: unique per frontend
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
-        self._dir = tempfile.mkdtemp(prefix="d3p-ipc-")
-        # Plain sockets, not pyzmq's asyncio wrapper: sends are non-blocking writes into ZeroMQ's
-        # queue, and the event loop watches the receiving socket's file descriptor and drains every
-        # frame waiting when it turns readable, with no future per frame (measured: the wrapper's
-        # bookkeeping was 8% of the frontend's samples under load).
-        self._ctx = zmq.Context()
-        self._push = self._ctx.socket(zmq.PUSH)
-        self._push.setsockopt(zmq.SNDHWM, 0)  # never drop or block: admission control bounds what is queued
-        self._pull = self._ctx.socket(zmq.PULL)
+        # One Unix SOCK_SEQPACKET pair: the kernel keeps each message whole and in order, and a
+        # message wakes the blocked reader directly (docs/serving.md has the measurement that chose
+        # it over ZeroMQ). The event loop reads our end when it turns readable and drains it.
+        self._sock, self._child_sock = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        for s in (self._sock, self._child_sock):
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
+        self._sock.setblocking(False)
+        self._outbox: collections.deque[bytes] = collections.deque()  # messages the socket had no room for yet
         self._ready: asyncio.Future | None = None
         self._proc: subprocess.Popen | None = None
 
@@ -210,18 +210,18 @@ class EngineClient:
             raise
 
     async def _start(self, timeout_s: float) -> None:
-        inp, out = f"ipc://{self._dir}/in", f"ipc://{self._dir}/out"
-        for s in (self._push, self._pull):
-            s.setsockopt(zmq.LINGER, 0)
-        self._push.bind(inp)
-        self._pull.bind(out)
         self._loop = asyncio.get_running_loop()
         self._ready = self._loop.create_future()
-        self._loop.add_reader(int(self._pull.getsockopt(zmq.FD)), self._drain)
-        cfg = {**self.config, "in": inp, "out": out, "parent": os.getpid()}
+        self._loop.add_reader(self._sock.fileno(), self._drain)
+        cfg = {**self.config, "fd": self._child_sock.fileno(), "parent": os.getpid()}
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)], stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+            [sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)],
+            stdin=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            pass_fds=(self._child_sock.fileno(),),
         )
+        self._child_sock.close()  # the engine's end now lives in the engine
         deadline = time.monotonic() + timeout_s
         while True:
             if self._proc.poll() is not None:
@@ -252,7 +252,7 @@ class EngineClient:
         self._stopping = True
         if self._proc is not None and self._proc.poll() is None:
             self._flush()
-            self._push.send(encode(Stop()))
+            self._send(encode(Stop()))
             deadline = time.monotonic() + 30
             while self._proc.poll() is None and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
@@ -261,16 +261,12 @@ class EngineClient:
         self._close()
 
     def _close(self) -> None:
-        if self._loop is not None and not self._pull.closed:
-            self._loop.remove_reader(int(self._pull.getsockopt(zmq.FD)))
-        # Sockets first: a context with open sockets blocks its term(), and so interpreter exit.
-        self._push.close(linger=0)
-        self._pull.close(linger=0)
-        self._ctx.term()
-        with contextlib.suppress(OSError):
-            for name in ("in", "out"):
-                Path(self._dir, name).unlink(missing_ok=True)
-            os.rmdir(self._dir)
+        if self._sock.fileno() >= 0:
+            if self._loop is not None:
+                self._loop.remove_reader(self._sock.fileno())
+                self._loop.remove_writer(self._sock.fileno())
+            self._sock.close()
+        self._child_sock.close()
 
     def kill(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
@@ -338,7 +334,7 @@ class EngineClient:
         n = next(self._ids)
         fut = asyncio.get_running_loop().create_future()
         self._waiters[n] = fut
-        self._push.send(encode(message(n)))
+        self._send(encode(message(n)))
         try:
             return await asyncio.wait_for(fut, timeout=timeout_s)
         except TimeoutError:
@@ -347,7 +343,7 @@ class EngineClient:
             self._waiters.pop(n, None)
 
     def _send_from_any_thread(self, message: Pause | Resume) -> None:
-        # One thread sends on a ZeroMQ socket: the event loop's. Another thread hands it over and waits.
+        # One thread sends on the socket: the event loop's. Another thread hands it over and waits.
         loop = self._loop
         if loop is None or not self.alive:
             raise Unavailable("the engine process is not running")
@@ -357,7 +353,7 @@ class EngineClient:
             running = None
         if running is loop:
             self._flush()  # rows already submitted go first
-            self._push.send(encode(message))
+            self._send(encode(message))
             return
 
         async def send() -> None:
@@ -378,15 +374,49 @@ class EngineClient:
             return
         msg = encode(Submit(self._rows, self._cancels))
         self._rows, self._cancels = [], []
-        self._push.send(msg, copy=False)  # queued by ZeroMQ (no high-water mark): returns at once
+        self._send(msg)
+
+    def _send(self, msg: bytes) -> None:
+        """Send without blocking the event loop: a message the socket has no room for waits in the
+        outbox, in order, until it turns writable (admission control bounds what can wait)."""
+        if not self._outbox:
+            try:
+                self._sock.send(msg)
+                return
+            except BlockingIOError:
+                pass
+            except OSError:  # the engine's end is gone: its death is reported by _exited
+                return
+            if self._loop is not None:
+                self._loop.add_writer(self._sock.fileno(), self._send_outbox)
+        self._outbox.append(msg)
+
+    def _send_outbox(self) -> None:
+        while self._outbox:
+            try:
+                self._sock.send(self._outbox[0])
+            except BlockingIOError:
+                return
+            except OSError:
+                self._outbox.clear()
+                break
+            self._outbox.popleft()
+        if self._loop is not None:
+            self._loop.remove_writer(self._sock.fileno())
 
     def _drain(self) -> None:
-        """Every frame waiting from the engine, now (the event loop calls this when the socket's
-        descriptor turns readable; ZeroMQ signals edges, so it reads until nothing is left)."""
-        while not self._pull.closed:
+        """Every message waiting from the engine, now (the event loop calls this when the socket
+        turns readable)."""
+        while self._sock.fileno() >= 0:
             try:
-                frame = self._pull.recv(zmq.NOBLOCK)
-            except zmq.Again:
+                frame = self._sock.recv(SOCKET_BUFFER)
+            except BlockingIOError:
+                return
+            except OSError:
+                frame = b""
+            if not frame:  # the engine's end closed: its exit is reported by _exited
+                if self._loop is not None:
+                    self._loop.remove_reader(self._sock.fileno())
                 return
             try:
                 msg = from_engine.decode(frame)
