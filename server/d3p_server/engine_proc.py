@@ -12,6 +12,7 @@ frontend reports.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -96,7 +97,12 @@ class EngineProcess:
                 self.sock.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
             elif isinstance(msg, MetricsRequest):
                 self.core.flush_metrics()
-                self.sock.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
+                try:
+                    self.sock.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
+                except OSError as e:  # e.g. larger than the socket's buffer: the frontend's wait times out
+                    if e.errno != errno.EMSGSIZE:
+                        raise
+                    self.limited.warning("metrics-size", f"engine metrics not sent: {e}")
         if rows:
             arrivals = [
                 (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
