@@ -285,8 +285,9 @@ class EngineClient:
             raise Unavailable("the engine process is not running")
         if len(self._futures) >= self.max_inflight:
             raise QueueFull(f"{len(self._futures)} requests in flight (limit {self.max_inflight})")
+        assert self._loop is not None  # set by start(), before alive
         key = str(next(self._ids))
-        fut = self._loop.create_future() if self._loop is not None else asyncio.get_running_loop().create_future()
+        fut = self._loop.create_future()
         self._futures[key] = (req.policy, fut)
         self._rows.append(
             RowIn(
