@@ -65,6 +65,18 @@ def test_concurrent_requests_are_batched_and_each_correct(proc_server: ServerThr
     assert metric(proc_server.http_url, "d3p_requests_total", transport="grpc", status="ok") >= 32
     assert metric(proc_server.http_url, "d3p_request_nfe_count", policy="tiny") >= 32
     assert metric(proc_server.http_url, "d3p_batch_rows_sum") > metric(proc_server.http_url, "d3p_batch_rows_count")
+    assert_one_exposition(httpx.get(proc_server.http_url + "/metrics").text)
+
+
+def assert_one_exposition(text: str) -> None:
+    """Valid Prometheus text: each family's HELP and TYPE once (a scraper refuses a second one), and
+    each series once, though two processes contributed families."""
+    lines = text.splitlines()
+    for kind in ("# HELP ", "# TYPE "):
+        names = [line.split()[2] for line in lines if line.startswith(kind)]
+        assert names and len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)
+    series = [line.rsplit(" ", 1)[0] for line in lines if line and not line.startswith("#")]
+    assert len(series) == len(set(series))
 
 
 def test_deadline_and_errors_cross_the_process_boundary(proc_server: ServerThread) -> None:
@@ -90,9 +102,9 @@ def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.
 
     core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 8)
     push = Capture()
-    proc = EngineProcess(core, push, os.getppid())  # type: ignore[arg-type]
+    proc = EngineProcess(core, [push], os.getppid())  # type: ignore[list-item]
     for frame in (b"", b"\xff\xfe", msgspec.msgpack.encode({"tag": "submit"}), msgspec.msgpack.encode(["exec", "import os"])):
-        proc.handle(frame)  # refused, logged, never raised
+        proc.handle(0, frame)  # refused, logged, never raised
     assert not core.has_work() and not push.sent
     good = np.zeros(19, "<f4").tobytes()
     rows = [
@@ -101,7 +113,7 @@ def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.
         ipc.RowIn("c", "nope", "fixed", 2, 0, 0, 1, None, time.monotonic(), "c", good),  # unknown policy
         ipc.RowIn("d", "tiny", "fixed", 99, 0, 0, 1, None, time.monotonic(), "d", good),  # impossible steps
     ]
-    proc.handle(ipc.encode(ipc.Submit(rows, [])))
+    proc.handle(0, ipc.encode(ipc.Submit(rows, [])))
     (done,) = push.sent
     assert sorted((r.key, r.status) for r in done.rows) == [("b", "invalid_argument"), ("c", "invalid_argument"), ("d", "invalid_argument")]
     assert core.scheduler.inflight == 1  # the good row only
@@ -120,19 +132,25 @@ def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
     assert err[-1].count("d3p-server:") == 1, err[-1]
 
 
-def _start(tiny_checkpoint: Path) -> tuple[subprocess.Popen, int, int, int]:
+def _start(tiny_checkpoint: Path, frontends: int = 1) -> tuple[subprocess.Popen, int, int, int, list[int]]:
+    """The server as a user starts it; its ports, engine pid and (with several) frontend pids."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "d3p_server.app", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
-         "--grpc-port", "0", "--http-port", "0", "--max-batch-size", "8", "--log-level", "warning"],
+         "--grpc-port", "0", "--http-port", "0", "--max-batch-size", "8", "--log-level", "warning", "--frontends", str(frontends)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     line = proc.stdout.readline() if proc.stdout else ""
     assert "ready" in line, proc.stderr.read() if proc.stderr else line
-    parts = line.split()  # d3p-server ready: grpc :P  http :Q  engine pid N
+    parts = line.split()  # d3p-server ready: grpc :P  http :Q  [frontends N (pids A B)  ]engine pid E
     assert parts[-3:-1] == ["engine", "pid"], line
     grpc_port, http_port, pid = int(parts[3].lstrip(":")), int(parts[5].lstrip(":")), int(parts[-1])
     assert pid not in (os.getpid(), proc.pid) and pid > 1
-    return proc, grpc_port, http_port, pid
+    frontend_pids = []
+    if frontends > 1:
+        assert parts[6:9] == ["frontends", str(frontends), "(pids"], line
+        frontend_pids = [int(p.rstrip(")")) for p in parts[9 : 9 + frontends]]
+        assert len(set(frontend_pids) | {pid, proc.pid}) == frontends + 2
+    return proc, grpc_port, http_port, pid, frontend_pids
 
 
 async def _load(url: str, n: int, stop_after: float) -> list:
@@ -162,8 +180,9 @@ async def _load(url: str, n: int, stop_after: float) -> list:
 
 
 @pytest.mark.slow
-def test_engine_killed_under_load_fails_requests_at_once_and_exits(tiny_checkpoint: Path) -> None:
-    proc, grpc_port, http_port, engine_pid = _start(tiny_checkpoint)
+@pytest.mark.parametrize("frontends", [1, 2])
+def test_engine_killed_under_load_fails_requests_at_once_and_exits(tiny_checkpoint: Path, frontends: int) -> None:
+    proc, grpc_port, http_port, engine_pid, _ = _start(tiny_checkpoint, frontends)
     try:
 
         async def scenario() -> tuple[list, float]:
@@ -187,8 +206,9 @@ def test_engine_killed_under_load_fails_requests_at_once_and_exits(tiny_checkpoi
 
 
 @pytest.mark.slow
-def test_sigterm_drains_both_processes_with_nothing_lost(tiny_checkpoint: Path) -> None:
-    proc, grpc_port, http_port, engine_pid = _start(tiny_checkpoint)
+@pytest.mark.parametrize("frontends", [1, 2])
+def test_sigterm_drains_every_process_with_nothing_lost(tiny_checkpoint: Path, frontends: int) -> None:
+    proc, grpc_port, http_port, engine_pid, frontend_pids = _start(tiny_checkpoint, frontends)
     try:
 
         async def scenario() -> list:
@@ -204,8 +224,9 @@ def test_sigterm_drains_both_processes_with_nothing_lost(tiny_checkpoint: Path) 
         kinds = {type(r).__name__ for r in results}
         assert "ActResult" in kinds and kinds <= {"ActResult", "Unavailable"}, kinds  # answered, or refused while draining
         assert proc.wait(timeout=30) == 0
-        with pytest.raises(ProcessLookupError):
-            os.kill(engine_pid, 0)  # the engine process is gone too
+        for pid in [engine_pid, *frontend_pids]:
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)  # the engine and frontend processes are gone too
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -275,3 +296,87 @@ def test_float32_and_float64_requests_give_the_same_chunk(proc_server: ServerThr
         a_rev = codec.decode(stub.Act(shuffled).actions)
     np.testing.assert_array_equal(a32, a64)
     np.testing.assert_array_equal(a32, a_rev)
+
+
+class _Capture:
+    """An engine-side socket that keeps what the engine sends."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def send(self, data) -> None:
+        from d3p_server import ipc
+
+        self.sent.append(ipc.from_engine.decode(data))
+
+    def fileno(self) -> int:
+        return 99
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_engine_answers_each_frontend_on_its_own_socket(tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from d3p_server import ipc
+    from d3p_server.core import EngineCore
+    from d3p_server.engine_proc import EngineProcess
+    from d3p_server.runner import PolicyRunner
+
+    core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 16)
+    a, b = _Capture(), _Capture()
+    proc = EngineProcess(core, [a, b], os.getppid())  # type: ignore[list-item]
+    good = np.zeros(19, "<f4").tobytes()
+
+    def row(key: str) -> ipc.RowIn:
+        return ipc.RowIn(key, "tiny", "fixed", 3, 0, 0, 1, None, time.monotonic(), key, good)
+
+    proc.handle(0, ipc.encode(ipc.Submit([row("0.1"), row("0.2"), row("0.3")], [])))
+    proc.handle(1, ipc.encode(ipc.Submit([row("1.1"), row("0.1")], [("tiny", "0.2")])))  # a clash; another's row to cancel
+    (refused,) = b.sent
+    assert [(r.key, r.status) for r in refused.rows] == [("0.1", "invalid_argument")] and "already in flight" in refused.rows[0].message
+    assert core.scheduler.inflight == 4 and any("already in flight" in r.getMessage() for r in caplog.records)
+    proc.handle(0, ipc.encode(ipc.Submit([], [("tiny", "0.3")])))  # its own: cancelled
+    b.sent.clear()
+    while core.has_work():
+        plan = core.schedule()
+        assert proc._answer(core.update(plan, core.execute(plan)))
+    got_a = {r.key: r.status for d in a.sent for r in d.rows}
+    got_b = {r.key: r.status for d in b.sent for r in d.rows}
+    assert got_a == {"0.1": "ok", "0.2": "ok", "0.3": "cancelled"} and got_b == {"1.1": "ok"}
+    assert not proc.owner and not proc.stopping
+    proc.handle(0, ipc.encode(ipc.Submit([row("0.4")], [])))
+    proc._closed(0)  # frontend 0 went away with a row in flight: cancelled, and no answer is owed to it
+    assert proc.open == {1} and not proc.stopping
+    plan = core.schedule()
+    assert proc._answer(core.update(plan, core.execute(plan))) and not core.has_work() and not proc.owner
+    proc.handle(1, ipc.encode(ipc.Stop()))
+    assert proc.stopping  # every frontend has stopped or closed: the run loop returns
+
+
+@pytest.mark.slow
+def test_frontends_share_both_ports_and_one_metrics(tiny_checkpoint: Path) -> None:
+    """Two frontend processes on the same ports: fresh connections land on either, and every
+    /metrics answer, whichever frontend gives it, counts all of their requests once."""
+    proc, grpc_port, http_port, engine_pid, frontend_pids = _start(tiny_checkpoint, frontends=2)
+    try:
+        obs = random_obs(np.random.default_rng(5))
+        for _ in range(12):  # a new connection each time
+            with PolicyClient(f"grpc://127.0.0.1:{grpc_port}") as c:
+                c.act(obs, mode="fixed", steps=2)
+            with PolicyClient(f"http://127.0.0.1:{http_port}") as c:
+                c.act(obs, mode="fixed", steps=2)
+        url = f"http://127.0.0.1:{http_port}"
+        for _ in range(6):
+            text = httpx.get(url + "/metrics", headers={"Connection": "close"}).text
+            assert_one_exposition(text)
+            assert metric(url, "d3p_requests_total", transport="grpc", status="ok") == 12
+            assert metric(url, "d3p_requests_total", transport="http", status="ok") == 12
+            assert metric(url, "d3p_request_nfe_count", policy="tiny") == 24
+        os.kill(frontend_pids[1], signal.SIGKILL)  # one frontend dies: the whole server stops, non-zero
+        assert proc.wait(timeout=30) == 1
+        for pid in (engine_pid, frontend_pids[0]):  # the others drained and exited
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import socket
 import sys
 from collections.abc import Coroutine, Iterator
 from dataclasses import dataclass, field
@@ -36,7 +37,7 @@ from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
 from .ipc import EngineClient
-from .metrics import Metrics
+from .metrics import FrontendMetrics
 from .service import PolicyService
 from .settings import ServerSettings, describe_validation_error
 
@@ -67,12 +68,15 @@ class Server:
     ready: bool = False
     exit_code: int = 0
     _http_task: asyncio.Task | None = None
+    _draining: bool = False
     _stopped: asyncio.Event = field(default_factory=asyncio.Event)
 
     async def drain_and_stop(self) -> None:
         """Readiness false, refuse new work, let in-flight requests finish, stop both transports."""
-        if self._stopped.is_set():
+        if self._draining:
+            await self._stopped.wait()
             return
+        self._draining = True
         log.info("draining: %d requests in flight", self.engine.inflight)
         self.ready = False
         self.service.accepting = False
@@ -116,16 +120,20 @@ def _engine_config(settings: ServerSettings) -> dict:
     }
 
 
-async def start_server(settings: ServerSettings) -> Server:
-    """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones."""
-    metrics = Metrics()
+async def start_server(settings: ServerSettings, engine_sock: socket.socket | None = None, index: int = 0) -> Server:
+    """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones.
+
+    With ``engine_sock`` this is frontend ``index`` of several (``--frontends N``): it attaches to
+    the engine process the supervisor started, and shares the ports with the other frontends."""
+    metrics = FrontendMetrics()
     holder: dict = {}
 
     def on_death(code: int) -> None:
         if "server" in holder:
             asyncio.ensure_future(holder["server"].engine_died(code))
 
-    engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death)
+    prefix = f"{index}." if engine_sock is not None else ""
+    engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death, sock=engine_sock, key_prefix=prefix)
     await engine.start()
     try:
         policies = {
@@ -143,7 +151,7 @@ async def start_server(settings: ServerSettings) -> Server:
 
 
 async def _start_transports(
-    settings: ServerSettings, engine: EngineClient, service: PolicyService, metrics: Metrics, holder: dict
+    settings: ServerSettings, engine: EngineClient, service: PolicyService, metrics: FrontendMetrics, holder: dict
 ) -> Server:
     def denied(transport: str):
         return lambda: metrics.count(transport, "", "", "unauthenticated")
@@ -155,7 +163,7 @@ async def _start_transports(
         options=[
             ("grpc.max_receive_message_length", limit),
             ("grpc.max_send_message_length", limit),
-            ("grpc.so_reuseport", 0),
+            ("grpc.so_reuseport", int(settings.frontends > 1)),
             # gRPC core cancels calls that wait for a handler beyond these counts (defaults 1000 and
             # 3000), answering CANCELLED before admission control can say RESOURCE_EXHAUSTED.
             ("grpc.server.max_pending_requests", 100_000),
@@ -176,7 +184,7 @@ async def _start_transports(
 
     app = create_app(
         service,
-        metrics.registry,
+        metrics.exposition,
         settings.max_request_bytes,
         settings.default_timeout_s,
         ready=lambda: holder["server"].ready,
@@ -197,7 +205,8 @@ async def _start_transports(
     http_server = _HttpServer(config)
     server = Server(settings, engine, service, grpc_server, http_server, health_servicer, grpc_port=grpc_port)
     holder["server"] = server
-    server._http_task = asyncio.create_task(http_server.serve())
+    sockets = [_shared_listener(settings.host, settings.http_port)] if settings.frontends > 1 else None
+    server._http_task = asyncio.create_task(http_server.serve(sockets=sockets))
     while not http_server.started:
         if server._http_task.done():
             await server._http_task  # raises the bind error
@@ -215,6 +224,13 @@ async def _start_transports(
         sorted(service.policies),
     )
     return server
+
+
+def _shared_listener(host: str, port: int) -> socket.socket:
+    """A listening TCP socket with SO_REUSEPORT, so every frontend process accepts on the same port
+    and the kernel spreads connections over them."""
+    family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+    return socket.create_server((host, port), family=family, backlog=2048, reuse_port=True)
 
 
 def parse_args(argv: list[str] | None = None) -> ServerSettings:
@@ -239,12 +255,16 @@ def parse_args(argv: list[str] | None = None) -> ServerSettings:
 
 async def serve(settings: ServerSettings) -> int:
     server = await start_server(settings)
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
+    _drain_on_signals(server)
     print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}  engine pid {server.engine.pid}", flush=True)
     await server.wait_stopped()
     return server.exit_code
+
+
+def _drain_on_signals(server: Server) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
 
 
 def _run(main: Coroutine[Any, Any, int]) -> int:
@@ -269,6 +289,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        if settings.frontends > 1:
+            from .supervisor import supervise
+
+            return supervise(settings)
         return _run(serve(settings))
     except (ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr)

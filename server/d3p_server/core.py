@@ -21,7 +21,7 @@ from .errors import Cancelled, DeadlineExceeded, Internal, InvalidArgument, Over
 from .facts import PolicyFacts
 from .logutil import RateLimitedLog
 from .messages import ChunkResult, EngineRequest
-from .metrics import Metrics
+from .metrics import EngineMetrics
 from .runner import PolicyRunner
 from .scheduler import NfeGovernor, QueueFull, Row, Scheduler, Status, StepOutcome, StepPlan
 
@@ -44,7 +44,7 @@ class EngineCore:
         runners: dict[str, PolicyRunner],
         max_batch_size: int = 64,
         max_inflight: int = 256,
-        metrics: Metrics | None = None,
+        metrics: EngineMetrics | None = None,
         slo_p99_ms: float | None = None,
         obs_bound: float = 20.0,
     ):
@@ -55,7 +55,7 @@ class EngineCore:
         levels = max(r.num_levels for r in runners.values())
         self.governor = NfeGovernor(slo_p99_ms / 1000, levels, max_batch_size) if slo_p99_ms else None
         self.scheduler = Scheduler(max_batch_size, max_inflight, self.governor)
-        self.metrics = metrics or Metrics()
+        self.metrics = metrics or EngineMetrics()
         self._limited = RateLimitedLog(log)
         # Histogram observations wait here until the driver calls flush_metrics (when idle, before
         # answering a metrics request, or every FLUSH_EVERY), so they stay off a request's path.

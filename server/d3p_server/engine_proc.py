@@ -1,13 +1,15 @@
-"""The engine process: ``EngineCore`` fed over its end of the frontend's socket pair, started by
-the frontend (``ipc.EngineClient``), which passes the socket's descriptor in the config.
+"""The engine process: ``EngineCore`` fed over one socket pair per frontend process. It is started
+by the frontend (``ipc.EngineClient``) or, with ``--frontends N``, by the supervisor, which pass the
+sockets' descriptors in the config.
 
     python -m d3p_server.engine_proc CONFIG_JSON
 
-The loop: drain every message waiting on the socket, run one step, send that step's answers as one
-``Done``. While rows are in flight it polls without sleeping; when idle it blocks on the socket (up
-to 100 ms at a time, to notice a parent that died), so a lone request starts its first step as
-soon as it arrives. The engine exits when the frontend's end closes. A load error is one line on stderr and exit status 2, which the
-frontend reports.
+The loop: drain every message waiting on the sockets, run one step, send that step's answers as one
+``Done`` per frontend. While rows are in flight it polls without sleeping; when idle it blocks on
+the sockets (up to 100 ms at a time, to notice a parent that died), so a lone request starts its
+first step as soon as it arrives. The engine exits once every frontend has sent ``Stop`` (after
+answering what it holds) or closed its end. A load error is one line on stderr and exit status 2,
+which the frontend reports.
 """
 
 from __future__ import annotations
@@ -17,15 +19,17 @@ import json
 import logging
 import os
 import select
+import signal
 import socket
 import sys
 import time
+from typing import Any
 
 import msgspec
 import numpy as np
-from prometheus_client import generate_latest
 
 from .core import Answer, EngineCore
+from .errors import InvalidArgument, ServerError
 from .ipc import (
     SOCKET_BUFFER,
     Done,
@@ -45,7 +49,7 @@ from .ipc import (
 )
 from .logutil import RateLimitedLog
 from .messages import EngineRequest
-from .metrics import Metrics
+from .metrics import EngineMetrics
 from .runner import PolicyRunner
 
 log = logging.getLogger("d3p.engine")
@@ -68,15 +72,24 @@ def _row_out(a: Answer) -> RowOut:
 
 
 class EngineProcess:
-    def __init__(self, core: EngineCore, sock: socket.socket, parent: int):
-        self.core, self.sock, self.parent = core, sock, parent
-        self.stopping = False
+    """The engine's side of one socket per frontend process. Rows are keyed by the frontend that
+    sent them (its keys carry its own prefix; a key already in flight is refused), answers go back
+    on the socket they came from, and a frontend that closes its end has its rows cancelled."""
+
+    def __init__(self, core: EngineCore, socks: list[socket.socket], parent: int):
+        self.core, self.socks, self.parent = core, socks, parent
+        self.open = set(range(len(socks)))  # connections whose frontend has neither stopped nor closed
+        self.owner: dict[str, tuple[int, str]] = {}  # row key -> (connection, policy)
         self.paused = False
         self.limited = RateLimitedLog(log)
 
-    def handle(self, *frames: bytes) -> None:
-        """Act on frames that arrived together. The rows of all their ``Submit`` messages are
-        admitted at once (one screening pass per policy), then their cancels are applied."""
+    @property
+    def stopping(self) -> bool:
+        return not self.open
+
+    def handle(self, conn: int, *frames: bytes) -> None:
+        """Act on frames that arrived together from one frontend. The rows of all their ``Submit``
+        messages are admitted at once (one screening pass per policy), then their cancels applied."""
         rows: list[RowIn] = []
         cancels: list[tuple[str, str]] = []
         for frame in frames:
@@ -89,57 +102,108 @@ class EngineProcess:
                 rows += msg.rows
                 cancels += msg.cancels
             elif isinstance(msg, Stop):
-                self.stopping, self.paused = True, False
+                self.open.discard(conn)
+                self.paused = False
             elif isinstance(msg, Pause | Resume):
                 self.paused = isinstance(msg, Pause)
             elif isinstance(msg, Inspect):
                 states = {n: r.held_rows for n, r in self.core.runners.items()}
-                self.sock.send(encode(State(msg.id, self.core.scheduler.inflight, states, self.paused)))
+                self._send(conn, State(msg.id, self.core.scheduler.inflight, states, self.paused))
             elif isinstance(msg, MetricsRequest):
                 self.core.flush_metrics()
-                try:
-                    self.sock.send(encode(MetricsText(msg.id, generate_latest(self.core.metrics.registry).decode())))
-                except OSError as e:  # e.g. larger than the socket's buffer: the frontend's wait times out
-                    if e.errno != errno.EMSGSIZE:
-                        raise
-                    self.limited.warning("metrics-size", f"engine metrics not sent: {e}")
+                self._send(conn, MetricsText(msg.id, self.core.metrics.exposition().decode()), what="metrics")
         if rows:
-            arrivals = [
-                (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
-                for r in rows
-            ]
-            refused = dict(self.core.admit(arrivals))
-            if refused:
-                out = [
-                    RowOut(r.key, refused[r.key].status, str(refused[r.key]), r.policy, r.mode, r.request_id)
-                    for r in rows
-                    if r.key in refused
-                ]
-                self.sock.send(encode(Done(out)))
+            self._admit(conn, rows)
         for policy, key in cancels:
-            self.core.cancel(policy, key)
+            if self.owner.get(key, (None, ""))[0] == conn:  # a frontend cancels only its own rows
+                self.core.cancel(policy, key)
+
+    def _admit(self, conn: int, rows: list[RowIn]) -> None:
+        refused: dict[str, ServerError] = {}
+        arrivals = []
+        for r in rows:
+            if r.key in self.owner:  # a frontend's bug: never let two rows share an answer
+                refused[r.key] = InvalidArgument("key", f"{r.key!r} is already in flight")
+                self.limited.warning("duplicate-key", f"refused row key {r.key!r}: already in flight")
+                continue
+            self.owner[r.key] = (conn, r.policy)
+            arrivals.append(
+                (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
+            )
+        for key, error in self.core.admit(arrivals):
+            del self.owner[key]
+            refused[key] = error
+        if refused:
+            out = [
+                RowOut(r.key, refused[r.key].status, str(refused[r.key]), r.policy, r.mode, r.request_id) for r in rows if r.key in refused
+            ]
+            self._send(conn, Done(out))
+
+    def _answer(self, answers: list[Answer]) -> bool:
+        """Send a step's answers, one ``Done`` per frontend; False if one cannot be sent."""
+        by_conn: dict[int, list[RowOut]] = {}
+        for a in answers:
+            conn, _ = self.owner.pop(a.row.key, (-1, ""))
+            if conn >= 0:
+                by_conn.setdefault(conn, []).append(_row_out(a))
+        for conn, out in by_conn.items():
+            if self.socks[conn].fileno() >= 0 and not self._send(conn, Done(out)):
+                return False
+        return True
+
+    def _send(self, conn: int, msg: Any, what: str = "") -> bool:
+        try:
+            self.socks[conn].send(encode(msg))
+            return True
+        except OSError as e:
+            if what == "metrics" and e.errno == errno.EMSGSIZE:  # the frontend's wait times out
+                self.limited.warning("metrics-size", f"engine metrics not sent: {e}")
+                return True
+            log.error("cannot answer frontend %d (%s)", conn, e)
+            return False
+
+    def _closed(self, conn: int) -> None:
+        """A frontend closed its end: its rows are cancelled and its socket forgotten."""
+        self.open.discard(conn)
+        self.socks[conn].close()
+        for key, (c, policy) in list(self.owner.items()):
+            if c == conn:
+                self.core.cancel(policy, key)
 
     def run(self) -> None:
         poller = select.poll()
-        poller.register(self.sock, select.POLLIN)
+        fds = {}
+        for conn, sock in enumerate(self.socks):
+            poller.register(sock, select.POLLIN)
+            fds[sock.fileno()] = conn
         while True:
             busy = self.core.has_work() and not self.paused
-            if poller.poll(0 if busy else IDLE_POLL_MS):
-                frames = []
+            events = poller.poll(0 if busy else IDLE_POLL_MS)
+            for fd, _ in events:
+                conn = fds[fd]
+                frames, closed = [], False
                 while True:  # drain everything that arrived before this step
                     try:
-                        frame = self.sock.recv(SOCKET_BUFFER, socket.MSG_DONTWAIT)
+                        frame = self.socks[conn].recv(SOCKET_BUFFER, socket.MSG_DONTWAIT)
                     except BlockingIOError:
                         break
                     except OSError:
                         frame = b""
                     if not frame:
-                        log.error("the frontend closed its end of the socket: exiting")
-                        return
+                        closed = True
+                        break
                     frames.append(frame)
-                self.handle(*frames)
-            elif not busy and os.getppid() != self.parent:
-                log.error("the frontend process is gone: exiting")
+                if frames:
+                    self.handle(conn, *frames)
+                if closed:
+                    poller.unregister(fd)
+                    del fds[fd]
+                    self._closed(conn)
+                    if not fds:
+                        log.error("every frontend closed its end of the socket: exiting")
+                        return
+            if not events and not busy and os.getppid() != self.parent:
+                log.error("the process that started the engine is gone: exiting")
                 return
             if not self.core.has_work() or self.paused:
                 self.core.flush_metrics()  # idle: the histograms catch up off any request's path
@@ -148,16 +212,15 @@ class EngineProcess:
                 continue
             plan = self.core.schedule()
             answers = self.core.update(plan, self.core.execute(plan))
-            if answers:
-                try:
-                    self.sock.send(encode(Done([_row_out(a) for a in answers])))
-                except OSError as e:
-                    log.error("cannot answer the frontend (%s): exiting", e)
-                    return
+            if answers and not self._answer(answers):
+                log.error("exiting: a frontend cannot be answered")
+                return
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = json.loads((argv or sys.argv[1:])[0])
+    # Ctrl-C reaches the whole process group: the frontends drain and then stop the engine.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=cfg.get("log_level", "info").upper(), format="%(asctime)s %(levelname)s %(name)s[engine]: %(message)s")
     try:
         import torch
@@ -179,19 +242,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"d3p-server: {e}", file=sys.stderr, flush=True)
         return 2
     core = EngineCore(
-        runners, int(cfg["max_batch_size"]), int(cfg["max_inflight"]), Metrics(), cfg.get("slo_p99_ms"), float(cfg.get("obs_bound", 20.0))
+        runners,
+        int(cfg["max_batch_size"]),
+        int(cfg["max_inflight"]),
+        EngineMetrics(),
+        cfg.get("slo_p99_ms"),
+        float(cfg.get("obs_bound", 20.0)),
     )
-    sock = socket.socket(fileno=int(cfg["fd"]))
-    sock.setblocking(True)
-    proc = EngineProcess(core, sock, int(cfg["parent"]))
-    sock.send(
-        encode(Ready(os.getpid(), {n: json.dumps(r.manifest) for n, r in runners.items()}, {n: r.description for n, r in runners.items()}))
+    socks = [socket.socket(fileno=int(fd)) for fd in cfg["fds"]]
+    proc = EngineProcess(core, socks, int(cfg["parent"]))
+    ready = encode(
+        Ready(os.getpid(), {n: json.dumps(r.manifest) for n, r in runners.items()}, {n: r.description for n, r in runners.items()})
     )
+    for sock in socks:
+        sock.setblocking(True)
+        sock.send(ready)
     t0 = time.monotonic()
-    log.info("engine process %d ready (%d policies)", os.getpid(), len(runners))
+    log.info("engine process %d ready (%d policies, %d frontends)", os.getpid(), len(runners), len(socks))
     proc.run()
     log.info("engine process %d stopping after %.0f s", os.getpid(), time.monotonic() - t0)
-    sock.close()
+    for sock in socks:
+        sock.close()
     return 0
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, Field, ValidationError
 from pydantic.json_schema import models_json_schema
 
@@ -154,14 +154,15 @@ def _timeout_header(value: str) -> float:
 
 def create_app(
     service: PolicyService,
-    metrics_registry,
+    frontend_metrics: Callable[[], bytes],
     max_request_bytes: int,
     default_timeout_s: float | None,
     ready,
     engine_metrics: Callable[[], Awaitable[str]] | None = None,
 ) -> FastAPI:
-    """``ready()`` says whether /readyz answers 200 (warm, not draining). ``engine_metrics()``
-    returns the engine process's metrics text, served after this process's own."""
+    """``ready()`` says whether /readyz answers 200 (warm, not draining). ``/metrics`` serves
+    ``frontend_metrics()`` (the frontends' families) followed by ``engine_metrics()`` (the engine
+    process's)."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
     counters = service.engine.metrics
     limited = RateLimitedLog(log)
@@ -276,7 +277,7 @@ def create_app(
         },
     )
     async def prometheus_metrics() -> Response:
-        text = generate_latest(metrics_registry)
+        text = frontend_metrics()
         if engine_metrics is not None:
             text += (await engine_metrics()).encode()
         return Response(text, media_type=CONTENT_TYPE_LATEST)

@@ -6,8 +6,9 @@ is refused, never executed). Observations and chunks travel as raw little-endian
     frontend  ──Submit / Stop / MetricsRequest / Pause / Resume / Inspect──▶  engine process
               ◀──Ready / Done / MetricsText / State─────────────────────────
 
-The frontend makes the socket pair and starts the engine process with one end (``pass_fds``). The
-kernel keeps each message whole and in order. Submissions made in one event-loop iteration go out
+The frontend makes the socket pair and starts the engine process with one end (``pass_fds``); with
+``--frontends N`` the supervisor makes one pair per frontend and starts them all (``supervisor``).
+The kernel keeps each message whole and in order. Submissions made in one event-loop iteration go out
 as one ``Submit``; every engine step's answers come back as one ``Done``, so the IPC cost is per
 step and per loop iteration, not per row.
 
@@ -36,7 +37,7 @@ import numpy as np
 
 from .errors import BY_STATUS, Internal, InvalidArgument, ServerError, Unavailable
 from .messages import ChunkResult, EngineRequest
-from .metrics import Metrics
+from .metrics import FrontendMetrics
 from .scheduler import QueueFull
 
 log = logging.getLogger("d3p.ipc")
@@ -170,8 +171,20 @@ class EngineClient:
     turns false and ``on_death`` is called (the server exits non-zero; see docs/serving.md).
     """
 
-    def __init__(self, config: dict[str, Any], max_inflight: int, metrics: Metrics, on_death: Callable[[int], None] | None = None):
+    def __init__(
+        self,
+        config: dict[str, Any],
+        max_inflight: int,
+        metrics: FrontendMetrics,
+        on_death: Callable[[int], None] | None = None,
+        sock: socket.socket | None = None,
+        key_prefix: str = "",
+    ):
+        """With ``sock``, attach to an engine process someone else started (the ``--frontends N``
+        supervisor) over this end of its socket pair; ``key_prefix`` keeps this frontend's row keys
+        apart from the other frontends'. Without, ``start`` starts the engine from ``config``."""
         self.config = config  # what the engine process needs: policies, device, threads, batch size
+        self.key_prefix = key_prefix
         self.max_inflight = max_inflight
         self.metrics = metrics
         self.on_death = on_death
@@ -190,10 +203,11 @@ class EngineClient:
         # One Unix SOCK_SEQPACKET pair: the kernel keeps each message whole and in order, and a
         # message wakes the blocked reader directly (docs/serving.md has the measurement that chose
         # it over ZeroMQ). The event loop reads our end when it turns readable and drains it.
-        self._sock, self._child_sock = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        for s in (self._sock, self._child_sock):
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
+        if sock is None:
+            self._sock, child = socket_pair()
+            self._child_sock: socket.socket | None = child
+        else:
+            self._sock, self._child_sock = sock, None
         self._sock.setblocking(False)
         self._outbox: collections.deque[bytes] = collections.deque()  # messages the socket had no room for yet
         self._ready: asyncio.Future | None = None
@@ -213,8 +227,32 @@ class EngineClient:
         self._loop = asyncio.get_running_loop()
         self._ready = self._loop.create_future()
         self._loop.add_reader(self._sock.fileno(), self._drain)
-        cfg = {**self.config, "fd": self._child_sock.fileno(), "parent": os.getpid()}
-        self._proc = subprocess.Popen(
+        if self._child_sock is None:  # attached: the supervisor watches the engine process
+            try:
+                msg = await asyncio.wait_for(self._ready, timeout=timeout_s)
+            except TimeoutError:
+                raise ValueError(f"engine process not ready after {timeout_s:g} s") from None
+        else:
+            msg = await self._spawn(timeout_s)
+        self.pid = msg.pid
+        self.manifests = {k: json.loads(v) for k, v in msg.manifests.items()}
+        self.descriptions = msg.descriptions
+        self.alive = True
+        self._drain()  # anything that arrived with Ready
+        proc = self._proc
+        if proc is None:
+            return
+        # Daemon threads: neither may hold the process open at exit.
+        loop = asyncio.get_running_loop()
+        threading.Thread(target=lambda: loop.call_soon_threadsafe(self._exited, proc.wait()), name="d3p-engine-watch", daemon=True).start()
+        if proc.stderr is not None:  # the engine's log lines go to our stderr, unchanged
+            threading.Thread(target=_copy_lines, args=(proc.stderr,), name="d3p-engine-log", daemon=True).start()
+
+    async def _spawn(self, timeout_s: float) -> Ready:
+        deadline = time.monotonic() + timeout_s
+        assert self._child_sock is not None and self._ready is not None
+        cfg = {**self.config, "fds": [self._child_sock.fileno()], "parent": os.getpid()}
+        self._proc = proc = subprocess.Popen(
             [sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)],
             stdin=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
@@ -222,35 +260,28 @@ class EngineClient:
             pass_fds=(self._child_sock.fileno(),),
         )
         self._child_sock.close()  # the engine's end now lives in the engine
-        deadline = time.monotonic() + timeout_s
         while True:
-            if self._proc.poll() is not None:
-                err = (self._proc.stderr.read() if self._proc.stderr else "").strip().splitlines()
+            if proc.poll() is not None:
+                err = (proc.stderr.read() if proc.stderr else "").strip().splitlines()
                 last = err[-1].removeprefix("d3p-server: ") if err else ""
-                raise ValueError(last or f"engine process exited with {self._proc.returncode} before it was ready")
+                raise ValueError(last or f"engine process exited with {proc.returncode} before it was ready")
             done, _ = await asyncio.wait([self._ready], timeout=0.1)
             if done:
-                msg = self._ready.result()
-                break
+                return self._ready.result()
             if time.monotonic() > deadline:
-                self._proc.kill()
+                proc.kill()
                 raise ValueError(f"engine process not ready after {timeout_s:g} s")
-        self.pid = msg.pid
-        self.manifests = {k: json.loads(v) for k, v in msg.manifests.items()}
-        self.descriptions = msg.descriptions
-        self.alive = True
-        self._drain()  # anything that arrived with Ready
-        # Daemon threads: neither may hold the process open at exit.
-        loop = asyncio.get_running_loop()
-        proc = self._proc
-        threading.Thread(target=lambda: loop.call_soon_threadsafe(self._exited, proc.wait()), name="d3p-engine-watch", daemon=True).start()
-        if proc.stderr is not None:  # the engine's log lines go to our stderr, unchanged
-            threading.Thread(target=_copy_lines, args=(proc.stderr,), name="d3p-engine-log", daemon=True).start()
 
     async def aclose(self) -> None:
         """Ask the engine to finish what it holds and exit; wait for it."""
         self._stopping = True
-        if self._proc is not None and self._proc.poll() is None:
+        if self._proc is None and self.alive:  # attached: stop our part, the engine goes on for the others
+            self._flush()
+            self._send(encode(Stop()))
+            deadline = time.monotonic() + 30
+            while self._futures and self.alive and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+        elif self._proc is not None and self._proc.poll() is None:
             self._flush()
             self._send(encode(Stop()))
             deadline = time.monotonic() + 30
@@ -266,7 +297,8 @@ class EngineClient:
                 self._loop.remove_reader(self._sock.fileno())
                 self._loop.remove_writer(self._sock.fileno())
             self._sock.close()
-        self._child_sock.close()
+        if self._child_sock is not None:
+            self._child_sock.close()
 
     def kill(self) -> None:
         if self._proc is not None and self._proc.poll() is None:
@@ -286,7 +318,7 @@ class EngineClient:
         if len(self._futures) >= self.max_inflight:
             raise QueueFull(f"{len(self._futures)} requests in flight (limit {self.max_inflight})")
         assert self._loop is not None  # set by start(), before alive
-        key = str(next(self._ids))
+        key = f"{self.key_prefix}{next(self._ids)}"
         fut = self._loop.create_future()
         self._futures[key] = (req.policy, fut)
         self._rows.append(
@@ -415,10 +447,15 @@ class EngineClient:
                 return
             except OSError:
                 frame = b""
-            if not frame:  # the engine's end closed: its exit is reported by _exited
+            if not frame:  # the engine's end closed
                 if self._loop is not None:
                     self._loop.remove_reader(self._sock.fileno())
-                return
+                if self._proc is None:  # attached: no process to watch, so this is its death
+                    if self._ready is not None and not self._ready.done():
+                        self._ready.set_exception(ValueError("the engine process exited before it was ready"))
+                    elif self.alive:  # after our Stop was answered, an engine that exits is no news
+                        self._exited(0 if self._stopping and not self._futures else -1)
+                return  # else its exit is reported by _exited
             try:
                 msg = from_engine.decode(frame)
             except msgspec.DecodeError as e:
@@ -452,6 +489,15 @@ class EngineClient:
         self._futures.clear()
         if self.on_death is not None:
             self.on_death(code)
+
+
+def socket_pair() -> tuple[socket.socket, socket.socket]:
+    """One frontend's link to the engine: a Unix SOCK_SEQPACKET pair with room for large steps."""
+    pair = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    for s in pair:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
+    return pair
 
 
 def _copy_lines(stream) -> None:

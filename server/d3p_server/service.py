@@ -21,13 +21,13 @@ from .messages import ChunkResult, EngineRequest
 from .scheduler import QueueFull
 
 if TYPE_CHECKING:  # the request path imports no torch; the engine is passed in
-    from .metrics import Metrics
+    from .metrics import FrontendMetrics
 
 
 class EngineLike(Protocol):
     """What the service needs of an engine: ``ipc.EngineClient``, or a test's stand-in."""
 
-    metrics: Metrics
+    metrics: FrontendMetrics
     max_inflight: int
 
     def submit(self, req: EngineRequest) -> tuple[str, asyncio.Future]: ...

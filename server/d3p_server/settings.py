@@ -51,6 +51,12 @@ class ServerSettings(BaseSettings):
         allow_inf_nan=False,
         description="latency objective: under load, cap d3p rows' NFE so predicted latency stays within it (unset = no cap)",
     )
+    frontends: int = Field(
+        1,
+        ge=1,
+        le=32,
+        description="frontend processes sharing both ports (SO_REUSEPORT) over one engine process; more than 1 adds a supervisor process",
+    )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="debug | info | warning | error")
 
