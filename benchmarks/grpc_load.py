@@ -132,15 +132,18 @@ def echo_rps(port: int, data: Path, connections: int, duration: float) -> float:
         proc.wait()
 
 
-def serve(args: list[str], grpc_port: int, http_port: int) -> tuple[subprocess.Popen, int]:
-    """Start d3p-server; returns (the process, its engine process's pid)."""
+def serve(args: list[str], grpc_port: int, http_port: int) -> tuple[subprocess.Popen, int, list[int]]:
+    """Start d3p-server; returns (the process, its engine process's pid, its frontend processes' pids)."""
     cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
            "--max-inflight", "1024", "--log-level", "warning", *args]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline() if proc.stdout else ""
     if "ready" not in line:
         raise RuntimeError(f"server did not start: {line!r}")
-    return proc, int(line.split()[-1])  # d3p-server ready: grpc :P  http :Q  engine pid N
+    parts = line.split()  # d3p-server ready: grpc :P  http :Q  [frontends N (pids A B)  ]engine pid E
+    if parts[6] == "frontends":  # a supervisor over N frontend processes
+        return proc, int(parts[-1]), [int(p.rstrip(")")) for p in parts[9 : 9 + int(parts[7])]]
+    return proc, int(parts[-1]), [proc.pid]
 
 
 def cpu_s(pid: int) -> float:
@@ -169,13 +172,13 @@ def main() -> None:
         ceilings.append(ceiling_rps())
         echoes.append(echo_rps(50096, tmp / "fixed-10.bin", args.connections, args.duration))
         print(f"run {run + 1}: ceiling {ceilings[-1]:7.0f} req/s; grpc.aio echo of the same frame: {echoes[-1]:7.0f} req/s", flush=True)
-        proc, engine_pid = serve(args.server_arg, 50095, 8095)
+        proc, engine_pid, frontend_pids = serve(args.server_arg, 50095, 8095)
         try:
             for name in frames:
                 run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, 1.0)  # warm-up
-                cpu0 = cpu_s(proc.pid), cpu_s(engine_pid)
+                cpu0 = sum(map(cpu_s, frontend_pids)), cpu_s(engine_pid)
                 r = run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, args.duration)
-                cpu1 = cpu_s(proc.pid), cpu_s(engine_pid)
+                cpu1 = sum(map(cpu_s, frontend_pids)), cpu_s(engine_pid)
                 r["frontend_cpu_ms_per_request"] = 1000 * (cpu1[0] - cpu0[0]) / max(r["ok"], 1)
                 r["engine_cpu_ms_per_request"] = 1000 * (cpu1[1] - cpu0[1]) / max(r["ok"], 1)
                 samples.setdefault(name, []).append(r)

@@ -17,12 +17,14 @@ Every server is a separate ``d3p-server`` process on loopback, with the bundled 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from argparse import Namespace
 from pathlib import Path
@@ -33,6 +35,7 @@ import numpy as np
 import torch
 import uvloop
 from grpc_load import ECHO as GRPC_ECHO  # the same grpc.aio echo as the load benchmark's floor
+from grpc_load import ceiling_rps
 
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
@@ -49,10 +52,10 @@ SERVER_ARGS: list[str] = []  # extra d3p-server flags for every server this benc
 
 
 class ServerProcess:
-    def __init__(self, grpc_port: int, http_port: int, max_batch_size: int = 64, max_inflight: int = 256):
+    def __init__(self, grpc_port: int, http_port: int, max_batch_size: int = 64, max_inflight: int = 256, extra: tuple[str, ...] = ()):
         self.grpc_port, self.http_port = grpc_port, http_port
         cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
-               "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning", *SERVER_ARGS]  # fmt: skip
+               "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning", *SERVER_ARGS, *extra]  # fmt: skip
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         line = self.proc.stdout.readline() if self.proc.stdout else ""
         if "ready" not in line:
@@ -218,8 +221,8 @@ def bench_latency(repeats: int, calls: int) -> dict:
     return {"step_floor_ms": floor, "echo_rtt_ms_p50": echo, "repeats": repeats, "calls_per_repeat": calls, "rows": rows}
 
 
-def _closed(url: str, clients: int, duration: float) -> dict:
-    args = Namespace(url=url, clients=clients, call_hz=0.0, duration=duration, max_requests=10_000_000, mode="fixed", steps=10, max_nfe=0,
+def _closed(url: str, clients: int, duration: float, mode: str = "fixed", steps: int = 10) -> dict:
+    args = Namespace(url=url, clients=clients, call_hz=0.0, duration=duration, max_requests=10_000_000, mode=mode, steps=steps, max_nfe=0,
                      policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS)  # fmt: skip
     return uvloop.run(closed_loop(args))  # as d3p-loadtest runs it
 
@@ -228,7 +231,10 @@ def bench_throughput(duration: float, clients_list: list[int], runs: int) -> dic
     """``runs`` sweeps; each sweep measures batched and unbatched at every client count back to back,
     so each run's ratio is measured side by side. Rows report the median over runs."""
     per_run: list[list[dict]] = []
+    ceilings: list[float] = []
     for run in range(runs):
+        ceilings.append(ceiling_rps())  # fixed-10 chains at batch 64, in-process: this run's ceiling
+        print(f"  run {run + 1}/{runs}: ceiling {ceilings[-1]:.0f} req/s", flush=True)
         rows = []
         for batching, max_batch in (("continuous", 128), ("off", 1)):
             srv = ServerProcess(50092, 8092, max_batch_size=max_batch, max_inflight=1024)
@@ -263,52 +269,78 @@ def bench_throughput(duration: float, clients_list: list[int], runs: int) -> dic
             by = {(r["batching"], r["clients"]): r["throughput_rps"] for r in rows}
             rs.append(by[("continuous", n)] / by[("off", n)])
         ratios[str(n)] = {"median": statistics.median(rs), "per_run": rs}
-    return {"duration_s": duration, "mode": "fixed-10", "runs": runs, "rows": summary, "ratio_by_clients": ratios, "per_run": per_run}
+    shares = {}
+    for n in clients_list:  # each run's batched rate over that run's ceiling
+        rs = [
+            next(r["throughput_rps"] for r in rows if r["batching"] == "continuous" and r["clients"] == n) / c
+            for rows, c in zip(per_run, ceilings)
+        ]
+        shares[str(n)] = {"median": statistics.median(rs), "per_run": rs}
+    return {"duration_s": duration, "mode": "fixed-10", "runs": runs, "rows": summary, "ratio_by_clients": ratios, "per_run": per_run,
+            "ceiling_runs": ceilings, "share_of_ceiling_by_clients": shares}  # fmt: skip
 
 
-def bench_overload(sustainable_rps: float, duration: float) -> dict:
-    srv = ServerProcess(50093, 8093, max_batch_size=128, max_inflight=128)
+def bench_overload(sustainable_rps: float | None, duration: float, mode: str = "fixed", slo_ms: float | None = None) -> dict:
+    """Three rounds of Poisson arrivals at twice the peak. ``mode="d3p"`` with ``slo_ms``: the
+    server has ``--slo-p99-ms``, the peak is measured here first (64 closed-loop clients, d3p), and
+    the NFE cap is read from each answer and sampled from ``/metrics`` during the rounds."""
+    extra = ("--slo-p99-ms", str(slo_ms)) if slo_ms else ()
+    srv = ServerProcess(50093, 8093, max_batch_size=128, max_inflight=128, extra=extra)
+    steps = 10 if mode == "fixed" else 0
+    caps: list[float] = []
+    sampling = threading.Event()
+
+    def sample_cap() -> None:
+        while not sampling.wait(0.25):
+            with contextlib.suppress(httpx.HTTPError):
+                text = httpx.get("http://127.0.0.1:8093/metrics", timeout=2).text
+                caps.extend(float(line.split()[1]) for line in text.splitlines() if line.startswith("d3p_nfe_cap "))
+
     try:
-        warm = _closed("grpc://127.0.0.1:50093", 32, 3.0)  # noqa: F841 - warms the server
+        warm = _closed("grpc://127.0.0.1:50093", 32, 3.0, mode=mode, steps=steps)  # noqa: F841 - warms the server
+        peak = None
+        if sustainable_rps is None:
+            peak = _closed("grpc://127.0.0.1:50093", 64, duration, mode=mode, steps=steps)
+            sustainable_rps = peak["throughput_rps"]
+            print(f"  {mode} peak, 64 closed-loop clients: {sustainable_rps:.0f} req/s, p99 {peak['latency_ms_p99']:.1f} ms", flush=True)
         rss = [srv.rss_mb()]
         reports = []
+        poller = threading.Thread(target=sample_cap, daemon=True)
+        poller.start()
         for _ in range(3):
-            args = Namespace(url="grpc://127.0.0.1:50093", rate=2 * sustainable_rps, duration=duration, max_requests=10_000_000, mode="fixed", steps=10,
+            args = Namespace(url="grpc://127.0.0.1:50093", rate=2 * sustainable_rps, duration=duration, max_requests=10_000_000, mode=mode, steps=steps,
                              max_nfe=0, policy="lift", timeout=30.0, token=None, observations=DEFAULT_OBS, connections=16)  # fmt: skip
             reports.append(uvloop.run(open_loop(args)))
             rss.append(srv.rss_mb())
+        sampling.set()
+        poller.join()
         metrics = httpx.get("http://127.0.0.1:8093/metrics").text
     finally:
         srv.stop()
+    keys = ("sent", "answered", "throughput_rps", "wall_s", "latency_ms_p50", "latency_ms_p99", "server_ms_p50", "server_ms_p99", "nfe_mean",
+            "nfe_cap_share", "rejected", "deadline_exceeded", "errors", "error_examples")  # fmt: skip
     return {
+        "mode": mode,
+        "slo_p99_ms": slo_ms,
+        "peak_rps": sustainable_rps,
+        "peak": None if peak is None else {k: peak[k] for k in ("throughput_rps", "latency_ms_p50", "latency_ms_p99", "nfe_mean")},
         "offered_rps": 2 * sustainable_rps,
-        "rounds": [
-            {
-                k: r[k]
-                for k in (
-                    "sent",
-                    "answered",
-                    "throughput_rps",
-                    "latency_ms_p50",
-                    "latency_ms_p99",
-                    "server_ms_p99",
-                    "rejected",
-                    "deadline_exceeded",
-                    "errors",
-                    "error_examples",
-                )
-            }
-            for r in reports
-        ],
+        "rounds": [{k: r.get(k) for k in keys} for r in reports],
         "server_rss_mb": rss,  # before the first round, then after each
         "rejected_metric_present": "d3p_rejected_total" in metrics,
+        "nfe_cap_gauge_samples": {
+            "count": len(caps),
+            "nonzero": sum(c > 0 for c in caps),
+            "min_nonzero": min((c for c in caps if c > 0), default=0),
+        },
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "serving")
-    ap.add_argument("--only", choices=["latency", "throughput", "overload"], action="append")
+    ap.add_argument("--only", choices=["latency", "throughput", "overload", "overload-slo"], action="append")
+    ap.add_argument("--slo-ms", type=float, default=50.0, help="overload-slo: the server's --slo-p99-ms")
     ap.add_argument("--repeats", type=int, default=5, help="latency: runs whose medians are reported")
     ap.add_argument("--calls", type=int, default=200, help="latency: calls per run")
     ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
@@ -355,6 +387,16 @@ def main() -> None:
                 f"  offered {r['offered_rps']:.0f} req/s: answered {rd['answered']}/{rd['sent']}  rejected {rd['rejected']}  p99 {rd['latency_ms_p99']:.1f} ms (server-side {rd['server_ms_p99']:.1f} ms)"
             )
         print("  server RSS MB: " + " -> ".join(f"{m:.1f}" for m in r["server_rss_mb"]))
+    if "overload-slo" in only:
+        r = bench_overload(None, args.duration, mode="d3p", slo_ms=args.slo_ms)
+        (args.out / "overload_slo.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
+        for rd in r["rounds"]:
+            print(
+                f"  d3p, SLO {args.slo_ms:g} ms, offered {r['offered_rps']:.0f} req/s: answered {rd['answered']}/{rd['sent']} ({rd['throughput_rps']:.0f} req/s)  "
+                f"rejected {rd['rejected']}  p99 {rd['latency_ms_p99']:.1f} ms (server-side {rd['server_ms_p99']:.1f} ms)  NFE mean {rd['nfe_mean']:.2f}  "
+                f"capped {100 * rd['nfe_cap_share']:.0f}%"
+            )
+        print(f"  d3p_nfe_cap samples: {r['nfe_cap_gauge_samples']}")
 
 
 if __name__ == "__main__":

@@ -283,6 +283,14 @@ def main() -> None:
                 out.append(
                     f"| {n} | {b['throughput_rps']:.0f} | {b['latency_ms_p99']:.1f} | {u['throughput_rps']:.0f} | {u['latency_ms_p99']:.1f} | {ratio(n, b, u)} |"
                 )
+        shares = thr.get("share_of_ceiling_by_clients")
+        if shares:
+            ceil = ", ".join(f"{c:.0f}" for c in thr["ceiling_runs"])
+            parts = [f"{n} clients {v['median']:.0%} (runs {', '.join(f'{x:.0%}' for x in v['per_run'])})" for n, v in shares.items()]
+            out += [
+                "",
+                f"Batched throughput as a share of each run's ceiling (fixed-10 chains at batch 64 in-process: {ceil} req/s): {'; '.join(parts)}.",
+            ]
         out += ["", f"Command: `{thr['meta']['command']}`", ""]
     if ovl:
         out += [
@@ -300,6 +308,27 @@ def main() -> None:
             )
         rss = " → ".join(f"{m:.1f}" for m in ovl["server_rss_mb"])
         out += ["", f"Server resident memory (MB, frontend and engine process), before the first round and after each: {rss}.", ""]
+    slo = _load(ROOT / "results" / "serving" / "overload_slo.json")
+    if slo:
+        peak = slo["peak"] or {}
+        out += [
+            f"### Overload with a latency objective: d3p (`lift`), `--slo-p99-ms {slo['slo_p99_ms']:g}`, Poisson arrivals offered at {slo['offered_rps']:.0f} req/s",
+            "",
+            f"Peak on the same server, 64 closed-loop SDK clients: {slo['peak_rps']:.0f} req/s (p99 {peak.get('latency_ms_p99', float('nan')):.1f} ms, "
+            f"NFE mean {peak.get('nfe_mean', float('nan')):.2f}). The Python generator cannot send at the offered rate: 'sent / wall' is what it reached. "
+            "Client-side percentiles include its own lag, so the objective is checked on the server-side latency (arrival at the frontend to the chunk).",
+            "",
+            "| round | sent | sent / wall (req/s) | answered | goodput req/s | rejected | server-side p50 ms | server-side p99 ms | NFE mean | answers capped |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for i, r in enumerate(slo["rounds"]):
+            out.append(
+                f"| {i + 1} | {r['sent']} | {r['sent'] / r['wall_s']:.0f} | {r['answered']} | {r['throughput_rps']:.0f} | {r['rejected']} | "
+                f"{r['server_ms_p50']:.1f} | {r['server_ms_p99']:.1f} | {r['nfe_mean']:.2f} | {r['nfe_cap_share']:.0%} |"
+            )
+        cap = slo["nfe_cap_gauge_samples"]
+        out += ["", f"`d3p_nfe_cap` sampled from `/metrics` every 0.25 s during the rounds: nonzero in {cap['nonzero']} of {cap['count']} samples, lowest {cap['min_nonzero']:.0f}.",
+                "", f"Command: `{slo['meta']['command']}`", ""]  # fmt: skip
 
     h2 = _load(ROOT / "results" / "serving" / "grpc_load.json")
     if h2:

@@ -149,6 +149,25 @@ def test_governor_falls_at_once_and_rises_one_level_per_interval() -> None:
     assert g.update(inflight=200, policies=1) == 2  # a burst is met within one step
 
 
+def test_governor_spends_the_measured_queue_wait_before_the_steps() -> None:
+    """T(c) = q + c · ⌈R/B⌉ · P · s: time already spent waiting for a first step (the frontend, the
+    IPC hop, a busy core) comes out of the objective before the steps are counted."""
+    from d3p_server.scheduler import NfeGovernor
+
+    clock = FakeClock()
+    g = NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=4, clock=clock, smoothing=1.0)
+    g.observe_step(0.005)
+    assert g.target(inflight=4, policies=1) == 8  # (40 - 0) / 5
+    s = Scheduler(max_batch_size=4, max_inflight=64, governor=g)
+    for i in range(4):
+        s.add(make_row(f"d{i}", mode="d3p", arrival=100.0 - 0.010 * (i + 1)))  # waited 10, 20, 30, 40 ms
+    s.schedule(now=100.0)
+    assert g.queue_s == pytest.approx(0.025)  # the mean wait of the rows that took their first step
+    assert g.target(inflight=4, policies=1) == 3  # (40 - 25) / 5
+    g.observe_queue(0.045)
+    assert g.target(inflight=4, policies=1) == 1  # the objective is spent already: the least NFE
+
+
 def test_scheduler_caps_only_d3p_rows_within_their_bounds() -> None:
     from d3p_server.scheduler import NfeGovernor
 

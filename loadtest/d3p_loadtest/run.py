@@ -46,6 +46,7 @@ class Tally:
     latencies_ms: list[float] = field(default_factory=list)
     server_ms: list[float] = field(default_factory=list)
     nfe: list[int] = field(default_factory=list)
+    capped: int = 0  # answers whose chain the server's latency objective capped
     rejected: int = 0
     deadline: int = 0
     errors: int = 0
@@ -55,6 +56,7 @@ class Tally:
         self.latencies_ms.append(r.latency_ms)
         self.server_ms.append(r.timing.total_ms)
         self.nfe.append(r.nfe)
+        self.capped += r.nfe_cap > 0
 
     def fail(self, e: Exception) -> None:
         if isinstance(e, Overloaded):
@@ -80,6 +82,7 @@ class Tally:
             "server_ms_p50": float(np.percentile(self.server_ms, 50)) if self.server_ms else float("nan"),
             "server_ms_p99": float(np.percentile(self.server_ms, 99)) if self.server_ms else float("nan"),
             "nfe_mean": float(np.mean(self.nfe)) if self.nfe else 0.0,
+            "nfe_cap_share": self.capped / lat.size if lat.size else 0.0,
             "rejected": self.rejected,
             "deadline_exceeded": self.deadline,
             "errors": self.errors,

@@ -61,6 +61,7 @@ class EngineCore:
         # answering a metrics request, or every FLUSH_EVERY), so they stay off a request's path.
         self._steps: list[tuple[str, float, int]] = []
         self._done: list[tuple[str, str, int, float, float]] = []
+        self._last_step_start: float | None = None
 
     # --- admission --------------------------------------------------------------------------------
     def admit(self, arrivals: list[tuple[str, EngineRequest, float]]) -> list[tuple[str, ServerError]]:
@@ -143,7 +144,11 @@ class EngineCore:
         outcome = self.runners[plan.policy].execute(plan)
         dt = time.perf_counter() - t0
         if self.governor is not None:
-            self.governor.observe_step(dt)
+            # The latency objective needs the engine's whole cycle (step, admission, answers, time
+            # spent waiting for a core), measured step start to step start while rows are in flight.
+            cycle = t0 - self._last_step_start if self._last_step_start is not None else dt
+            self.governor.observe_step(max(cycle, dt))
+            self._last_step_start = t0
         self._steps.append((plan.policy, dt, len(plan.rows)))
         if outcome.error:
             log.error("step of %d rows of %s failed: %s", len(plan.rows), plan.policy, outcome.error)
@@ -154,6 +159,8 @@ class EngineCore:
         if plan.rows:
             ended += [(row, outcome.actions.get(row.key)) for row in self.scheduler.update(plan, outcome)]
         answers = [self._answer(row, actions) for row, actions in ended]
+        if not self.scheduler.has_work():
+            self._last_step_start = None  # idle next: the gap until the next step is not a cycle
         if len(self._steps) >= FLUSH_EVERY:
             self.flush_metrics()
         return answers

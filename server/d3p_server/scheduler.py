@@ -95,11 +95,13 @@ class NfeGovernor:
 
     Control law, evaluated before every engine step:
 
-        predicted latency at cap c:  T(c) = c · ⌈R / B⌉ · P · s
+        predicted latency at cap c:  T(c) = q + c · ⌈R / B⌉ · P · s
         cap = the largest c in 1..N with T(c) ≤ headroom · SLO   (no cap when c = N fits)
 
-    with s the moving average of the engine step time, R the rows in flight, B the batch size and P
-    the policies with rows (they take turns). The cap falls at once and rises by at most one level
+    with s the moving average of the engine's cycle (one step start to the next while rows are in
+    flight: the step itself, admission, answers, and any time the engine process waited for a
+    core), q the moving average of a new row's wait from arrival to its first step, R the rows in
+    flight, B the batch size and P the policies with rows (they take turns). The cap falls at once and rises by at most one level
     per ``rise_interval_s``, so a burst is met within a step and recovery does not oscillate. Only
     d3p rows are capped, never below a row's own ``min_nfe`` nor above its ``max_nfe``; fixed-K rows
     keep their K. The clock is injectable so the law is tested without timing.
@@ -120,18 +122,25 @@ class NfeGovernor:
         self.slo_s, self.num_levels, self.max_batch_size = slo_s, num_levels, max_batch_size
         self.headroom, self.smoothing, self.rise_interval_s, self.clock = headroom, smoothing, rise_interval_s, clock
         self.step_s: float | None = None
+        self.queue_s = 0.0
         self.cap = num_levels  # num_levels = uncapped
         self._last_rise = clock()
 
     def observe_step(self, seconds: float) -> None:
+        """One engine cycle's duration."""
         self.step_s = seconds if self.step_s is None else (1 - self.smoothing) * self.step_s + self.smoothing * seconds
+
+    def observe_queue(self, seconds: float) -> None:
+        """The mean wait, arrival to first step, of the rows that took their first step now."""
+        self.queue_s = (1 - self.smoothing) * self.queue_s + self.smoothing * seconds
 
     def target(self, inflight: int, policies: int) -> int:
         """The largest cap whose predicted latency meets the objective (at least 1)."""
         if self.step_s is None or inflight == 0:
             return self.num_levels
         per_level = -(-inflight // self.max_batch_size) * max(policies, 1) * self.step_s
-        return max(1, min(self.num_levels, int(self.headroom * self.slo_s / per_level)))
+        budget = self.headroom * self.slo_s - self.queue_s
+        return max(1, min(self.num_levels, int(budget / per_level + 1e-9)))  # 2.9999… is 3
 
     def update(self, inflight: int, policies: int) -> int:
         target, now = self.target(inflight, policies), self.clock()
@@ -224,6 +233,8 @@ class Scheduler:
                 new = [r for r in batch if r.first_step is None]
                 for r in new:
                     r.first_step = now
+                if new and self.governor is not None:
+                    self.governor.observe_queue(max(0.0, now - sum(r.arrival for r in new) / len(new)))
                 return StepPlan(policy, batch, dropped, new)
         return StepPlan(None, [], dropped)
 
