@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import torch
 
 from d3p.v1 import codec
@@ -79,19 +80,24 @@ def ok_count(http: str) -> float:
 
 def run_h2load(grpc_port: int, http: str, data: Path, connections: int, duration: float) -> dict:
     before = ok_count(http)
-    out = subprocess.run(
-        ["h2load", "-c", str(connections), "-m", "1", "-D", str(int(duration)), "-d", str(data), "-H", "content-type: application/grpc",
-         "-H", "te: trailers", f"http://127.0.0.1:{grpc_port}/d3p.v1.PolicyService/Act"],
-        capture_output=True, text=True, timeout=duration + 60,
-    ).stdout  # fmt: skip
+    with tempfile.NamedTemporaryFile(suffix=".tsv") as log:
+        out = subprocess.run(
+            ["h2load", "-c", str(connections), "-m", "1", "-D", str(int(duration)), "-d", str(data), "-H", "content-type: application/grpc",
+             "-H", "te: trailers", f"--log-file={log.name}", f"http://127.0.0.1:{grpc_port}/d3p.v1.PolicyService/Act"],
+            capture_output=True, text=True, timeout=duration + 60,
+        ).stdout  # fmt: skip
+        # One row per request: start (µs since the epoch), HTTP status, µs until the end of the response.
+        lat_ms = np.array([int(line.split("\t")[2]) / 1000 for line in Path(log.name).read_text().splitlines() if line.strip()])
     ok = ok_count(http) - before
     lat = next((line.split() for line in out.splitlines() if line.strip().startswith("time for request:")), [])
-    # h2load's "time for request" row: min max mean sd (+/- sd); it prints no percentiles.
+    # h2load's "time for request" row: min max mean sd (+/- sd).
     return {
         "ok": ok,
         "rps": ok / duration,
         "latency_mean_ms": _ms(lat[5]) if len(lat) > 5 else None,
         "latency_max_ms": _ms(lat[4]) if len(lat) > 4 else None,
+        "latency_p50_ms": float(np.percentile(lat_ms, 50)) if lat_ms.size else None,
+        "latency_p99_ms": float(np.percentile(lat_ms, 99)) if lat_ms.size else None,
     }
 
 
@@ -183,7 +189,7 @@ def main() -> None:
                 r["engine_cpu_ms_per_request"] = 1000 * (cpu1[1] - cpu0[1]) / max(r["ok"], 1)
                 samples.setdefault(name, []).append(r)
                 print(
-                    f"run {run + 1}: {name:>8}: {r['rps']:7.0f} req/s  (mean latency {r['latency_mean_ms']} ms; CPU per request: "
+                    f"run {run + 1}: {name:>8}: {r['rps']:7.0f} req/s  (latency mean {r['latency_mean_ms']} ms, p99 {r['latency_p99_ms']:.1f} ms; CPU per request: "
                     f"frontend {r['frontend_cpu_ms_per_request']:.3f} ms, engine {r['engine_cpu_ms_per_request']:.3f} ms)",
                     flush=True,
                 )
@@ -207,12 +213,15 @@ def main() -> None:
             "share_of_ceiling_runs": [x / c for x, c in zip(v, ceilings)],
             "latency_mean_ms_median": statistics.median(r["latency_mean_ms"] for r in runs),
             "latency_max_ms_median": statistics.median(r["latency_max_ms"] for r in runs),
+            "latency_p50_ms_median": statistics.median(r["latency_p50_ms"] for r in runs),
+            "latency_p99_ms_median": statistics.median(r["latency_p99_ms"] for r in runs),
             "frontend_cpu_ms_per_request": statistics.median(r["frontend_cpu_ms_per_request"] for r in runs),
             "engine_cpu_ms_per_request": statistics.median(r["engine_cpu_ms_per_request"] for r in runs),
         }
         rows.append(row)
         print(
             f"  {name:>8}: {rps:7.0f} req/s; {row['share_of_ceiling']:.0%} of the ceiling (median of per-run shares; runs {', '.join(f'{x:.0f}' for x in v)}; "
+            f"p99 {row['latency_p99_ms_median']:.1f} ms; "
             f"CPU/request frontend {row['frontend_cpu_ms_per_request']:.3f} ms, engine {row['engine_cpu_ms_per_request']:.3f} ms)"
         )
     ratios = [d["rps"] / f["rps"] for d, f in zip(samples["d3p"], samples["fixed-10"])]

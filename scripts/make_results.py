@@ -344,13 +344,14 @@ def main() -> None:
                 else ""
             ),
             "",
-            "| mode | req/s | share of the ceiling | runs | mean latency (ms) | frontend CPU / request (ms) | engine CPU / request (ms) |",
-            "|---|---|---|---|---|---|---|",
+            "| mode | req/s | share of the ceiling | runs | mean latency (ms) | p99 latency (ms) | frontend CPU / request (ms) | engine CPU / request (ms) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in h2["rows"]:
+            p99 = r.get("latency_p99_ms_median")
             out.append(
                 f"| {r['mode']} | {r['rps_median']:.0f} | {r['share_of_ceiling']:.0%} | {', '.join(f'{x:.0f}' for x in r['rps_runs'])} "
-                f"| {r['latency_mean_ms_median']:.1f} | {r['frontend_cpu_ms_per_request']:.3f} | {r['engine_cpu_ms_per_request']:.3f} |"
+                f"| {r['latency_mean_ms_median']:.1f} | {'—' if p99 is None else f'{p99:.1f}'} | {r['frontend_cpu_ms_per_request']:.3f} | {r['engine_cpu_ms_per_request']:.3f} |"
             )
         ratios = h2.get("d3p_over_fixed_runs") or []
         if ratios:
