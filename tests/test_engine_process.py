@@ -222,7 +222,8 @@ def test_sigterm_drains_every_process_with_nothing_lost(tiny_checkpoint: Path, f
 
         results = asyncio.run(scenario())
         kinds = {type(r).__name__ for r in results}
-        assert "ActResult" in kinds and kinds <= {"ActResult", "Unavailable"}, kinds  # answered, or refused while draining
+        others = sorted({f"{type(r).__name__}: {r}" for r in results if type(r).__name__ not in ("ActResult", "Unavailable")})
+        assert "ActResult" in kinds and kinds <= {"ActResult", "Unavailable"}, others  # answered, or refused while draining
         assert proc.wait(timeout=30) == 0
         for pid in [engine_pid, *frontend_pids]:
             with pytest.raises(ProcessLookupError):

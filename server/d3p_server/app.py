@@ -90,7 +90,10 @@ class Server:
         await self.engine.aclose()
         await asyncio.sleep(0.05)  # let answered calls flush to their sockets
         self.http_server.should_exit = True
-        await self.grpc_server.stop(grace=1.0)
+        # Calls gRPC has taken in but whose handler has not run yet are refused (UNAVAILABLE) once
+        # it runs; on a loaded machine that can take longer than a second, and a call still open
+        # when the grace ends is CANCELLED. stop() returns as soon as the last one is answered.
+        await self.grpc_server.stop(grace=5.0)
         if self._http_task is not None:
             await self._http_task
         self._stopped.set()

@@ -111,7 +111,18 @@ def _add_rl(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["d3p", "dppo"], default="d3p")
     p.add_argument("--iterations", type=int, default=None, help="total iterations (default: the preset's)")
     p.add_argument("--n-envs", type=int, default=None, help="parallel environments (default 16)")
-    p.add_argument("--env-workers", type=int, default=None, help="environment processes (default 2)")
+    p.add_argument("--env-workers", type=int, default=None, help="environment workers (default 2)")
+    p.add_argument(
+        "--env-backend",
+        choices=["processes", "ray"],
+        default=None,
+        help="where the environment workers run: processes on this machine (default), or Ray actors (a local Ray unless --ray-address)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="a running Ray cluster (ray start --head) for the environment workers; implies --env-backend ray",
+    )
     p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     p.add_argument("--horizon", type=int, default=None, help="episode length in env steps (default: the task's)")
     p.add_argument(
@@ -365,7 +376,10 @@ def _run(argv: list[str]) -> int:
 
         cfg = rl_config_from_args(args)
         read_manifest(args.checkpoint)  # a missing or foreign checkpoint fails here, not after the envs start
-        result = Trainer(cfg, args.checkpoint, args.out, command=command).run()
+        backend = args.env_backend or ("ray" if args.ray_address else "processes")
+        if backend == "processes" and args.ray_address:
+            raise UsageError("--ray-address needs --env-backend ray (or leave --env-backend out)")
+        result = Trainer(cfg, args.checkpoint, args.out, command=command, env_backend=backend, ray_address=args.ray_address).run()
         print(json.dumps(result))
         print(f"wrote {args.out} (log: {args.out / 'log.csv'})")
     elif args.command == "trace":

@@ -35,10 +35,12 @@ from ..provenance import provenance
 from .config import RESUMABLE_FIELDS, RLConfig, clip_coefficient
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, gaussian_entropy, normalize
+from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, transition_log_prob
-from .vecenv import VecEnv
+from .vecenv import EnvWorkerLost, VecEnv
 
 STATE = "train_state.pt"
+MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
@@ -86,7 +88,22 @@ def epochs_for(stage: int, cfg: RLConfig) -> int:
 
 
 class Trainer:
-    def __init__(self, cfg: RLConfig, base_checkpoint: str | Path, out: str | Path, command: list[str] | None = None):
+    def __init__(
+        self,
+        cfg: RLConfig,
+        base_checkpoint: str | Path,
+        out: str | Path,
+        command: list[str] | None = None,
+        env_backend: str = "processes",
+        ray_address: str | None = None,
+    ):
+        """``env_backend``: "processes" (multiprocessing workers on this machine) or "ray" (Ray
+        actors: a local Ray, or the cluster at ``ray_address``). Where rollouts run is not part of
+        the run's configuration: a run may resume on either."""
+        if env_backend not in ("processes", "ray"):
+            raise ValueError(f"env_backend must be 'processes' or 'ray', got {env_backend!r}")
+        self.env_backend, self.ray_address = env_backend, ray_address
+        self.rollouts_redone = 0
         self.cfg, self.out = cfg, Path(out)
         self.base_checkpoint = Path(base_checkpoint)
         self.command = command
@@ -221,7 +238,7 @@ class Trainer:
         tb = _tensorboard(self.out / "tb")
         log_path = self.out / "log.csv"
         new_log = not resumed or not log_path.exists()  # no saved state: the run starts over, so does its log
-        with VecEnv(cfg.task, cfg.n_envs, cfg.env_workers) as vec, open(log_path, "w" if new_log else "a", newline="") as f:
+        with self._envs() as vec, open(log_path, "w" if new_log else "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
             if new_log:
                 writer.writeheader()
@@ -256,16 +273,39 @@ class Trainer:
             "stage": self.stage.stage,
             "switches": self.stage.switches,
             "wall_s": self.wall_s,
+            "rollouts_redone": self.rollouts_redone,
         }
 
-    def iteration_step(self, vec: VecEnv) -> dict[str, Any]:
+    def _envs(self) -> VecEnv | RayVecEnv:
+        cfg = self.cfg
+        if self.env_backend == "ray":
+            return RayVecEnv(cfg.task, cfg.n_envs, cfg.env_workers, address=self.ray_address)
+        return VecEnv(cfg.task, cfg.n_envs, cfg.env_workers)
+
+    def _collect(self, vec: VecEnv | RayVecEnv, adaptive: bool) -> Rollout:
+        """This iteration's rollout. If an environment worker dies, the workers are replaced and
+        the rollout is redone from its first episode with the same seeds and noise (nothing of the
+        broken one is used), up to ``MAX_REDOS`` times."""
+        cfg, it = self.cfg, self.iteration
+        for attempt in range(MAX_REDOS + 1):
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
+            try:
+                return collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
+            except EnvWorkerLost as e:
+                if attempt == MAX_REDOS:
+                    raise
+                self.rollouts_redone += 1
+                tqdm.write(f"iteration {it}: {e}; replacing the environment workers and redoing the rollout")
+                vec.restart()
+        raise AssertionError("unreachable")
+
+    def iteration_step(self, vec: VecEnv | RayVecEnv) -> dict[str, Any]:
         cfg = self.cfg
         it = self.iteration
         stage = self.stage.stage
         adaptive = stage >= 2
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
         self.policy.model.eval()
-        ro = collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
+        ro = self._collect(vec, adaptive)
         t1 = time.time()
         epochs = epochs_for(stage, cfg)
         stats = self.update(ro, stage, epochs, np.random.default_rng(cfg.seed * 7_919 + it))

@@ -55,60 +55,86 @@ def _worker(conn: Connection, task: str, count: int) -> None:
             conn.send(("error", traceback.format_exc()))
 
 
+class EnvWorkerLost(RuntimeError):
+    """An environment worker died mid-rollout: the episodes it held are gone, so the rollout must be
+    redone (the trainer calls ``restart`` and collects the iteration again)."""
+
+
 class VecEnv:
-    """``n_envs`` environments of one task spread over ``workers`` processes."""
+    """``n_envs`` environments of one task spread over ``workers`` processes (``ray_envs.RayVecEnv``
+    is the same over Ray actors)."""
 
     def __init__(self, task: str, n_envs: int, workers: int):
         if not 1 <= workers <= n_envs:
             raise ValueError(f"need 1 <= workers <= n_envs, got workers={workers}, n_envs={n_envs}")
-        self.task, self.n_envs = task, n_envs
-        ctx = mp.get_context("spawn")
+        self.task, self.n_envs, self.workers = task, n_envs, workers
         sizes = [n_envs // workers + (1 if i < n_envs % workers else 0) for i in range(workers)]
         self._slices: list[slice] = []
+        start = 0
+        for size in sizes:
+            self._slices.append(slice(start, start + size))
+            start += size
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
-        start = 0
-        for i, size in enumerate(sizes):
+        self.restart()
+
+    def restart(self) -> None:
+        """Replace every worker process with a fresh one (after ``EnvWorkerLost``; episodes start over)."""
+        for p in self._procs:
+            if p.is_alive():
+                p.kill()
+            p.join(timeout=10)
+        ctx = mp.get_context("spawn")
+        self._conns, self._procs = [], []
+        for i, s in enumerate(self._slices):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(child, task, size), name=f"d3p-env-{i}", daemon=True)
+            p = ctx.Process(target=_worker, args=(child, self.task, s.stop - s.start), name=f"d3p-env-{i}", daemon=True)
             p.start()
             child.close()
             self._conns.append(parent)
             self._procs.append(p)
-            self._slices.append(slice(start, start + size))
-            start += size
-        for i in range(workers):
+        for i in range(len(self._slices)):
             self._answer(i)
+
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
 
     def _answer(self, i: int) -> Any:
         try:
             status, value = self._conns[i].recv()
-        except EOFError:
-            raise RuntimeError(f"environment worker {i} died (exit code {self._procs[i].exitcode})") from None
+        except (EOFError, ConnectionResetError):
+            self._procs[i].join(timeout=1)
+            raise EnvWorkerLost(f"environment worker {i} died (exit code {self._procs[i].exitcode})") from None
         if status != "ok":
             raise RuntimeError(f"environment worker {i} failed:\n{value}")
         return value
 
     def reset(self, seeds: np.ndarray) -> np.ndarray:
         """Start an episode in every env; ``seeds`` (n_envs,) fix the initial states. → obs (n_envs, obs_dim)."""
-        for c, s in zip(self._conns, self._slices):
-            c.send(("reset", [int(x) for x in seeds[s]]))
+        for i, (c, s) in enumerate(zip(self._conns, self._slices)):
+            self._send(i, c, ("reset", [int(x) for x in seeds[s]]))
         return np.concatenate([self._answer(i) for i in range(len(self._conns))])
 
     def step(self, chunks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Execute one chunk (n_envs, Ta, Da) in every env. → (obs, reward summed over the chunk,
         whether the task was in success at any step of the chunk), each with n_envs rows."""
-        for c, s in zip(self._conns, self._slices):
-            c.send(("step", np.asarray(chunks[s], dtype=np.float64)))
+        for i, (c, s) in enumerate(zip(self._conns, self._slices)):
+            self._send(i, c, ("step", np.asarray(chunks[s], dtype=np.float64)))
         parts = [self._answer(i) for i in range(len(self._conns))]
         return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts]))
+
+    def _send(self, i: int, conn: Connection, msg: tuple) -> None:
+        try:
+            conn.send(msg)
+        except (BrokenPipeError, ConnectionResetError):
+            raise EnvWorkerLost(f"environment worker {i} died (exit code {self._procs[i].exitcode})") from None
 
     def close(self) -> None:
         for i, c in enumerate(self._conns):
             try:
                 c.send(("close", None))
                 self._answer(i)
-            except (OSError, RuntimeError, BrokenPipeError):
+            except (OSError, RuntimeError):  # EnvWorkerLost included: it is gone already
                 pass
         for p in self._procs:
             p.join(timeout=10)
