@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install test lint typecheck unit serve bench proto clean
 
-PACKAGES := proto policy client server training loadtest
+PACKAGES := proto policy sim client server training loadtest
 
 $(STAMP): $(foreach p,$(PACKAGES),$(p)/pyproject.toml) requirements-dev.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,7 +22,7 @@ lint: $(STAMP)  ## ruff over the whole tree
 	$(BIN)/ruff format --check .
 
 typecheck: $(STAMP)  ## mypy over the math, server and client packages
-	$(BIN)/mypy policy/d3p_policy server/d3p_server client/d3p_client
+	$(BIN)/mypy policy/d3p_policy sim/d3p_sim server/d3p_server client/d3p_client
 
 unit: $(STAMP)  ## the test suite
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def env_steps_per_s(task: str, steps: int) -> float:
-    from d3p_training.envs import TaskEnv
+    from d3p_sim import TaskEnv
 
     env = TaskEnv(task)
     env.reset(seed=0)

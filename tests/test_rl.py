@@ -289,7 +289,7 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     try:
         deadline = time.time() + 180
         while time.time() < deadline:
-            if (out / "train_state.pt").exists() and read_manifest(out)["provenance"]["iterations"] >= 3:
+            if (out / "resume.json").exists() and read_manifest(out)["provenance"]["iterations"] >= 3:
                 break
             time.sleep(0.2)
         else:
@@ -297,9 +297,9 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    # Resume reads train_state.pt, written just after the checkpoint: a kill between the two
+    # Resume reads the resume state, written just after the checkpoint: a kill between the two
     # leaves the manifest one save ahead, so the resume point is the state's iteration.
-    saved = int(torch.load(out / "train_state.pt", map_location="cpu", weights_only=True)["iteration"])
+    saved = int(json.loads((out / "resume.json").read_text())["state"]["iteration"])
     done = subprocess.run(_rl_args(base, out, saved + 2), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"resuming from iteration {saved}" in done.stdout
@@ -334,3 +334,64 @@ def test_d3p_trainer_starts_the_adaptor_at_c_steps(tmp_path: Path) -> None:
         assert torch.all(chain.nfe == 10)  # deterministic strides: all N levels, whatever the mean in [1, 2)
     dppo = Trainer(preset("lift", mode="dppo"), base, tmp_path / "dppo")
     assert dppo.policy.adaptor is None and dppo.adaptor_critic is None
+
+
+def test_resume_state_round_trips_an_optimiser_and_refuses_a_mixed_save(tmp_path: Path) -> None:
+    from d3p_training.resume import REST, TENSORS, load_state, save_state
+
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    net(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    gen = torch.Generator().manual_seed(5)
+    state = {
+        "model": net.state_dict(),
+        "opt": opt.state_dict(),
+        "gen": gen.get_state(),
+        "stage": {"stage": 2, "switches": []},
+        "x": [1.5, None],
+    }
+    save_state(tmp_path, state)
+    back = load_state(tmp_path)
+    assert back is not None and back["stage"] == {"stage": 2, "switches": []} and back["x"] == [1.5, None]
+    torch.testing.assert_close(back["model"]["weight"], net.weight.detach())
+    opt2 = torch.optim.AdamW(torch.nn.Linear(3, 2).parameters(), lr=1e-3)
+    opt2.load_state_dict(back["opt"])  # per-parameter state under int keys, as torch wants it
+    torch.testing.assert_close(opt2.state_dict()["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"])
+    assert torch.equal(torch.Generator().set_state(back["gen"]).get_state(), gen.get_state())
+    assert not list(tmp_path.glob("*.tmp"))
+    # A save interrupted between its two files: the pair is refused, never mixed.
+    first = (tmp_path / REST).read_text()
+    save_state(tmp_path, state)
+    (tmp_path / REST).write_text(first)
+    with pytest.raises(ValueError, match="different saves"):
+        load_state(tmp_path)
+    (tmp_path / TENSORS).unlink()
+    with pytest.raises(ValueError, match="incomplete"):
+        load_state(tmp_path)
+    assert load_state(tmp_path / "none") is None
+
+
+@pytest.mark.slow
+def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path) -> None:
+    """Only what git keeps (no tb/, nothing else of the machine that trained) moves to a new
+    place, and the run continues there from its last save, every iteration logged once."""
+    import shutil
+
+    from d3p_training.rl.trainer import Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", iterations=2, n_envs=2, env_workers=2, horizon=8, critic_warmup_iterations=1, zeta1=-1.0,
+                 batch_size=64, adaptor_batch_size=64, threads=1, save_every=1)  # fmt: skip
+    first = tmp_path / "machine-a"
+    Trainer(cfg, base, first).run()
+    clone = tmp_path / "clone"
+    clone.mkdir()
+    for f in first.iterdir():
+        if f.is_file():
+            shutil.copy(f, clone / f.name)
+    assert (clone / "resume.safetensors").stat().st_size < 20e6
+    result = Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 3}), base, clone).run()
+    assert result["resumed"] and result["iterations"] == 3 and result["stage"] == 2
+    iters = [int(r.split(",")[0]) for r in (clone / "log.csv").read_text().splitlines()[1:]]
+    assert iters == [0, 1, 2]

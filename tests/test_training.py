@@ -16,11 +16,11 @@ import pytest
 from conftest import wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
+from d3p_sim import OBS_KEYS, TASKS, TaskEnv
 from d3p_training.bc import BCConfig, train_bc
 from d3p_training.cli import main as cli_main
 from d3p_training.collect import rollout_expert
 from d3p_training.data import DatasetError, read_dataset, write_dataset
-from d3p_training.envs import OBS_KEYS, TASKS, TaskEnv
 from d3p_training.evaluate import EvalConfig, evaluate
 from d3p_training.experts import ExpertConfig
 
@@ -193,7 +193,7 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
-            if (out / "train_state.pt").exists() and read_manifest(out)["provenance"]["iterations"] >= 200:
+            if (out / "resume.json").exists() and read_manifest(out)["provenance"]["iterations"] >= 200:
                 break
             time.sleep(0.2)
         else:
@@ -211,3 +211,27 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
     iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
     assert iters == sorted(set(iters)) and iters[-1] == saved + 30  # no row from the lost stretch survives
     assert read_manifest(out)["provenance"]["iterations"] == saved + 30
+
+
+def test_training_and_the_tasks_do_not_depend_on_the_client() -> None:
+    """The dependency rule of docs/design.md: every module of d3p_training, and d3p_sim, imports
+    without loading d3p_client (or grpc); d3p_sim also loads no torch."""
+    import pkgutil
+    import subprocess
+    import sys
+
+    import d3p_training
+
+    modules = [m.name for m in pkgutil.walk_packages(d3p_training.__path__, "d3p_training.")]
+    code = (
+        "import importlib, sys\n"
+        "import d3p_sim\n"
+        "assert not [m for m in sys.modules if m.split('.')[0] in ('torch', 'd3p_client', 'grpc')], 'd3p_sim'\n"
+        f"for m in {modules!r}:\n"
+        "    importlib.import_module(m)\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('d3p_client', 'grpc'))\n"
+        "assert not bad, bad[:5]\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "d3p_training.rl.trainer" in modules and "d3p_training.rl.ray_envs" in modules  # the walk reached the subpackage

@@ -192,13 +192,12 @@ class ControlLoop:
 
 
 class RobosuiteRobot:
-    """A simulated robot: a ``d3p_client.sim.TaskEnv`` behind the ``Robot`` protocol."""
+    """A simulated robot: a ``d3p_sim.TaskEnv`` behind the ``Robot`` protocol (``d3p-client[sim]``)."""
 
     def __init__(self, task: str, seed: int | None = None):
-        from .sim import OBS_KEYS, TaskEnv
+        from d3p_sim import TaskEnv
 
         self.env = TaskEnv(task)
-        self.keys = OBS_KEYS
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -207,8 +206,9 @@ class RobosuiteRobot:
         self.first_success: int | None = None
 
     def observe(self) -> dict[str, np.ndarray]:
-        raw = self.env.obs_dict
-        return {k: np.asarray(raw["object-state" if k == "object" else k], dtype=np.float32) for k in self.keys}
+        from d3p_sim import observation
+
+        return observation(self.env.obs_dict)
 
     def apply(self, action: np.ndarray) -> None:
         _, reward, success = self.env.step(action)

@@ -1,9 +1,10 @@
 """Behaviour cloning of the base diffusion policy from demonstrations.
 
 DDPM loss, AdamW with a cosine-decayed learning rate, EMA weights (the EMA copy is what the
-checkpoint ships). Resumable: ``<out>/train_state.pt`` holds model, EMA, optimiser, scheduler, step
-and RNG states and is rewritten atomically every ``checkpoint_every`` iterations together with the
-policy checkpoint; rerunning the same command continues from it.
+checkpoint ships). Resumable: ``<out>/resume.safetensors`` + ``resume.json`` (``d3p_training.resume``)
+hold model, EMA, optimiser, step and RNG states, rewritten every ``checkpoint_every`` iterations
+together with the policy checkpoint; rerunning the same command continues from them, also in a
+fresh clone when they are committed.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import copy
 import csv
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,10 +22,11 @@ from tqdm import tqdm
 
 from d3p_policy import DiffusionPolicy, NetworkConfig, NoiseSchedule, Normalizer, PolicySpec, save_checkpoint
 from d3p_policy.losses import ddpm_loss
+from d3p_sim import OBS_KEYS, get_task
 
 from .data import make_chunks, read_dataset
-from .envs import OBS_KEYS, get_task
 from .provenance import provenance
+from .resume import load_state, save_state, truncate_log
 
 
 @dataclass
@@ -33,7 +34,7 @@ class BCConfig:
     """Every knob of a behaviour-cloning run."""
 
     dataset: Path  # robomimic-layout HDF5 file
-    out: Path  # checkpoint directory (also holds train_state.pt and log.csv)
+    out: Path  # checkpoint directory (also holds the resume state and log.csv)
     task: str  # lift | can | square
     iterations: int = 60_000  # gradient steps
     batch_size: int = 256
@@ -65,12 +66,6 @@ def _lr_at(cfg: BCConfig, step: int) -> float:
     return float(cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + np.cos(np.pi * frac)))
 
 
-def _save_state(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def train_bc(cfg: BCConfig) -> dict:
     """Train (or resume) a BC policy; returns a summary dict."""
     torch.set_num_threads(cfg.threads)
@@ -94,19 +89,18 @@ def train_bc(cfg: BCConfig) -> dict:
     torch.manual_seed(cfg.seed)
     step, elapsed = 0, 0.0
     cfg.out.mkdir(parents=True, exist_ok=True)
-    state_path = cfg.out / "train_state.pt"
-    if state_path.exists():
-        state = torch.load(state_path, weights_only=True)
+    state = load_state(cfg.out)
+    if state is not None:
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["generator"])
         step, elapsed = int(state["step"]), float(state["elapsed"])
-        print(f"resuming from iteration {step} ({state_path})", flush=True)
+        print(f"resuming from iteration {step} ({cfg.out / 'resume.json'})", flush=True)
     log_path = cfg.out / "log.csv"
     new_log = not log_path.exists() or step == 0
     if not new_log:
-        _truncate_log(log_path, step)  # drop rows logged after the state we resume from
+        truncate_log(log_path, step + 1)  # rows are logged at completed steps: keep those up to the state's
     log_f = open(log_path, "w" if new_log else "a", newline="")
     log = csv.writer(log_f)
     if new_log:
@@ -119,8 +113,8 @@ def train_bc(cfg: BCConfig) -> dict:
         prov.update({"stage": "bc", "iterations": step, "final": final, "config": _jsonable(asdict(cfg))})
         prov["dataset"] = {"path": str(cfg.dataset), "episodes": len(episodes), "samples": int(obs_np.shape[0])}
         save_checkpoint(policy_ema, cfg.out, provenance=prov)
-        _save_state(
-            state_path,
+        save_state(
+            cfg.out,
             {
                 "model": model.state_dict(),
                 "ema": ema.state_dict(),
@@ -170,12 +164,6 @@ def train_bc(cfg: BCConfig) -> dict:
         bar.close()
         log_f.close()
     return {"iterations": step, "loss": running, "wall_time_s": round(elapsed, 1), "out": str(cfg.out)}
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    lines = path.read_text().splitlines()
-    kept = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0].isdigit() and int(ln.split(",")[0]) <= step]
-    path.write_text("\n".join(kept) + "\n")
 
 
 def _jsonable(d: dict) -> dict:

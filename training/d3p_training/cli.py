@@ -17,7 +17,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from .envs import TASKS
+from d3p_sim import TASKS
 
 
 class UsageError(Exception):

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from d3p_sim import OBS_KEYS, TaskEnv, get_task
+
 from .data import Episode, write_dataset
-from .envs import OBS_KEYS, TaskEnv, get_task
 from .experts import ExpertConfig, make_expert
 
 _ENV: TaskEnv | None = None

@@ -20,8 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from d3p_policy import DiffusionPolicy, load_checkpoint, parse_sampler, read_manifest
-
-from .envs import TaskEnv
+from d3p_sim import TaskEnv
 
 EVAL_SEED_BASE = 100_000  # far from the demonstration seeds, so evaluation states are unseen
 

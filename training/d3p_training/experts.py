@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envs import TaskEnv
+from d3p_sim import TaskEnv
 
 # Panda under OSC_POSE: an action of 1 asks for a 5 cm / 0.5 rad offset of the goal.
 _POS_GAIN = 12.0  # action per metre of position error

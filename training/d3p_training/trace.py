@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .envs import TaskEnv
+from d3p_sim import TaskEnv
 
 PHASES = ("approach", "grasp", "lift", "place")
 # Distance from the eef to the object's reference point below which the gripper is "at" it (the

@@ -27,7 +27,7 @@ class _EnvWorker:
     """One actor: ``count`` envs of one task. (Wrapped with ``ray.remote`` when first used.)"""
 
     def __init__(self, task: str, count: int):
-        from d3p_client.sim import TaskEnv
+        from d3p_sim import TaskEnv
 
         self.envs = [TaskEnv(task) for _ in range(count)]
 

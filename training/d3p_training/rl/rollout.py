@@ -255,6 +255,6 @@ def _flatten(per_step: list[tuple[int, list[dict[str, torch.Tensor]]]], nfe: tor
 
 
 def _task_horizon(task: str) -> int:
-    from d3p_client.sim import get_task
+    from d3p_sim import get_task
 
     return get_task(task).horizon

@@ -9,15 +9,17 @@
 
 Every iteration appends a row to ``log.csv`` (and TensorBoard under ``tb/``); every
 ``save_every`` iterations the policy is written as a checkpoint the server and ``evaluate`` load,
-and ``train_state.pt`` (critics, optimisers, scaler, stage) is replaced atomically, so a killed run
-resumes from its last checkpoint when the same command runs again.
+and the resume state (``resume.safetensors`` + ``resume.json``: networks, critics, optimisers, reward
+scaler, stage, iteration) is replaced with it, so a killed run resumes from its last checkpoint when
+the same command runs again, on this machine or from a fresh clone where it is committed. The
+random streams need no state of their own: each iteration seeds its rollout noise and minibatch
+order from the run's seed and the iteration number.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +34,7 @@ from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
 from ..provenance import provenance
+from ..resume import load_state, save_state, truncate_log
 from .config import RESUMABLE_FIELDS, RLConfig, clip_coefficient
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, gaussian_entropy, normalize
@@ -39,7 +42,6 @@ from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, transition_log_prob
 from .vecenv import EnvWorkerLost, VecEnv
 
-STATE = "train_state.pt"
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
 LOG_FIELDS = [
@@ -159,10 +161,10 @@ class Trainer:
         }
 
     def _resume(self) -> bool:
-        path = self.out / STATE
-        if not path.exists():
+        s = load_state(self.out)
+        if s is None:
             return False
-        s = torch.load(path, map_location="cpu", weights_only=True)
+        path = self.out / "resume.json"
         saved = RLConfig.from_dict(s["config"]).to_dict()
         mine = self.cfg.to_dict()
         changed = sorted(k for k in mine if k not in RESUMABLE_FIELDS and mine[k] != saved[k])
@@ -181,7 +183,7 @@ class Trainer:
         if self.adaptor_opt is not None:
             self.adaptor_opt.load_state_dict(s["adaptor_opt"])
         self.scaler.load_state_dict(s["scaler"])
-        _truncate_log(self.out / "log.csv", self.iteration)
+        truncate_log(self.out / "log.csv", self.iteration)
         return True
 
     def _provenance(self, stage: str, note: str) -> dict[str, Any]:
@@ -206,9 +208,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         prov = self._provenance("d3p" if self.cfg.mode == "d3p" else "dppo", self._note())
         save_checkpoint(self.policy, self.out, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
-        tmp = self.out / (STATE + ".tmp")
-        torch.save(self._state(), tmp)
-        os.replace(tmp, self.out / STATE)
+        save_state(self.out, self._state())
 
     def save_stage1(self) -> None:
         """Keep the policy at the end of stage 1 in ``out/stage1``: DPPO with the fixed grid for the
@@ -487,20 +487,6 @@ def _tensorboard(path: Path) -> Any:
     except ImportError:  # tensorboard is a dependency of d3p-training; stay usable without it
         return None
     return SummaryWriter(str(path))
-
-
-def _truncate_log(path: Path, iteration: int) -> None:
-    """Drop log rows of iterations after the resumed checkpoint (they will run again)."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        w.writeheader()
-        for r in rows:
-            if int(r["iteration"]) < iteration:
-                w.writerow({k: r.get(k, "") for k in LOG_FIELDS})
 
 
 def _manifest_provenance(checkpoint: Path) -> dict[str, Any]:

@@ -16,7 +16,7 @@ import numpy as np
 
 
 def _worker(conn: Connection, task: str, count: int) -> None:
-    from d3p_client.sim import TaskEnv
+    from d3p_sim import TaskEnv
 
     try:
         envs = [TaskEnv(task) for _ in range(count)]

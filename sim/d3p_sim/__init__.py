@@ -1,6 +1,7 @@
 """One environment factory for the robosuite tasks D3P is trained, evaluated and served on.
 
-Needs the ``sim`` extra (``pip install d3p-client[sim]``: robosuite and mujoco, no torch).
+Training (``d3p_training``) and a simulated robot driven through the server (``d3p-client[sim]``)
+both use it, so they run the very same environment. It needs robosuite and mujoco, not torch.
 
 Every task runs a Panda arm under robosuite 1.5's default OSC_POSE delta controller at 20 Hz with a
 sparse reward: 1 on every step the task is in its success state, 0 otherwise. Episodes always run
@@ -71,9 +72,14 @@ def _quiet_robosuite() -> Any:
     return robosuite
 
 
+def observation(obs: dict[str, np.ndarray], keys: tuple[str, ...] = OBS_KEYS) -> dict[str, np.ndarray]:
+    """The policy's observation from robosuite's dict: each key as float32 (robomimic's names)."""
+    return {k: np.asarray(obs[_ROBOSUITE_KEY.get(k, k)], dtype=np.float32) for k in keys}
+
+
 def flatten_obs(obs: dict[str, np.ndarray], keys: tuple[str, ...] = OBS_KEYS) -> np.ndarray:
     """Concatenate robosuite's observation dict in robomimic order. Returns (obs_dim,) float32."""
-    return np.concatenate([np.asarray(obs[_ROBOSUITE_KEY.get(k, k)], dtype=np.float32).ravel() for k in keys])
+    return np.concatenate([v.ravel() for v in observation(obs, keys).values()])
 
 
 class TaskEnv:

@@ -1,0 +1,100 @@
+"""Resume state for long runs, small enough to commit with the checkpoint: safetensors + JSON.
+
+    save_state(out, state)      # out/resume.safetensors (every tensor) + out/resume.json (the rest)
+    state = load_state(out)     # the same nested structure back, or None if there is none
+
+``state`` is nested dicts and lists of tensors and JSON values, e.g. a module's and an optimiser's
+``state_dict()``. Tensors go to the safetensors file under their path in the structure, so nothing
+is pickled and a fresh clone of the repository can resume a run. The two files are written to
+temporary names first and carry the same random generation id, so a save interrupted between the
+two renames is detected and refused instead of being mixed.
+
+Also ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC
+both use it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+TENSORS = "resume.safetensors"
+REST = "resume.json"
+
+
+def _split(value: Any, path: str, tensors: dict[str, torch.Tensor]) -> Any:
+    if isinstance(value, torch.Tensor):
+        tensors[path] = value.detach().cpu().contiguous()
+        return {"__tensor__": path}
+    if isinstance(value, dict):
+        if all(isinstance(k, str) for k in value):
+            return {k: _split(v, f"{path}/{k}", tensors) for k, v in value.items()}
+        if all(isinstance(k, int) for k in value):  # an optimiser's per-parameter state
+            return {"__int_keys__": {str(k): _split(v, f"{path}/{k}", tensors) for k, v in value.items()}}
+        raise TypeError(f"{path}: dict keys must be all str or all int")
+    if isinstance(value, list | tuple):
+        return [_split(v, f"{path}/{i}", tensors) for i, v in enumerate(value)]
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    raise TypeError(f"{path}: cannot store a {type(value).__name__} in the resume state")
+
+
+def _join(value: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    if isinstance(value, dict):
+        if "__tensor__" in value:
+            return tensors[value["__tensor__"]]
+        if "__int_keys__" in value:
+            return {int(k): _join(v, tensors) for k, v in value["__int_keys__"].items()}
+        return {k: _join(v, tensors) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_join(v, tensors) for v in value]
+    return value
+
+
+def save_state(directory: Path, state: dict[str, Any]) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors: dict[str, torch.Tensor] = {}
+    rest = _split(state, "", tensors)
+    generation = secrets.token_hex(8)
+    tmp_t, tmp_r = directory / (TENSORS + ".tmp"), directory / (REST + ".tmp")
+    save_file(tensors, str(tmp_t), metadata={"generation": generation})
+    tmp_r.write_text(json.dumps({"generation": generation, "state": rest}, indent=1) + "\n")
+    os.replace(tmp_t, directory / TENSORS)
+    os.replace(tmp_r, directory / REST)
+
+
+def load_state(directory: Path) -> dict[str, Any] | None:
+    t, r = directory / TENSORS, directory / REST
+    if not r.exists() and not t.exists():
+        return None
+    if not (r.exists() and t.exists()):
+        raise ValueError(f"{directory}: one of {TENSORS} and {REST} is missing; the resume state is incomplete")
+    doc = json.loads(r.read_text())
+    from safetensors import safe_open
+
+    with safe_open(str(t), framework="pt") as f:
+        generation = (f.metadata() or {}).get("generation")
+    if generation != doc.get("generation"):
+        raise ValueError(f"{directory}: {TENSORS} and {REST} come from different saves (interrupted); resume from an earlier copy")
+    return _join(doc["state"], load_file(str(t)))
+
+
+def state_size_bytes(directory: Path) -> int:
+    return sum((directory / n).stat().st_size for n in (TENSORS, REST) if (directory / n).exists())
+
+
+def truncate_log(path: Path, below: int) -> None:
+    """Keep the header and the data rows whose first column (an iteration or step number) is below
+    ``below``: the rows the resumed state has seen. Rows logged after it are dropped, so every
+    iteration appears in the log once."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = lines[:1] + [ln for ln in lines[1:] if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) < below]
+    path.write_text("".join(kept))
