@@ -29,7 +29,7 @@ from d3p_training.rl.ppo import (
     gae,
 )
 from d3p_training.rl.rollout import Transitions, chain_log_prob, sample_chains
-from d3p_training.rl.trainer import StageState, epochs_for, next_stage
+from d3p_training.rl.trainer import LOG_FIELDS, StageState, epochs_for, next_stage
 
 # --- GAE ---------------------------------------------------------------------------------------
 
@@ -385,6 +385,12 @@ def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path)
                  batch_size=64, adaptor_batch_size=64, threads=1, save_every=1)  # fmt: skip
     first = tmp_path / "machine-a"
     Trainer(cfg, base, first).run()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set(EventAccumulator(str(first / "tb")).Reload().Tags()["scalars"])
+    assert {"losses/policy_loss", "losses/value_loss", "losses/explained_variance", "charts/episodic_return", "charts/SPS"} <= tags
+    ev = [float(r.split(",")[LOG_FIELDS.index("explained_variance")]) for r in (first / "log.csv").read_text().splitlines()[1:]]
+    assert len(ev) == 2 and all(x <= 1.0 for x in ev)
     clone = tmp_path / "clone"
     clone.mkdir()
     for f in first.iterdir():

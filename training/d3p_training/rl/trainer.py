@@ -46,10 +46,22 @@ MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, 
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
-    "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "approx_kl", "clipfrac", "ratio",
+    "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "explained_variance", "approx_kl", "clipfrac", "ratio",
     "adaptor_pg_loss", "adaptor_v_loss", "adaptor_kl", "adaptor_clipfrac", "adaptor_entropy", "adaptor_reward_mean", "env_adv_abs_mean",
     "transitions", "env_steps", "rollout_s", "update_s", "wall_s",
 ]  # fmt: skip
+# TensorBoard tags as CleanRL names them: losses/… for the optimisation, charts/… for the run.
+TB_TAGS = {
+    "pg_loss": "losses/policy_loss", "v_loss": "losses/value_loss", "explained_variance": "losses/explained_variance",
+    "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac", "ratio": "losses/ratio",
+    "adaptor_pg_loss": "losses/adaptor_policy_loss", "adaptor_v_loss": "losses/adaptor_value_loss", "adaptor_kl": "losses/adaptor_approx_kl",
+    "adaptor_clipfrac": "losses/adaptor_clipfrac", "adaptor_entropy": "losses/adaptor_entropy",
+    "return_mean": "charts/episodic_return", "success_rate": "charts/success_rate", "nfe_mean": "charts/nfe",
+}  # fmt: skip
+
+
+def tb_tag(key: str) -> str:
+    return TB_TAGS.get(key, f"charts/{key}")
 
 
 @dataclass
@@ -253,7 +265,9 @@ class Trainer:
                 if tb is not None:
                     for k, v in row.items():
                         if k != "iteration" and v != "" and v is not None:
-                            tb.add_scalar(f"{cfg.mode}/{k}", float(v), row["iteration"])
+                            tb.add_scalar(tb_tag(k), float(v), row["iteration"])
+                    steps = row["env_steps"] * self.policy.spec.act_steps
+                    tb.add_scalar("charts/SPS", steps / max(row["rollout_s"] + row["update_s"], 1e-9), row["iteration"])
                     tb.flush()
                 self.iteration += 1
                 if row["stage"] == 1 and self.stage.stage == 2:
@@ -355,6 +369,9 @@ class Trainer:
         next_values = np.where(ro.dones, last_values, next_values)
         terminals = np.zeros_like(ro.dones) if cfg.bootstrap_at_horizon else ro.dones
         adv, ret = gae(rewards, values, next_values, ro.dones, cfg.gamma_env, cfg.gae_lambda, terminals)
+        # How much of the return the critic explained before this update (CleanRL's diagnostic).
+        var_ret = float(np.var(ret))
+        explained = float("nan") if var_ret == 0 else 1.0 - float(np.var(ret - values)) / var_ret
 
         flat = t.step * n_env + t.env
         obs_t = ro.obs.reshape(-1, ro.obs.shape[-1])[flat]
@@ -404,6 +421,7 @@ class Trainer:
         self.policy.model.eval()
         out: dict[str, Any] = {k: float(np.mean(v)) for k, v in acc.items()}
         out["env_adv_abs_mean"] = float(np.abs(adv).mean())
+        out["explained_variance"] = explained
         if ad is not None:
             out["adaptor_reward_mean"] = float(ad["reward_sum"] / max(ad["chains"], 1))
         if self.policy.adaptor is not None:
