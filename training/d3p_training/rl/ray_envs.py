@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .vecenv import EnvWorkerLost
+from .vecenv import EnvWorkerLost, reset_envs, step_chunks
 
 
 class _EnvWorker:
@@ -37,20 +37,10 @@ class _EnvWorker:
         return ray.get_runtime_context().get_node_id(), os.getpid()
 
     def reset(self, seeds: list[int]) -> np.ndarray:
-        return np.stack([env.reset(seed=int(s)) for env, s in zip(self.envs, seeds)])
+        return reset_envs(self.envs, seeds)
 
     def step(self, chunks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        obs, rew, succ = [], [], []
-        for env, chunk in zip(self.envs, chunks):
-            total, any_success = 0.0, False
-            for a in chunk:
-                o, r, s = env.step(a)
-                total += r
-                any_success |= s
-            obs.append(o)
-            rew.append(total)
-            succ.append(any_success)
-        return np.stack(obs), np.asarray(rew), np.asarray(succ)
+        return step_chunks(self.envs, chunks)
 
     def close(self) -> None:
         for env in self.envs:

@@ -15,6 +15,27 @@ from typing import Any
 import numpy as np
 
 
+def reset_envs(envs: list, seeds: list[int]) -> np.ndarray:
+    """Start an episode in each env with its seed. → obs (len(envs), obs_dim)."""
+    return np.stack([env.reset(seed=int(s)) for env, s in zip(envs, seeds)])
+
+
+def step_chunks(envs: list, chunks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Execute one chunk of actions in each env (what every worker does, on either backend).
+    → (obs after the chunk, reward summed over it, whether the task was in success at any step)."""
+    obs, rew, succ = [], [], []
+    for env, chunk in zip(envs, chunks):
+        total, any_success = 0.0, False
+        for a in chunk:
+            o, r, s = env.step(a)
+            total += r
+            any_success |= s
+        obs.append(o)
+        rew.append(total)
+        succ.append(any_success)
+    return np.stack(obs), np.asarray(rew), np.asarray(succ)
+
+
 def _worker(conn: Connection, task: str, count: int) -> None:
     from d3p_sim import TaskEnv
 
@@ -31,19 +52,9 @@ def _worker(conn: Connection, task: str, count: int) -> None:
             return
         try:
             if cmd == "reset":
-                conn.send(("ok", np.stack([env.reset(seed=int(s)) for env, s in zip(envs, arg)])))
+                conn.send(("ok", reset_envs(envs, arg)))
             elif cmd == "step":
-                obs, rew, succ = [], [], []
-                for env, chunk in zip(envs, arg):
-                    total, any_success = 0.0, False
-                    for a in chunk:
-                        o, r, s = env.step(a)
-                        total += r
-                        any_success |= s
-                    obs.append(o)
-                    rew.append(total)
-                    succ.append(any_success)
-                conn.send(("ok", (np.stack(obs), np.asarray(rew), np.asarray(succ))))
+                conn.send(("ok", step_chunks(envs, arg)))
             elif cmd == "close":
                 for env in envs:
                     env.close()
