@@ -235,3 +235,38 @@ def test_training_and_the_tasks_do_not_depend_on_the_client() -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "d3p_training.rl.trainer" in modules and "d3p_training.rl.ray_envs" in modules  # the walk reached the subpackage
+
+
+def test_one_episode_loop_executes_chunks_to_the_horizon() -> None:
+    """d3p_sim.run_episode: chunks asked at t = 0, 4, 8, …; the last one cut at the horizon; the
+    per-chunk hook's fields kept in each record; the return counts steps in success."""
+    from d3p_sim import Chunk, run_episode
+
+    env = TaskEnv("lift")
+    seen: list[tuple[int, bool]] = []
+
+    def act(obs: np.ndarray) -> Chunk:
+        assert obs.shape == (19,)
+        return Chunk(np.zeros((4, 7)), nfe=3, levels=[10, 5, 1, 0])
+
+    def hook(t: int, obs: np.ndarray, solved: bool) -> dict:
+        seen.append((t, solved))
+        return {"mark": t * 2}
+
+    try:
+        ep = run_episode(env, act, seed=7, horizon=10, on_chunk=hook)
+    finally:
+        env.close()
+    assert ep.steps == 10 and [c["t"] for c in ep.chunks] == [0, 4, 8]
+    assert [c["mark"] for c in ep.chunks] == [0, 8, 16] and all(c["nfe"] == 3 and c["levels"] == [10, 5, 1, 0] for c in ep.chunks)
+    assert [t for t, _ in seen] == [0, 4, 8] and not ep.success and ep.total_return == 0.0 and ep.first_success_step is None
+
+
+def test_the_nfe_trace_labels_every_chunk(tiny_checkpoint: Path) -> None:
+    from d3p_training.trace import PHASES, trace_episode
+
+    tr = trace_episode(tiny_checkpoint, "d3p", seed=100_000, horizon=12)
+    assert [c["t"] for c in tr["chunks"]] == [0, 4, 8]
+    assert all(c["phase"] in PHASES and 1 <= c["nfe"] <= 10 and c["levels"][0] == 10 and c["levels"][-1] == 0 for c in tr["chunks"])
+    assert tr["success"] == (tr["first_success_step"] is not None) and set(tr["nfe_by_phase"]) <= set(PHASES)
+    assert tr["nfe_mean"] == pytest.approx(np.mean([c["nfe"] for c in tr["chunks"]]))

@@ -14,7 +14,8 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -154,3 +155,57 @@ class TaskEnv:
 
     def close(self) -> None:
         self.raw.close()
+
+
+# --- one episode ----------------------------------------------------------------------------------
+@dataclass
+class Chunk:
+    """What a policy answers for one observation: the rows to execute, and what they cost."""
+
+    actions: np.ndarray  # (n, action_dim): the chunk's first Ta rows
+    nfe: int = 0
+    levels: list[int] = field(default_factory=list)
+
+
+@dataclass
+class Episode:
+    seed: int | None
+    steps: int
+    total_return: float
+    first_success_step: int | None
+    chunks: list[dict[str, Any]]  # per chunk: t (its first env step), nfe, levels, and what on_chunk added
+
+    @property
+    def success(self) -> bool:
+        return self.first_success_step is not None
+
+
+def run_episode(
+    env: TaskEnv,
+    act: Callable[[np.ndarray], Chunk],
+    seed: int | None = None,
+    horizon: int | None = None,
+    on_chunk: Callable[[int, np.ndarray, bool], dict[str, Any]] | None = None,
+) -> Episode:
+    """One episode to the horizon: ask ``act`` for a chunk on the current flat observation, execute
+    its rows, repeat. ``act`` is any policy, in-process or behind the server. ``on_chunk(t, obs,
+    solved_so_far)`` runs before each chunk is asked for, and what it returns is kept in that
+    chunk's record (the NFE trace labels task phases with it)."""
+    horizon = horizon or env.spec.horizon
+    obs = env.reset(seed=seed)
+    t, total, first = 0, 0.0, None
+    chunks: list[dict[str, Any]] = []
+    while t < horizon:
+        record: dict[str, Any] = {"t": t, **(on_chunk(t, obs, first is not None) if on_chunk else {})}
+        chunk = act(obs)
+        record.update(nfe=chunk.nfe, levels=chunk.levels)
+        chunks.append(record)
+        for a in chunk.actions:
+            obs, reward, success = env.step(a)
+            total += reward
+            if success and first is None:
+                first = t
+            t += 1
+            if t >= horizon:
+                break
+    return Episode(seed, t, total, first, chunks)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,8 @@ import numpy as np
 from tqdm import tqdm
 
 from d3p_policy import DiffusionPolicy, load_checkpoint, parse_sampler, read_manifest
-from d3p_sim import TaskEnv
+from d3p_sim import Chunk, TaskEnv
+from d3p_sim import run_episode as play
 
 EVAL_SEED_BASE = 100_000  # far from the demonstration seeds, so evaluation states are unseen
 
@@ -50,39 +52,40 @@ def _init_worker(checkpoint: str, device: str) -> None:
     _ENV = TaskEnv(_POLICY.spec.task)
 
 
-def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
-    """One episode executing Ta actions of each sampled chunk. Returns its per-episode record."""
+def local_policy(policy: DiffusionPolicy, sampler: str, seed: int) -> Callable[[np.ndarray], Chunk]:
+    """``policy`` in this process as ``d3p_sim.run_episode`` asks for it: one chunk (its first Ta
+    rows) per flat observation, the chain's noise drawn from a generator seeded with ``seed``.
+    Its ``inference_s`` attribute sums the time spent sampling."""
     import torch
 
-    horizon = horizon or env.spec.horizon
     gen = torch.Generator().manual_seed(seed)
-    obs = env.reset(seed=seed)
-    total, first_success, nfe, t0 = 0.0, None, [], time.time()
-    inference_s = 0.0
-    t = 0
-    while t < horizon:
-        ti = time.perf_counter()
+
+    def act(obs: np.ndarray) -> Chunk:
+        t0 = time.perf_counter()
         actions, chain = policy.sample(obs[None], sampler, generator=gen)
-        inference_s += time.perf_counter() - ti
-        nfe.append(int(chain.nfe[0]))
-        for a in actions[0, : policy.spec.act_steps]:
-            obs, reward, success = env.step(a)
-            total += reward
-            if success and first_success is None:
-                first_success = t
-            t += 1
-            if t >= horizon:
-                break
+        act.inference_s += time.perf_counter() - t0  # type: ignore[attr-defined]
+        return Chunk(actions[0, : policy.spec.act_steps], int(chain.nfe[0]), list(chain.levels[0]))
+
+    act.inference_s = 0.0  # type: ignore[attr-defined]
+    return act
+
+
+def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
+    """One episode executing Ta actions of each sampled chunk. Returns its per-episode record."""
+    t0 = time.time()
+    act = local_policy(policy, sampler, seed)
+    ep = play(env, act, seed=seed, horizon=horizon)
+    nfe = [c["nfe"] for c in ep.chunks]
     return {
         "seed": seed,
         "sampler": sampler,
-        "success": first_success is not None,
-        "return": total,
-        "first_success_step": first_success,
+        "success": ep.success,
+        "return": ep.total_return,
+        "first_success_step": ep.first_success_step,
         "nfe_mean": float(np.mean(nfe)),
         "nfe": nfe,
         "chunks": len(nfe),
-        "inference_s": round(inference_s, 4),
+        "inference_s": round(act.inference_s, 4),  # type: ignore[attr-defined]
         "wall_s": round(time.time() - t0, 3),
     }
 

@@ -16,7 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from d3p_sim import TaskEnv
+from d3p_sim import TaskEnv, run_episode
+
+from .evaluate import local_policy
 
 PHASES = ("approach", "grasp", "lift", "place")
 # Distance from the eef to the object's reference point below which the gripper is "at" it (the
@@ -62,27 +64,15 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
     torch.set_num_threads(1)
     policy = load_checkpoint(checkpoint)
     env = TaskEnv(policy.spec.task)
-    horizon = horizon or env.spec.horizon
-    gen = torch.Generator().manual_seed(seed)
-    obs = env.reset(seed=seed)
-    z0 = float(object_and_eef(env.spec.name, obs)[0][2])
-    target = target_xy(env)
-    chunks: list[dict[str, Any]] = []
-    t, ret, solved, first_success = 0, 0.0, False, None
-    while t < horizon:
-        actions, chain = policy.sample(obs[None], sampler, generator=gen)
-        chunks.append(
-            {"t": t, "nfe": int(chain.nfe[0]), "levels": chain.levels[0], "phase": phase_of(env.spec.name, obs, z0, target, solved)}
-        )
-        for a in actions[0, : policy.spec.act_steps]:
-            obs, r, s = env.step(a)
-            ret += r
-            if s and first_success is None:
-                first_success = t
-            solved = solved or s
-            t += 1
-            if t >= horizon:
-                break
+    start: dict[str, Any] = {}
+
+    def phase(t: int, obs: np.ndarray, solved: bool) -> dict[str, Any]:
+        if t == 0:  # the episode's first observation: where the object started, where it goes
+            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
+        return {"phase": phase_of(env.spec.name, obs, start["z0"], start["target"], solved)}
+
+    ep = run_episode(env, local_policy(policy, sampler, seed), seed=seed, horizon=horizon, on_chunk=phase)
+    chunks = ep.chunks
     env.close()
     nfe = np.array([c["nfe"] for c in chunks])
     by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in PHASES if any(c["phase"] == p for c in chunks)}
@@ -91,9 +81,9 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
         "sampler": sampler,
         "seed": seed,
         "task": policy.spec.task,
-        "success": first_success is not None,
-        "first_success_step": first_success,
-        "return": ret,
+        "success": ep.success,
+        "first_success_step": ep.first_success_step,
+        "return": ep.total_return,
         "nfe_mean": float(nfe.mean()),
         "nfe_by_phase": by_phase,
         "chunks": chunks,
