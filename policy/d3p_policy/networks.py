@@ -131,6 +131,19 @@ class Adaptor(nn.Module):
         mean = self.head(self.body(h)).squeeze(-1)
         return mean, self.log_std.expand(b)
 
+    def stride_distribution(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.distributions.Normal:
+        """The Gaussian over the stride k for each row: what is sampled and what PPO re-evaluates."""
+        mean, log_std = self(obs, x, level)
+        return torch.distributions.Normal(mean, log_std.exp())
+
+    def sample_stride(
+        self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A stride per row, k ~ N(mean, std) drawn from ``generator``, and its log-likelihood."""
+        d = self.stride_distribution(obs, x, level)
+        k = d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator).to(d.mean.device)
+        return k, d.log_prob(k)
+
 
 def next_level(level: torch.Tensor, stride: torch.Tensor) -> torch.Tensor:
     """j = max(i − max(⌊k⌋, 1), 0): at least one level of progress per step. (B,) → (B,) int64."""

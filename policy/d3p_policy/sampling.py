@@ -51,10 +51,10 @@ class AdaptorStrides:
         self.generator = generator
 
     def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        mean, log_std = self.adaptor(obs, x, level)
-        k = mean
-        if not self.deterministic:
-            k = mean + log_std.exp() * torch.randn(mean.shape, generator=self.generator).to(mean.device)
+        if self.deterministic:
+            k, _ = self.adaptor(obs, x, level)
+        else:
+            k, _ = self.adaptor.sample_stride(obs, x, level, self.generator)
         return next_level(level, k)
 
 

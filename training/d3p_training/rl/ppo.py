@@ -132,8 +132,3 @@ def adaptor_reward(env_adv: np.ndarray, success: np.ndarray, nfe: np.ndarray, al
     env_adv = np.asarray(env_adv, dtype=np.float64)
     nfe = np.asarray(nfe, dtype=np.float64)
     return alpha * env_adv * gamma_s ** (np.sign(env_adv) * nfe) + beta * np.asarray(success, dtype=np.float64) * gamma_s**nfe
-
-
-def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
-    """Entropy of N(·, σ²) for σ = exp(log_std)."""
-    return 0.5 + 0.5 * np.log(2 * np.pi) + log_std

@@ -122,10 +122,7 @@ def sample_chains(
             k = logp_k = v_k = torch.zeros(active.numel())
         else:
             assert policy.adaptor is not None and adaptor_critic is not None
-            mean_k, log_std = policy.adaptor(oa, xa, la)
-            std_k = log_std.exp()
-            k = mean_k + std_k * torch.randn(mean_k.shape, generator=generator)
-            logp_k = torch.distributions.Normal(mean_k, std_k).log_prob(k)
+            k, logp_k = policy.adaptor.sample_stride(oa, xa, la, generator)
             v_k = adaptor_critic(oa, xa, la)
             j = next_level(la, k)
         mean, std = transition_distribution(policy.model, tables, oa, xa, la, j, cfg.eta, cfg.std_min)

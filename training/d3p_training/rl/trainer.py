@@ -37,7 +37,7 @@ from ..provenance import provenance
 from ..resume import load_state, save_state, truncate_log
 from .config import RESUMABLE_FIELDS, RLConfig, clip_coefficient
 from .critics import AdaptorCritic, ObsCritic
-from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, gaussian_entropy, normalize
+from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, normalize
 from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, transition_log_prob
 from .vecenv import EnvWorkerLost, VecEnv
@@ -469,11 +469,11 @@ class Trainer:
         t = ro.transitions
         assert self.policy.adaptor is not None and self.adaptor_critic is not None and self.adaptor_opt is not None
         for idx in _minibatches(len(t), cfg.adaptor_batch_size, rng):
-            mean, log_std = self.policy.adaptor(obs_t[idx], t.x_from[idx], t.level_from[idx])
-            logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(t.stride[idx])
+            dist = self.policy.adaptor.stride_distribution(obs_t[idx], t.x_from[idx], t.level_from[idx])
+            logp = dist.log_prob(t.stride[idx])
             pg, st = clipped_pg_loss(logp, t.logp_stride[idx], normalize(ad["adv"][idx]), cfg.adaptor_clip)
             v_loss = ((self.adaptor_critic(obs_t[idx], t.x_from[idx], t.level_from[idx]) - ad["ret"][idx]) ** 2).mean()
-            ent = gaussian_entropy(log_std).mean()
+            ent = dist.entropy().mean()
             policy_loss = pg - cfg.adaptor_ent_coef * ent
             loss = (policy_loss if train_policy else policy_loss.detach()) + cfg.adaptor_vf_coef * v_loss
             self.adaptor_opt.zero_grad()
