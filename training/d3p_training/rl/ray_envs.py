@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .vecenv import EnvWorkerLost, reset_envs, step_chunks
+from .vecenv import EnvWorkerLost, reset_envs, split_envs, step_chunks
 
 
 class _EnvWorker:
@@ -66,12 +66,7 @@ class RayVecEnv:
         # One core per actor where the cluster has them; fewer cores share (never left pending).
         self._cpus = min(1.0, cpus / workers)
         self._remote = ray.remote(num_cpus=self._cpus, max_restarts=0)(_EnvWorker)
-        sizes = [n_envs // workers + (1 if i < n_envs % workers else 0) for i in range(workers)]
-        self._slices: list[slice] = []
-        start = 0
-        for size in sizes:
-            self._slices.append(slice(start, start + size))
-            start += size
+        self._slices = split_envs(n_envs, workers)
         self._actors: list[Any] = []
         self.restart()
 

@@ -15,6 +15,15 @@ from typing import Any
 import numpy as np
 
 
+def split_envs(n_envs: int, workers: int) -> list[slice]:
+    """Which envs each worker holds: contiguous, sizes differing by at most one."""
+    if not 1 <= workers <= n_envs:
+        raise ValueError(f"need 1 <= workers <= n_envs, got workers={workers}, n_envs={n_envs}")
+    sizes = [n_envs // workers + (1 if i < n_envs % workers else 0) for i in range(workers)]
+    starts = np.cumsum([0, *sizes])
+    return [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:])]
+
+
 def reset_envs(envs: list, seeds: list[int]) -> np.ndarray:
     """Start an episode in each env with its seed. → obs (len(envs), obs_dim)."""
     return np.stack([env.reset(seed=int(s)) for env, s in zip(envs, seeds)])
@@ -79,12 +88,7 @@ class VecEnv:
         if not 1 <= workers <= n_envs:
             raise ValueError(f"need 1 <= workers <= n_envs, got workers={workers}, n_envs={n_envs}")
         self.task, self.n_envs, self.workers = task, n_envs, workers
-        sizes = [n_envs // workers + (1 if i < n_envs % workers else 0) for i in range(workers)]
-        self._slices: list[slice] = []
-        start = 0
-        for size in sizes:
-            self._slices.append(slice(start, start + size))
-            start += size
+        self._slices = split_envs(n_envs, workers)
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
         self.restart()
