@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,28 +51,29 @@ def _init_worker(checkpoint: str, device: str) -> None:
     _ENV = TaskEnv(_POLICY.spec.task)
 
 
-def local_policy(policy: DiffusionPolicy, sampler: str, seed: int) -> Callable[[np.ndarray], Chunk]:
+class LocalPolicy:
     """``policy`` in this process as ``d3p_sim.run_episode`` asks for it: one chunk (its first Ta
     rows) per flat observation, the chain's noise drawn from a generator seeded with ``seed``.
-    Its ``inference_s`` attribute sums the time spent sampling."""
-    import torch
+    ``inference_s`` sums the time spent sampling."""
 
-    gen = torch.Generator().manual_seed(seed)
+    def __init__(self, policy: DiffusionPolicy, sampler: str, seed: int):
+        import torch
 
-    def act(obs: np.ndarray) -> Chunk:
+        self.policy, self.sampler = policy, sampler
+        self.generator = torch.Generator().manual_seed(seed)
+        self.inference_s = 0.0
+
+    def __call__(self, obs: np.ndarray) -> Chunk:
         t0 = time.perf_counter()
-        actions, chain = policy.sample(obs[None], sampler, generator=gen)
-        act.inference_s += time.perf_counter() - t0  # type: ignore[attr-defined]
-        return Chunk(actions[0, : policy.spec.act_steps], int(chain.nfe[0]), list(chain.levels[0]))
-
-    act.inference_s = 0.0  # type: ignore[attr-defined]
-    return act
+        actions, chain = self.policy.sample(obs[None], self.sampler, generator=self.generator)
+        self.inference_s += time.perf_counter() - t0
+        return Chunk(actions[0, : self.policy.spec.act_steps], int(chain.nfe[0]), list(chain.levels[0]))
 
 
 def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
     """One episode executing Ta actions of each sampled chunk. Returns its per-episode record."""
     t0 = time.time()
-    act = local_policy(policy, sampler, seed)
+    act = LocalPolicy(policy, sampler, seed)
     ep = play(env, act, seed=seed, horizon=horizon)
     nfe = [c["nfe"] for c in ep.chunks]
     return {
@@ -85,7 +85,7 @@ def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, 
         "nfe_mean": float(np.mean(nfe)),
         "nfe": nfe,
         "chunks": len(nfe),
-        "inference_s": round(act.inference_s, 4),  # type: ignore[attr-defined]
+        "inference_s": round(act.inference_s, 4),
         "wall_s": round(time.time() - t0, 3),
     }
 

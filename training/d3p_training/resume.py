@@ -85,10 +85,6 @@ def load_state(directory: Path) -> dict[str, Any] | None:
     return _join(doc["state"], load_file(str(t)))
 
 
-def state_size_bytes(directory: Path) -> int:
-    return sum((directory / n).stat().st_size for n in (TENSORS, REST) if (directory / n).exists())
-
-
 def truncate_log(path: Path, below: int) -> None:
     """Keep the header and the data rows whose first column (an iteration or step number) is below
     ``below``: the rows the resumed state has seen. Rows logged after it are dropped, so every

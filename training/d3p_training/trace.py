@@ -18,7 +18,7 @@ import numpy as np
 
 from d3p_sim import TaskEnv, run_episode
 
-from .evaluate import local_policy
+from .evaluate import LocalPolicy
 
 PHASES = ("approach", "grasp", "lift", "place")
 # Distance from the eef to the object's reference point below which the gripper is "at" it (the
@@ -71,7 +71,7 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
             start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
         return {"phase": phase_of(env.spec.name, obs, start["z0"], start["target"], solved)}
 
-    ep = run_episode(env, local_policy(policy, sampler, seed), seed=seed, horizon=horizon, on_chunk=phase)
+    ep = run_episode(env, LocalPolicy(policy, sampler, seed), seed=seed, horizon=horizon, on_chunk=phase)
     chunks = ep.chunks
     env.close()
     nfe = np.array([c["nfe"] for c in chunks])

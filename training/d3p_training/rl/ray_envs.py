@@ -54,8 +54,7 @@ class RayVecEnv:
     the address of a running cluster (``ray start --head``), or "auto"."""
 
     def __init__(self, task: str, n_envs: int, workers: int, address: str | None = None):
-        if not 1 <= workers <= n_envs:
-            raise ValueError(f"need 1 <= workers <= n_envs, got workers={workers}, n_envs={n_envs}")
+        self._slices = split_envs(n_envs, workers)  # refuses an impossible split before Ray starts
         import ray
 
         self.task, self.n_envs, self.workers = task, n_envs, workers
@@ -66,7 +65,6 @@ class RayVecEnv:
         # One core per actor where the cluster has them; fewer cores share (never left pending).
         self._cpus = min(1.0, cpus / workers)
         self._remote = ray.remote(num_cpus=self._cpus, max_restarts=0)(_EnvWorker)
-        self._slices = split_envs(n_envs, workers)
         self._actors: list[Any] = []
         self.restart()
 

@@ -301,17 +301,18 @@ class Trainer:
         the rollout is redone from its first episode with the same seeds and noise (nothing of the
         broken one is used), up to ``MAX_REDOS`` times."""
         cfg, it = self.cfg, self.iteration
-        for attempt in range(MAX_REDOS + 1):
+        attempt = 0
+        while True:
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
             try:
                 return collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
             except EnvWorkerLost as e:
-                if attempt == MAX_REDOS:
+                attempt += 1
+                if attempt > MAX_REDOS:
                     raise
                 self.rollouts_redone += 1
                 tqdm.write(f"iteration {it}: {e}; replacing the environment workers and redoing the rollout")
                 vec.restart()
-        raise AssertionError("unreachable")
 
     def iteration_step(self, vec: VecEnv | RayVecEnv) -> dict[str, Any]:
         cfg = self.cfg

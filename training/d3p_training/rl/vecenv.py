@@ -85,10 +85,8 @@ class VecEnv:
     is the same over Ray actors)."""
 
     def __init__(self, task: str, n_envs: int, workers: int):
-        if not 1 <= workers <= n_envs:
-            raise ValueError(f"need 1 <= workers <= n_envs, got workers={workers}, n_envs={n_envs}")
+        self._slices = split_envs(n_envs, workers)  # refuses an impossible split before anything starts
         self.task, self.n_envs, self.workers = task, n_envs, workers
-        self._slices = split_envs(n_envs, workers)
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
         self.restart()
