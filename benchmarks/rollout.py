@@ -88,7 +88,8 @@ def committed_split() -> list[dict]:
             continue
         ro = statistics.median(float(r["rollout_s"]) for r in it)
         up = statistics.median(float(r["update_s"]) for r in it)
-        chunk_steps = int(it[0]["env_steps"]) if it[0]["env_steps"] else 0
+        # Logs before the chunk_steps column named the chunk steps env_steps.
+        chunk_steps = int(it[0].get("chunk_steps") or it[0]["env_steps"] or 0)
         rows.append({"run": log.parent.name, "iterations": len(it), "rollout_s_median": ro, "update_s_median": up,
                      "rollout_share": ro / (ro + up), "chunk_steps_per_iteration": chunk_steps})  # fmt: skip
     return rows

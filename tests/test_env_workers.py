@@ -81,7 +81,7 @@ def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypa
 
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     cfg = preset("lift", iterations=2, n_envs=2, env_workers=2, horizon=12, critic_warmup_iterations=1, zeta1=-1.0,
-                 batch_size=64, adaptor_batch_size=64, threads=1)  # fmt: skip
+                 batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1)  # fmt: skip
     calls = {"n": 0}
     step = vecenv.VecEnv.step
 
@@ -155,7 +155,7 @@ def test_rollouts_on_a_two_node_ray_cluster(two_node_cluster: tuple[str, dict[st
     out = tmp_path / "rl"
     cmd = [sys.executable, "-m", "d3p_training.cli", "rl", "--task", "lift", "--checkpoint", str(base), "--out", str(out),
            "--iterations", "1", "--n-envs", "2", "--env-workers", "2", "--horizon", "8", "--ray-address", address,
-           "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "threads=1"]  # fmt: skip
+           "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "batch_reference_chunk_steps=null", "--set", "threads=1"]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert read_manifest(out)["provenance"]["iterations"] == 1

@@ -19,10 +19,11 @@ from conftest import ServerThread, make_checkpoint, make_policy, random_obs
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_policy.networks import next_level
-from d3p_training.rl.config import RLConfig, clip_coefficient, preset
+from d3p_training.rl.config import RLConfig, preset
 from d3p_training.rl.ppo import (
     RunningRewardScaler,
     adaptor_reward,
+    clip_coefficient,
     clipped_pg_loss,
     denoise_discount,
     dppo_policy_loss,
@@ -187,7 +188,7 @@ def test_chain_log_prob_is_the_sum_over_its_transitions(adaptive: bool) -> None:
 
 
 def test_stage_switching_on_synthetic_statistics() -> None:
-    cfg = preset("lift", critic_warmup_iterations=2)  # ζ1 = 100, ζ2 = 4.0
+    cfg = preset("lift", critic_warmup_iterations=2, zeta1=100.0)  # ζ2 = 4.0
     st = StageState()
     st = next_stage(st, cfg, iteration=0, return_mean=250.0, nfe_mean=10.0)
     assert st.stage == 1  # the critic is still warming up
@@ -208,7 +209,7 @@ def test_stage_switching_on_synthetic_statistics() -> None:
 
 
 def test_stage1_budget_starts_stage2_below_zeta1() -> None:
-    cfg = preset("square", stage1_max_iterations=4)  # ζ1 = 210
+    cfg = preset("square", stage1_max_iterations=4)  # ζ1 = 187
     st = StageState()
     for it in range(3):
         st = next_stage(st, cfg, iteration=it, return_mean=150.0, nfe_mean=10.0)
@@ -226,8 +227,18 @@ def test_stage1_budget_starts_stage2_below_zeta1() -> None:
 
 
 def test_presets_carry_the_papers_task_numbers() -> None:
-    assert (preset("can").zeta1, preset("can").zeta2, preset("can").beta) == (170.0, 4.0, 0.2)
-    assert (preset("square").zeta1, preset("square").zeta2, preset("square").beta) == (210.0, 5.0, 0.06)
+    assert (preset("can").zeta2, preset("can").beta) == (4.0, 0.2)
+    assert (preset("square").zeta2, preset("square").beta) == (5.0, 0.06)
+
+
+def test_zeta1_is_calibrated_to_the_experts_return() -> None:
+    """ζ1 = 0.8 × the scripted expert's mean return (horizon − first success), from the committed
+    demonstration stats: the rule in config.PRESETS, checked against the numbers it was made from."""
+    root = Path(__file__).resolve().parents[1]
+    for task, horizon in (("lift", 300), ("can", 300), ("square", 400)):
+        stats = json.loads((root / "results" / "collect" / f"{task}.json").read_text())
+        first_success = stats["mean_length"] - 21  # demos stop 20 steps after the first success
+        assert preset(task).zeta1 == pytest.approx(0.8 * (horizon - first_success), abs=1.0), task
     with pytest.raises(ValueError, match="no RL preset"):
         preset("transport")
     with pytest.raises(ValueError, match="unknown RL config fields"):
@@ -241,7 +252,7 @@ def _rl_args(base: Path, out: Path, iterations: int) -> list[str]:
     return [sys.executable, "-m", "d3p_training.cli", "rl", "--task", "lift", "--checkpoint", str(base), "--out", str(out),
             "--iterations", str(iterations), "--n-envs", "2", "--env-workers", "2", "--horizon", "12",
             "--set", "critic_warmup_iterations=1", "--set", "zeta1=-1", "--set", "save_every=1",
-            "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "threads=1"]  # fmt: skip
+            "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "batch_reference_chunk_steps=null", "--set", "threads=1"]  # fmt: skip
 
 
 @pytest.mark.slow
@@ -254,6 +265,12 @@ def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> N
     assert len(rows) == 3 and rows[0].startswith("iteration,stage")
     m = read_manifest(out)
     assert m["adaptor"]["trained"] is True and m["provenance"]["stage"] == "d3p"
+    # 2 envs x 2 episodes x 12 env steps (3 chunks of Ta = 4) per iteration, counted as env steps.
+    import csv
+
+    log = list(csv.DictReader((out / "log.csv").open()))
+    assert [(int(r["chunk_steps"]), int(r["env_steps"]), int(r["env_steps_total"])) for r in log] == [(12, 48, 48), (12, 48, 96)]
+    assert m["provenance"]["env_steps"] == 96 and m["provenance"]["env_steps_per_s"] > 0
     assert m["provenance"]["stages"]["switches"][0]["to"] == 2
     policy = load_checkpoint(out)
     assert policy.adaptor is not None
@@ -336,6 +353,77 @@ def test_d3p_trainer_starts_the_adaptor_at_c_steps(tmp_path: Path) -> None:
     assert dppo.policy.adaptor is None and dppo.adaptor_critic is None
 
 
+def test_minibatches_keep_the_papers_updates_per_epoch_at_any_rollout_size() -> None:
+    cfg = RLConfig(task="square")
+    assert (cfg.batch_size, cfg.adaptor_batch_size, cfg.batch_reference_chunk_steps) == (10_000, 40_000, 16_000)
+    assert cfg.minibatch_size(cfg.batch_size, 16_000) == 10_000  # the paper's rollout: its batch
+    assert cfg.minibatch_size(cfg.batch_size, 3_200) == 2_000  # 16 envs x 2 Square episodes: 32,000 / 2,000 = 16 per epoch
+    assert cfg.minibatch_size(cfg.adaptor_batch_size, 3_200) == 8_000  # NFE 5: 16,000 / 8,000 = 2, as the paper's 80k / 40k
+    assert cfg.minibatch_size(10, 1) == 1  # never empty
+    assert RLConfig(task="lift", batch_reference_chunk_steps=None).minibatch_size(64, 3_200) == 64
+    with pytest.raises(ValueError, match="batch_reference_chunk_steps"):
+        RLConfig(task="lift", batch_reference_chunk_steps=0)
+
+
+class _FakeEnvs:
+    """Stands in for the env workers in an update test: random observations, reward 1 in env 0."""
+
+    def __init__(self, n: int, obs_dim: int):
+        self.n, self.obs_dim, self.rng = n, obs_dim, np.random.default_rng(0)
+
+    def reset(self, seeds: np.ndarray) -> np.ndarray:
+        return self.rng.normal(size=(self.n, self.obs_dim)).astype(np.float32)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rew = np.zeros(self.n)
+        rew[0] = 1.0
+        return self.rng.normal(size=(self.n, self.obs_dim)).astype(np.float32), rew, rew > 0
+
+
+def _params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _moved(before: list[torch.Tensor], module: torch.nn.Module) -> bool:
+    return any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
+
+
+def test_warm_up_iterations_train_only_the_critics(tmp_path: Path) -> None:
+    """During the critic's warm-up the base policy is left alone (its update is skipped, not merely
+    detached), and in the first stage-2 iteration the same holds for the adaptor; both then learn."""
+    from d3p_training.rl.rollout import collect
+    from d3p_training.rl.trainer import StageState, Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", n_envs=2, env_workers=1, episodes_per_iteration=1, horizon=16, update_epochs=2, critic_warmup_iterations=1,
+                 batch_size=32, adaptor_batch_size=32, batch_reference_chunk_steps=None, threads=1)  # fmt: skip
+    tr = Trainer(cfg, base, tmp_path / "out")
+    envs = _FakeEnvs(cfg.n_envs, tr.policy.spec.obs_dim)
+    gen = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    ro = collect(envs, tr.policy, cfg, 0, False, tr.adaptor_critic, gen)  # type: ignore[arg-type]
+    model, critic = _params(tr.policy.model), _params(tr.critic)
+    stats = tr.update(ro, stage=1, epochs=2, rng=rng)
+    assert not _moved(model, tr.policy.model) and _moved(critic, tr.critic)
+    assert "pg_loss" not in stats and stats["v_loss"] > 0 and stats["minibatch"] == 32
+
+    tr.iteration = 1  # warm-up over; stage 2 starts here, so the adaptor's critic warms up first
+    tr.stage = StageState(stage=2, stage2_iteration=1)
+    assert tr.policy.adaptor is not None and tr.adaptor_critic is not None
+    ro = collect(envs, tr.policy, cfg, 1, True, tr.adaptor_critic, gen)  # type: ignore[arg-type]
+    model, adaptor, adaptor_critic = _params(tr.policy.model), _params(tr.policy.adaptor), _params(tr.adaptor_critic)
+    stats = tr.update(ro, stage=2, epochs=2, rng=rng)
+    assert _moved(model, tr.policy.model) and _moved(adaptor_critic, tr.adaptor_critic)
+    assert not _moved(adaptor, tr.policy.adaptor) and "adaptor_pg_loss" not in stats
+    assert -1.0 <= stats["stride_adv_corr"] <= 1.0
+
+    tr.iteration = 2
+    adaptor = _params(tr.policy.adaptor)
+    stats = tr.update(collect(envs, tr.policy, cfg, 2, True, tr.adaptor_critic, gen), stage=2, epochs=2, rng=rng)  # type: ignore[arg-type]
+    assert _moved(adaptor, tr.policy.adaptor) and np.isfinite(stats["adaptor_pg_loss"])
+
+
 def test_resume_state_round_trips_an_optimiser_and_refuses_a_mixed_save(tmp_path: Path) -> None:
     from d3p_training.resume import REST, TENSORS, load_state, save_state
 
@@ -382,7 +470,7 @@ def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path)
 
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     cfg = preset("lift", iterations=2, n_envs=2, env_workers=2, horizon=8, critic_warmup_iterations=1, zeta1=-1.0,
-                 batch_size=64, adaptor_batch_size=64, threads=1, save_every=1)  # fmt: skip
+                 batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1, save_every=1)  # fmt: skip
     first = tmp_path / "machine-a"
     Trainer(cfg, base, first).run()
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

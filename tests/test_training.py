@@ -31,7 +31,7 @@ def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     env = TaskEnv("lift")
     episodes = []
     for seed in range(3):
-        ep, ok = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
+        ep, ok, _ = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
         assert ok
         episodes.append(ep)
     path = tmp_path_factory.mktemp("data") / "lift.hdf5"
@@ -43,13 +43,35 @@ def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_expert_succeeds_on_a_seeded_episode(task: str) -> None:
     env = TaskEnv(task)
-    ep, ok = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
+    ep, ok, _ = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
     assert ok, f"{task} expert failed on seed 3"
     assert ep.flat_obs(OBS_KEYS).shape == (len(ep), TASKS[task].obs_dim)
     assert ep.actions.shape == (len(ep), 7)
     assert np.all(np.abs(ep.actions) <= 1.0)
     assert ep.rewards[-1] == 1.0  # the last recorded step is in success
     env.close()
+
+
+def test_square_expert_recovers_from_an_executed_fault() -> None:
+    """With a fault in every episode the gripper opens while the nut is lifted; the expert notices
+    the nut is gone, picks it up again and still inserts it. The recorded labels are its clean
+    commands: the gripper is never recorded as opening while the nut is held in the lift."""
+    env = TaskEnv("square")
+    ep, ok, recoveries = rollout_expert(
+        env, seed=5000, config=ExpertConfig(action_noise=0.1, jitter=0.01, fault_rate=1.0), post_success_steps=0
+    )
+    env.close()
+    assert ok, "the Square expert did not recover from its fault on seed 5000"
+    assert recoveries and recoveries[0].startswith("nut lost"), recoveries
+    # Two separate closings of the gripper in the labels: the first grasp and the one after the fault.
+    closing = np.flatnonzero((ep.actions[1:, 6] > 0) & (ep.actions[:-1, 6] < 0))
+    assert len(closing) >= 2, closing
+
+
+@pytest.mark.parametrize("bad", [{"fault_rate": 1.5}, {"fault_rate": -0.1}, {"action_noise": -1.0}])
+def test_expert_config_rejects_out_of_range_values(bad: dict) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        ExpertConfig(**bad)
 
 
 def test_reset_seed_fixes_initial_state() -> None:

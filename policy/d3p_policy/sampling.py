@@ -107,6 +107,38 @@ def initial_noise(batch: int, horizon_steps: int, action_dim: int, generator: to
     return torch.randn((batch, horizon_steps, action_dim), generator=generator)
 
 
+class ChainStep(Protocol):
+    def __call__(
+        self, rows: torch.Tensor, x: torch.Tensor, level: torch.Tensor, nfe_done: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """For the still-denoising ``rows`` (A,) of the batch, at ``level`` (A,) with chunks x
+        (A, Tp, Da) after ``nfe_done`` (A,) evaluations: (x at the next level, the next level)."""
+        ...
+
+
+def run_chain(x: torch.Tensor, num_levels: int, step: ChainStep, record_levels: bool = True) -> ChainResult:
+    """The denoising loop every sampler shares: each row starts at the top level with its chunk in
+    ``x`` (B, Tp, Da) and takes ``step``s until it reaches level 0; rows that are done drop out of
+    later steps. Inference (``sample_chain``) and RL rollouts (which also record every transition)
+    differ only in their ``step``."""
+    b = x.shape[0]
+    level = torch.full((b,), num_levels, dtype=torch.int64, device=x.device)
+    nfe = torch.zeros(b, dtype=torch.int64)
+    visited = [[num_levels] for _ in range(b)] if record_levels else []
+    while True:
+        active = torch.nonzero(level > 0).squeeze(-1)
+        if active.numel() == 0:
+            break
+        x_next, nxt = step(active, x[active], level[active], nfe[active.cpu()])
+        x[active] = x_next
+        level[active] = nxt
+        nfe[active.cpu()] += 1
+        if record_levels:
+            for r, j in zip(active.tolist(), nxt.tolist()):
+                visited[r].append(j)
+    return ChainResult(actions=x, nfe=nfe, levels=visited)
+
+
 @torch.inference_mode()
 def sample_chain(
     model: DiffusionMLP,
@@ -121,32 +153,22 @@ def sample_chain(
 ) -> ChainResult:
     """Denoise a batch from the top level to level 0, each row on its own path.
 
-    obs: (B, obs_dim) normalised. Rows that reach level 0 drop out of later forwards. ``min_nfe`` /
-    ``max_nfe`` (0 = none) bound every row's chain as ``bound_next_level`` does.
+    obs: (B, obs_dim) normalised. ``min_nfe`` / ``max_nfe`` (0 = none) bound every row's chain as
+    ``bound_next_level`` does.
     """
     cfg = model.config
-    b = obs.shape[0]
     device = obs.device
-    x = (x_init if x_init is not None else initial_noise(b, cfg.horizon_steps, cfg.action_dim, generator)).to(device)
+    x = (x_init if x_init is not None else initial_noise(obs.shape[0], cfg.horizon_steps, cfg.action_dim, generator)).to(device)
     tables = (schedule.level_timesteps(), schedule.level_alpha_bars())
-    level = torch.full((b,), schedule.num_levels, dtype=torch.int64, device=device)
-    nfe = torch.zeros(b, dtype=torch.int64)
-    visited = [[schedule.num_levels] for _ in range(b)]
-    while True:
-        active = torch.nonzero(level > 0).squeeze(-1)
-        if active.numel() == 0:
-            break
-        xa, la, oa = x[active], level[active], obs[active]
+
+    def step(rows: torch.Tensor, xa: torch.Tensor, la: torch.Tensor, done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        oa = obs[rows]
         nxt = rule(oa, xa, la)
         if min_nfe or max_nfe:
-            done = nfe[active.cpu()].to(device)
-            nxt = bound_next_level(la, nxt, done, torch.full_like(la, min_nfe), torch.full_like(la, max_nfe))
-        x[active] = denoise_once(model, tables, oa, xa, la, nxt, eta, generator)
-        level[active] = nxt
-        nfe[active.cpu()] += 1
-        for r, j in zip(active.tolist(), nxt.tolist()):
-            visited[r].append(j)
-    return ChainResult(actions=x, nfe=nfe, levels=visited)
+            nxt = bound_next_level(la, nxt, done.to(device), torch.full_like(la, min_nfe), torch.full_like(la, max_nfe))
+        return denoise_once(model, tables, oa, xa, la, nxt, eta, generator), nxt
+
+    return run_chain(x, schedule.num_levels, step)
 
 
 def transition_distribution(

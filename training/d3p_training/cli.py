@@ -32,6 +32,12 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
     p.add_argument("--action-noise", type=float, default=0.1, help="std of Gaussian noise on executed actions (default 0.1)")
     p.add_argument("--jitter", type=float, default=0.01, help="per-episode waypoint jitter scale in metres (default 0.01)")
+    p.add_argument(
+        "--fault-rate",
+        type=float,
+        default=0.0,
+        help="share of episodes with one executed gripper fault the expert recovers from (Square only; default 0)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i (default 0)")
     p.add_argument("--post-success-steps", type=int, default=20, help="steps recorded after the first success (default 20)")
 
@@ -276,7 +282,15 @@ def _run(argv: list[str]) -> int:
 
         stats = collect(
             CollectConfig(
-                args.task, args.num_demos, args.out, args.workers, args.action_noise, args.jitter, args.seed, args.post_success_steps
+                task=args.task,
+                num_demos=args.num_demos,
+                out=args.out,
+                workers=args.workers,
+                action_noise=args.action_noise,
+                jitter=args.jitter,
+                fault_rate=args.fault_rate,
+                seed=args.seed,
+                post_success_steps=args.post_success_steps,
             )
         )
         stats["command"] = " ".join(command)

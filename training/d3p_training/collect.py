@@ -27,6 +27,7 @@ class CollectConfig:
     workers: int = 2
     action_noise: float = 0.1
     jitter: float = 0.01
+    fault_rate: float = 0.0  # share of episodes with one executed gripper fault (Square; see experts.py)
     seed: int = 0
     post_success_steps: int = 20  # steps kept after the first success (holding, releasing)
 
@@ -39,9 +40,9 @@ def _init_worker(task: str) -> None:
     _ENV = TaskEnv(task)
 
 
-def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int) -> tuple[Episode, bool]:
+def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int) -> tuple[Episode, bool, list[str]]:
     """One expert episode from the initial state of ``seed``. Stops ``post_success_steps`` after the
-    first success, or at the horizon. Returns (episode, succeeded)."""
+    first success, or at the horizon. Returns (episode, succeeded, what the expert started again)."""
     env.reset(seed=seed)
     expert = make_expert(env.spec.name, config, seed=seed)
     expert.reset(env)
@@ -72,13 +73,13 @@ def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_s
         states=np.stack(states),
         seed=seed,
     )
-    return ep, first_success is not None
+    return ep, first_success is not None, list(expert.recoveries)
 
 
-def _work(args: tuple[int, float, float, int]) -> tuple[Episode, bool]:
-    seed, noise, jitter, post = args
+def _work(args: tuple[int, ExpertConfig, int]) -> tuple[Episode, bool, list[str]]:
+    seed, config, post = args
     assert _ENV is not None
-    return rollout_expert(_ENV, seed, ExpertConfig(action_noise=noise, jitter=jitter), post)
+    return rollout_expert(_ENV, seed, config, post)
 
 
 def collect(cfg: CollectConfig) -> dict:
@@ -87,6 +88,8 @@ def collect(cfg: CollectConfig) -> dict:
     start = time.time()
     kept: list[Episode] = []
     tried = succeeded = 0
+    recoveries: dict[str, int] = {}  # in the kept episodes
+    expert = ExpertConfig(action_noise=cfg.action_noise, jitter=cfg.jitter, fault_rate=cfg.fault_rate)
     workers = max(1, min(cfg.workers, cfg.num_demos))
     max_tries = cfg.num_demos * 3
     ctx = mp.get_context("spawn")
@@ -94,13 +97,15 @@ def collect(cfg: CollectConfig) -> dict:
         with tqdm(total=cfg.num_demos, desc=f"collect {cfg.task}", unit="demo") as bar:
             next_seed = cfg.seed
             while len(kept) < cfg.num_demos and tried < max_tries:
-                batch = [(next_seed + i, cfg.action_noise, cfg.jitter, cfg.post_success_steps) for i in range(workers * 4)]
+                batch = [(next_seed + i, expert, cfg.post_success_steps) for i in range(workers * 4)]
                 next_seed += len(batch)
-                for ep, ok in pool.map(_work, batch):
+                for ep, ok, redone in pool.map(_work, batch):
                     tried += 1
                     succeeded += ok
                     if ok and len(kept) < cfg.num_demos:
                         kept.append(ep)
+                        for why in redone:
+                            recoveries[why] = recoveries.get(why, 0) + 1
                         bar.update(1)
                 bar.set_postfix(success=f"{len(kept)}/{tried}")
     if len(kept) < cfg.num_demos:
@@ -115,6 +120,8 @@ def collect(cfg: CollectConfig) -> dict:
         "expert_success_rate": succeeded / tried,
         "action_noise": cfg.action_noise,
         "jitter": cfg.jitter,
+        "fault_rate": cfg.fault_rate,
+        "recoveries_in_demos": recoveries,
         "mean_length": float(np.mean([len(e) for e in kept])),
         "wall_time_s": round(wall, 1),
         "obs_keys": list(OBS_KEYS),
@@ -129,10 +136,10 @@ def check_expert(task: str, episodes: int, workers: int = 2, action_noise: float
     """Success rate of the scripted expert over exactly ``episodes`` seeded episodes."""
     start = time.time()
     ctx = mp.get_context("spawn")
-    jobs = [(seed + i, action_noise, jitter, 0) for i in range(episodes)]
+    jobs = [(seed + i, ExpertConfig(action_noise=action_noise, jitter=jitter), 0) for i in range(episodes)]
     with ProcessPoolExecutor(max(1, min(workers, episodes)), mp_context=ctx, initializer=_init_worker, initargs=(task,)) as pool:
         results = list(tqdm(pool.map(_work, jobs), total=episodes, desc=f"expert {task}", unit="ep"))
-    ok = [s for _, s in results]
+    ok = [s for _, s, _ in results]
     failed = [seed + i for i, s in enumerate(ok) if not s]
     return {
         "task": task,

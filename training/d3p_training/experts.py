@@ -5,6 +5,12 @@ place/insert, release). Diversity for behaviour cloning comes from two sources: 
 (drawn once per episode) and per-step Gaussian action noise. The *executed* action carries the
 noise; the *recorded* action is the expert's clean command for the state it is in, so the dataset
 teaches how to recover from perturbed states (DART-style data collection).
+
+The Square expert also notices its own failures (a grasp that missed, a nut that slipped out, an
+insertion that jammed on the peg) and starts that part again. So that such recoveries appear in the
+data, ``fault_rate`` makes a share of episodes suffer one fault in *execution only*: the gripper
+opens for a few steps while the nut is carried. The recorded labels stay the expert's clean
+commands, so the dataset shows the state after a fault and the way back, never the fault itself.
 """
 
 from __future__ import annotations
@@ -59,6 +65,14 @@ class ExpertConfig:
 
     action_noise: float = 0.0  # std of Gaussian noise added to executed position/rotation actions
     jitter: float = 0.0  # scale (metres) of per-episode waypoint jitter
+    fault_rate: float = 0.0  # share of episodes with one executed (never recorded) fault, where the expert has them
+
+    def __post_init__(self) -> None:
+        for name in ("action_noise", "jitter"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ExpertConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.fault_rate <= 1.0:
+            raise ValueError(f"ExpertConfig.fault_rate must be in [0, 1], got {self.fault_rate}")
 
 
 class Expert:
@@ -70,6 +84,8 @@ class Expert:
         self.config = config or ExpertConfig()
         self.rng = rng or np.random.default_rng()
         self.phase = ""
+        self.fault_steps = 0  # while > 0, the executed gripper command is "open" (see SquareExpert)
+        self.recoveries: list[str] = []  # what the expert started again, in order
 
     # --- to implement -----------------------------------------------------------------------------
     def reset(self, env: TaskEnv) -> None:
@@ -86,6 +102,9 @@ class Expert:
         noisy = clean.copy()
         if self.config.action_noise > 0:
             noisy[:6] += self.rng.normal(0.0, self.config.action_noise, size=6)
+        if self.fault_steps > 0:
+            self.fault_steps -= 1
+            noisy[6] = _OPEN
         return clean, np.clip(noisy, -1.0, 1.0)
 
     def _jitter(self, n: int = 3) -> np.ndarray:
@@ -235,12 +254,24 @@ class SquareExpert(Expert):
     # Of two grasps pi apart, the one nearer this yaw: small negative yaws fold the arm when it
     # also reaches out, positive ones only turn joint 7.
     preferred_yaw = 1.5
+    held_gap = 0.03  # the grip site this far (m) above the nut means the nut is not in the fingers
+    fault_length = 8  # executed steps of an open gripper in a fault
 
     def reset(self, env: TaskEnv) -> None:
         self._advance("orient")
         self.offset = self._jitter() * np.array([0.3, 0.3, 0.0])
         self.carry_height = 1.02 + abs(self._jitter(1)[0])
         self.place_yaw: float | None = None
+        self.recoveries = []
+        self.fault_steps = 0
+        # One fault in a share of episodes: the gripper opens this many steps into the lift.
+        self.fault_at = int(self.rng.integers(4, 30)) if self.rng.random() < self.config.fault_rate else None
+
+    def _start_over(self, why: str) -> None:
+        """Back to the beginning of the pick: open, turn the wrist to the nut, approach again."""
+        self.recoveries.append(why)
+        self.place_yaw = None
+        self._advance("orient")
 
     def _nut(self, env: TaskEnv) -> tuple[np.ndarray, float]:
         raw = env.raw
@@ -273,6 +304,13 @@ class SquareExpert(Expert):
         if picking is not None:
             return picking
         gripper_yaw = _yaw_of(rot)
+        # The nut should now move with the fingers; if the grip site rose away from it, the grasp
+        # missed or the nut slipped out: pick it up again.
+        if self.phase in ("lift", "carry", "insert") and self._phase_steps > 4 and pos[2] - nut[2] > self.held_gap:
+            self._start_over(f"nut lost in {self.phase}")
+            return self.move(env, pos, grasp_yaw, _OPEN)
+        if self.phase == "lift" and self.fault_at is not None and self._phase_steps == self.fault_at:
+            self.fault_steps, self.fault_at = self.fault_length, None
         if self.place_yaw is None:
             # Choose once the nut is held: the nut's yaw must become a multiple of 90 degrees to slide
             # over the square peg; never let the handle point away from the robot (+x, beyond reach),
@@ -303,8 +341,12 @@ class SquareExpert(Expert):
             target = pos + np.array([to_peg[0], to_peg[1], 0.0])
             target[2] = pos[2] - 0.03
             table_z = raw.table_offset[2]
-            if nut[2] < table_z + 0.035 or self._phase_steps > 60:
+            if nut[2] < table_z + 0.035:
                 self._advance("release")
+            elif self._phase_steps > 60:
+                # Jammed on the peg's top or edge: rise to the carry height and align again.
+                self.recoveries.append("jammed insertion")
+                self._advance("lift")
             return self.move(env, target, self.place_yaw, _CLOSE, speed=0.5)
         if self.phase == "release":
             if self._phase_steps > 8:

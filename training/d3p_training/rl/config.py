@@ -1,16 +1,19 @@
 """Every number of the RL stages, named: DPPO for the base policy, PPO for the adaptor, the stages.
 
 Defaults are the paper's (appendix tables "Shared hyperparameters of D3P" and "Task-specific
-hyperparameters", DESIGN §2) except the scale of a rollout, which is sized for 2 CPU cores: the
-paper runs 40 envs × 400 chunk steps per iteration on 45 cores; here ``n_envs`` × one episode. The
-same code runs the paper's scale by changing ``n_envs``, ``episodes_per_iteration``,
-``env_workers`` and the batch sizes.
+hyperparameters") except the scale of a rollout, which is sized for 2 CPU cores: the paper runs
+40 envs × 400 chunk steps (16,000) per iteration on 45 cores; here 16 envs × 2 episodes (2,400 on
+Lift and Can, 3,200 on Square). The minibatch sizes are the paper's, stated for its rollout and
+shrunk in proportion to a smaller one (``batch_reference_chunk_steps``), so an epoch makes the
+paper's number of updates (16 for the base at c = 10, NFE/2.5 for the adaptor) at any scale, as
+DPPO's code does (it draws minibatches of denoising transitions, flat over env step and chain
+position). The same code runs the paper's scale by changing ``n_envs``,
+``episodes_per_iteration`` and ``env_workers``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -27,7 +30,7 @@ class RLConfig:
     # --- rollouts -------------------------------------------------------------------------------
     n_envs: int = 16  # environments stepped in parallel (paper: 40)
     env_workers: int = 2  # processes holding them (one env per process is not required)
-    episodes_per_iteration: int = 1  # per env; every episode runs to the task's horizon
+    episodes_per_iteration: int = 2  # per env; every episode runs to the task's horizon
     env_seed_base: int = 10_000_000  # training episodes never reuse demonstration or evaluation seeds
     horizon: int | None = None  # env steps per episode; None = the task's (300 Lift/Can, 400 Square)
 
@@ -49,10 +52,13 @@ class RLConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 10.0
     update_epochs: int = 10  # e
-    batch_size: int = 1000  # denoising transitions per minibatch (paper: 10000 of ~160k per iteration)
+    batch_size: int = 10_000  # denoising transitions per minibatch for the reference rollout (paper: 10000)
     reward_scale_running: bool = True  # divide rewards by the running std of the discounted return (DPPO)
     critic_warmup_iterations: int = 2  # first iterations update only the critic
     critic_hidden: tuple[int, ...] = (256, 256, 256)
+    # The rollout (chunk steps, envs × steps) the two batch sizes are stated for: the paper's 40 × 400.
+    # A rollout of S chunk steps uses batch × S / reference; None uses the batch sizes as given.
+    batch_reference_chunk_steps: int | None = 16_000
     bootstrap_at_horizon: bool = False  # False: the horizon ends the return (it counts steps in success)
 
     # --- adaptor: PPO -----------------------------------------------------------------------------
@@ -64,7 +70,7 @@ class RLConfig:
     adaptor_ent_coef: float = 0.01
     adaptor_vf_coef: float = 1.0
     adaptor_max_grad_norm: float = 10.0
-    adaptor_batch_size: int = 3000  # adaptor transitions per minibatch (paper: 40000)
+    adaptor_batch_size: int = 40_000  # adaptor transitions per minibatch for the reference rollout (paper: 40000)
     adaptor_critic_hidden: tuple[int, ...] = (128, 128)
     adaptor_critic_warmup_iterations: int = 1  # first stage-2 iterations update only its critic
     adaptor_init_log_std: float = -1.0  # exploration over strides when stage 2 starts
@@ -101,6 +107,8 @@ class RLConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_reference_chunk_steps is not None and self.batch_reference_chunk_steps < 1:
+            raise ValueError(f"batch_reference_chunk_steps must be >= 1 or null, got {self.batch_reference_chunk_steps}")
         if self.stage1_max_iterations is not None and self.stage1_max_iterations < 1:
             raise ValueError(f"stage1_max_iterations must be >= 1 or null, got {self.stage1_max_iterations}")
         if self.env_workers > self.n_envs:
@@ -126,37 +134,35 @@ class RLConfig:
             raise ValueError(f"unknown RL config fields: {unknown}")
         return cls(**d)
 
+    def minibatch_size(self, batch: int, chunk_steps: int) -> int:
+        """The minibatch for a rollout of ``chunk_steps``: ``batch`` shrunk in proportion to the reference."""
+        if self.batch_reference_chunk_steps is None:
+            return batch
+        return max(1, round(batch * chunk_steps / self.batch_reference_chunk_steps))
+
 
 # Fields a resumed run may change: how long it runs, not how it learns.
 RESUMABLE_FIELDS = ("iterations", "stage1_max_iterations")
 
 
-# Per-task values of the paper's "Task-specific hyperparameters" table: update epochs, adaptor
-# learning rate, ζ1, ζ2 and β.
+# Per-task values of the paper's "Task-specific hyperparameters" table (update epochs, adaptor
+# learning rate, ζ2, β), except ζ1. The paper's ζ1 (Lift 100, Can 170, Square 210) is on its own
+# policies' return scale; a return here counts the env steps spent in success, so it depends on how
+# fast this project's scripted experts, and the policies cloned from them, finish a task. ζ1 is
+# calibrated to that: 0.8 × the expert's mean return (horizon − first success step, from the
+# demonstration stats in results/collect/), the return of a policy as fast as the expert that
+# succeeds 80% of the time. A base that already earns it skips stage 1 after the critic's warm-up,
+# as the paper allows.
+ZETA1_PAPER = {"lift": 100.0, "can": 170.0, "square": 210.0}
 PRESETS: dict[str, dict[str, Any]] = {
-    "lift": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 100.0, "zeta2": 4.0, "beta": 0.2},
-    "can": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 170.0, "zeta2": 4.0, "beta": 0.2},
-    "square": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 210.0, "zeta2": 5.0, "beta": 0.06},
+    "lift": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 187.0, "zeta2": 4.0, "beta": 0.2},  # expert return 234
+    "can": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 106.0, "zeta2": 4.0, "beta": 0.2},  # expert return 133
+    "square": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 187.0, "zeta2": 5.0, "beta": 0.06},  # expert return 233
 }
 
 
 def preset(task: str, **overrides: Any) -> RLConfig:
-    """The config of a task: the paper's per-task numbers, then ``overrides``."""
+    """The config of a task: the paper's per-task numbers (ζ1 calibrated, see PRESETS), then ``overrides``."""
     if task not in PRESETS:
         raise ValueError(f"no RL preset for task {task!r}; presets: {', '.join(PRESETS)}")
     return RLConfig(task=task, **{**PRESETS[task], **overrides})
-
-
-def clip_coefficient(level_from: Any, num_levels: int, base: float, coef: float, rate: float) -> Any:
-    """ε_clip of a transition leaving ``level_from`` (paper eq. 12, DPPO's schedule).
-
-    Progress u = (N − i) / (N − 1) is 0 for the noisiest transition (i = N) and 1 for one leaving
-    level 1, so ε grows from ``base`` to ``coef``: ε = base + (coef − base)(e^{rate·u} − 1)/(e^{rate} − 1).
-    Works on floats and tensors.
-    """
-    u = (num_levels - level_from) / max(num_levels - 1, 1)
-    if hasattr(u, "exp"):
-        growth = (u * rate).exp() - 1
-    else:
-        growth = math.exp(rate * u) - 1
-    return base + (coef - base) * growth / (math.exp(rate) - 1)

@@ -1,10 +1,13 @@
-"""The RL arithmetic, as pure functions: GAE, reward scaling, the DPPO and adaptor PPO losses and the
-adaptor's reward (paper eq. 5). Tested against hand-computed values in ``tests/test_rl.py``.
+"""The RL arithmetic, as pure functions: GAE, reward scaling, DPPO's per-transition clip schedule,
+the DPPO and adaptor PPO losses and the adaptor's reward (paper eq. 5). Tested against
+hand-computed values in ``tests/test_rl.py``.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -77,6 +80,21 @@ class RunningRewardScaler:
 def denoise_discount(chain_len: torch.Tensor, position: torch.Tensor, gamma_denoise: float) -> torch.Tensor:
     """γ_DENOISE^(steps left in the chain after this transition): 1 for the last transition."""
     return gamma_denoise ** (chain_len - position - 1).to(torch.float64)
+
+
+def clip_coefficient(level_from: Any, num_levels: int, base: float, coef: float, rate: float) -> Any:
+    """ε_clip of a transition leaving ``level_from`` (paper eq. 12, DPPO's schedule).
+
+    Progress u = (N − i) / (N − 1) is 0 for the noisiest transition (i = N) and 1 for one leaving
+    level 1, so ε grows from ``base`` to ``coef``: ε = base + (coef − base)(e^{rate·u} − 1)/(e^{rate} − 1).
+    Works on floats and tensors.
+    """
+    u = (num_levels - level_from) / max(num_levels - 1, 1)
+    if hasattr(u, "exp"):
+        growth = (u * rate).exp() - 1
+    else:
+        growth = math.exp(rate * u) - 1
+    return base + (coef - base) * growth / (math.exp(rate) - 1)
 
 
 @dataclass

@@ -21,7 +21,7 @@ import torch
 from d3p_policy import DiffusionPolicy, FixedSteps
 from d3p_policy.diffusion import NOISE_CLAMP, dppo_log_prob
 from d3p_policy.networks import next_level
-from d3p_policy.sampling import initial_noise, transition_distribution
+from d3p_policy.sampling import initial_noise, run_chain, transition_distribution
 
 from .config import RLConfig
 from .critics import AdaptorCritic
@@ -64,6 +64,7 @@ class Rollout:
     transitions: Transitions
     episodes: list[dict[str, Any]] = field(default_factory=list)
     adaptive: bool = False
+    env_steps: int = 0  # environment steps executed, all envs together (Ta per chunk step, fewer at a horizon)
     wall_s: float = 0.0
 
 
@@ -100,26 +101,20 @@ def sample_chains(
     adaptor_critic: AdaptorCritic | None = None,
     fixed: FixedSteps | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
-    """Stochastic chains (η = cfg.eta) for a batch of normalised observations (E, obs_dim).
+    """Stochastic chains (η = cfg.eta) for a batch of normalised observations (E, obs_dim), on
+    ``policy/``'s denoising loop (``run_chain``) with a step that samples and records.
 
     Strides come from ``fixed`` when given, else from the adaptor (k ~ N(mean, std), j = max(i −
     max(⌊k⌋, 1), 0)). Returns (x at level 0 (E, Tp, Da), NFE (E,), one record per denoising step).
     """
     spec = policy.spec
-    n = policy.schedule.num_levels
-    e = obs.shape[0]
-    x = initial_noise(e, spec.horizon_steps, spec.action_dim, generator)
-    level = torch.full((e,), n, dtype=torch.int64)
-    nfe = torch.zeros(e, dtype=torch.int64)
     records: list[dict[str, torch.Tensor]] = []
-    while True:
-        active = torch.nonzero(level > 0).squeeze(-1)
-        if active.numel() == 0:
-            break
-        oa, xa, la = obs[active], x[active], level[active]
+
+    def step(rows: torch.Tensor, xa: torch.Tensor, la: torch.Tensor, done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        oa = obs[rows]
         if fixed is not None:
             j = fixed(oa, xa, la)
-            k = logp_k = v_k = torch.zeros(active.numel())
+            k = logp_k = v_k = torch.zeros(rows.numel())
         else:
             assert policy.adaptor is not None and adaptor_critic is not None
             k, logp_k = policy.adaptor.sample_stride(oa, xa, la, generator)
@@ -131,8 +126,8 @@ def sample_chains(
         logp = dppo_log_prob(x_next, mean, std, rows=spec.act_steps, clamp=cfg.logprob_clamp)
         records.append(
             {
-                "env": active,
-                "pos": nfe[active].clone(),
+                "env": rows,
+                "pos": done.clone(),
                 "x_from": xa,
                 "x_to": x_next,
                 "level_from": la,
@@ -143,10 +138,11 @@ def sample_chains(
                 "value_stride": v_k,
             }  # fmt: skip
         )
-        x[active] = x_next
-        level[active] = j
-        nfe[active] += 1
-    return x, nfe, records
+        return x_next, j
+
+    x = initial_noise(obs.shape[0], spec.horizon_steps, spec.action_dim, generator)
+    chain = run_chain(x, policy.schedule.num_levels, step, record_levels=False)
+    return chain.actions, chain.nfe, records
 
 
 def collect(
@@ -178,6 +174,7 @@ def collect(
     nfe_all = np.zeros((s_total, n_env), np.int64)
     per_step: list[tuple[int, list[dict[str, torch.Tensor]]]] = []
     episodes: list[dict[str, Any]] = []
+    env_steps = 0
     for ep in range(cfg.episodes_per_iteration):
         seeds = cfg.env_seed_base + (iteration * cfg.episodes_per_iteration + ep) * n_env + np.arange(n_env)
         obs = vec.reset(seeds)
@@ -189,6 +186,7 @@ def collect(
             actions = policy.normalizer.unnormalize_action(x0.clamp(-1, 1)).numpy()
             n_exec = min(ta, horizon - c * ta)
             next_obs, rew, succ = vec.step(actions[:, :n_exec])
+            env_steps += n_exec * n_env
             obs_all[s], next_all[s] = on.numpy(), policy.normalizer.normalize_obs(torch.as_tensor(next_obs, dtype=torch.float32)).numpy()
             rewards[s], success[s], nfe_all[s] = rew, succ, nfe.numpy()
             firsts[s] = c == 0
@@ -221,6 +219,7 @@ def collect(
         transitions=_flatten(per_step, torch.from_numpy(nfe_all)),
         episodes=episodes,
         adaptive=adaptive,
+        env_steps=env_steps,
         wall_s=time.time() - t0,
     )
 

@@ -35,9 +35,18 @@ from d3p_policy.sampling import sample_chain
 
 from ..provenance import provenance
 from ..resume import load_state, save_state, truncate_log
-from .config import RESUMABLE_FIELDS, RLConfig, clip_coefficient
+from .config import RESUMABLE_FIELDS, RLConfig
 from .critics import AdaptorCritic, ObsCritic
-from .ppo import RunningRewardScaler, adaptor_reward, clipped_pg_loss, denoise_discount, dppo_policy_loss, gae, normalize
+from .ppo import (
+    RunningRewardScaler,
+    adaptor_reward,
+    clip_coefficient,
+    clipped_pg_loss,
+    denoise_discount,
+    dppo_policy_loss,
+    gae,
+    normalize,
+)
 from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, transition_log_prob
 from .vecenv import EnvWorkerLost, VecEnv
@@ -48,7 +57,8 @@ LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
     "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "explained_variance", "approx_kl", "clipfrac", "ratio",
     "adaptor_pg_loss", "adaptor_v_loss", "adaptor_kl", "adaptor_clipfrac", "adaptor_entropy", "adaptor_reward_mean", "env_adv_abs_mean",
-    "transitions", "env_steps", "rollout_s", "update_s", "wall_s",
+    "stride_adv_corr", "minibatch", "adaptor_minibatch", "transitions", "chunk_steps", "env_steps", "env_steps_total", "rollout_s",
+    "update_s", "wall_s",
 ]  # fmt: skip
 # TensorBoard tags as CleanRL names them: losses/… for the optimisation, charts/… for the run.
 TB_TAGS = {
@@ -62,6 +72,15 @@ TB_TAGS = {
 
 def tb_tag(key: str) -> str:
     return TB_TAGS.get(key, f"charts/{key}")
+
+
+@dataclass
+class AdaptorBatch:
+    """The adaptor's PPO targets for one iteration, one row per denoising transition."""
+
+    adv: torch.Tensor  # GAE over the denoising steps of the eq. 5 reward
+    ret: torch.Tensor  # value targets of the adaptor critic
+    reward_mean: float  # mean eq. 5 reward per chain
 
 
 @dataclass
@@ -153,6 +172,7 @@ class Trainer:
         self.stage = StageState()
         self.iteration = 0
         self.wall_s = 0.0
+        self.env_steps = 0  # environment steps of every rollout so far
         self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
 
     # --- persistence ------------------------------------------------------------------------------
@@ -161,6 +181,7 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "iteration": self.iteration,
             "wall_s": self.wall_s,
+            "env_steps": self.env_steps,
             "stage": self.stage.__dict__,
             "model": self.policy.model.state_dict(),
             "adaptor": None if self.policy.adaptor is None else self.policy.adaptor.state_dict(),
@@ -183,6 +204,7 @@ class Trainer:
         if changed:
             raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
         self.iteration, self.wall_s = int(s["iteration"]), float(s["wall_s"])
+        self.env_steps = int(s.get("env_steps", 0))  # states saved before it was counted: 0
         self.stage = StageState(**s["stage"])
         self.policy.model.load_state_dict(s["model"])
         if self.policy.adaptor is not None:
@@ -205,6 +227,8 @@ class Trainer:
                 "stage": stage,
                 "note": note,
                 "iterations": self.iteration,
+                "env_steps": self.env_steps,
+                "env_steps_per_s": round(self.env_steps / self.wall_s, 1) if self.wall_s > 0 else None,
                 "rl_config": self.cfg.to_dict(),
                 "stages": self.stage.__dict__,
                 "base": {"checkpoint": str(self.base_checkpoint), **_manifest_provenance(self.base_checkpoint)},
@@ -266,8 +290,7 @@ class Trainer:
                     for k, v in row.items():
                         if k != "iteration" and v != "" and v is not None:
                             tb.add_scalar(tb_tag(k), float(v), row["iteration"])
-                    steps = row["env_steps"] * self.policy.spec.act_steps
-                    tb.add_scalar("charts/SPS", steps / max(row["rollout_s"] + row["update_s"], 1e-9), row["iteration"])
+                    tb.add_scalar("charts/SPS", row["env_steps"] / max(row["rollout_s"] + row["update_s"], 1e-9), row["iteration"])
                     tb.flush()
                 self.iteration += 1
                 if row["stage"] == 1 and self.stage.stage == 2:
@@ -337,11 +360,14 @@ class Trainer:
             "nfe_std": float(ro.nfe.std()),
             "nfe_deterministic": self.deterministic_nfe(ro) if self.policy.adaptor is not None else float(cfg.fixed_steps),
             "transitions": len(ro.transitions),
-            "env_steps": int(ro.rewards.size),
+            "chunk_steps": int(ro.rewards.size),
+            "env_steps": ro.env_steps,
+            "env_steps_total": self.env_steps + ro.env_steps,  # counted into self.env_steps below
             "rollout_s": round(ro.wall_s, 2),
             "update_s": round(time.time() - t1, 2),
             **stats,
         }
+        self.env_steps += ro.env_steps
         self.stage = next_stage(self.stage, cfg, it, row["return_mean"], row["nfe_mean"])
         if self.stage.stage != stage:
             tqdm.write(f"iteration {it}: stage {stage} → {self.stage.stage} ({self.stage.switches[-1]})")
@@ -359,6 +385,9 @@ class Trainer:
 
     # --- updates ----------------------------------------------------------------------------------
     def update(self, ro: Rollout, stage: int, epochs: int, rng: np.random.Generator) -> dict[str, Any]:
+        """``epochs`` passes over this iteration's transitions: DPPO on the base policy and its critic
+        in minibatches of denoising transitions (flat over env step and chain position, as DPPO's
+        code draws them), then, in stages 2 and 3, PPO on the adaptor and its critic."""
         cfg = self.cfg
         t = ro.transitions
         s_len, n_env = ro.rewards.shape
@@ -381,57 +410,54 @@ class Trainer:
         discount = denoise_discount(t.length, t.pos, cfg.gamma_denoise).float()
         clip = clip_coefficient(t.level_from.float(), self.policy.schedule.num_levels, cfg.clip_base, cfg.clip_coef, cfg.clip_rate)
         train_actor = self.iteration >= cfg.critic_warmup_iterations
+        minibatch = cfg.minibatch_size(cfg.batch_size, s_len * n_env)
 
-        ad = None
+        adaptor = None
         if stage >= 2 and self.policy.adaptor is not None:
-            ad = self._adaptor_targets(ro, adv)
+            adaptor = self._adaptor_targets(ro, adv)
         train_adaptor_policy = (
             stage >= 2
             and self.stage.stage2_iteration is not None
             and self.iteration >= self.stage.stage2_iteration + cfg.adaptor_critic_warmup_iterations
         )
+        adaptor_minibatch = cfg.minibatch_size(cfg.adaptor_batch_size, s_len * n_env)
 
-        m = len(t)
         acc: dict[str, list[float]] = {}
         self.policy.model.train()
         for _ in range(epochs):
-            for idx in _minibatches(m, cfg.batch_size, rng):
-                logp = transition_log_prob(
-                    self.policy, self.tables, obs_t[idx], t.x_from[idx], t.x_to[idx], t.level_from[idx], t.level_to[idx], cfg
-                )
-                pg, st = dppo_policy_loss(logp, t.logp[idx], env_adv[idx], discount[idx], clip[idx])
+            for idx in _minibatches(len(t), minibatch, rng):
                 v_loss = 0.5 * ((self.critic(obs_t[idx]) - ret_t[idx]) ** 2).mean()
-                loss = (pg if train_actor else pg.detach()) + cfg.vf_coef * v_loss
                 self.actor_opt.zero_grad()
                 self.critic_opt.zero_grad()
-                loss.backward()
                 if train_actor:
+                    logp = transition_log_prob(
+                        self.policy, self.tables, obs_t[idx], t.x_from[idx], t.x_to[idx], t.level_from[idx], t.level_to[idx], cfg
+                    )
+                    pg, st = dppo_policy_loss(logp, t.logp[idx], env_adv[idx], discount[idx], clip[idx])
+                    (pg + cfg.vf_coef * v_loss).backward()
                     torch.nn.utils.clip_grad_norm_(self.policy.model.parameters(), cfg.max_grad_norm)
                     self.actor_opt.step()
+                    _append(acc, pg_loss=st.pg_loss, approx_kl=st.approx_kl, clipfrac=st.clipfrac, ratio=st.ratio)
+                else:  # the critic's warm-up: the policy is not evaluated
+                    (cfg.vf_coef * v_loss).backward()
                 self.critic_opt.step()
-                for k, v in (
-                    ("pg_loss", st.pg_loss),
-                    ("v_loss", v_loss.item()),
-                    ("approx_kl", st.approx_kl),
-                    ("clipfrac", st.clipfrac),
-                    ("ratio", st.ratio),
-                ):
-                    acc.setdefault(k, []).append(v)
-            if ad is not None:
-                self._adaptor_epoch(ro, obs_t, ad, train_adaptor_policy, rng, acc)
+                _append(acc, v_loss=v_loss.item())
+            if adaptor is not None:
+                self._adaptor_epoch(ro, obs_t, adaptor, adaptor_minibatch, train_adaptor_policy, rng, acc)
         self.policy.model.eval()
         out: dict[str, Any] = {k: float(np.mean(v)) for k, v in acc.items()}
-        out["env_adv_abs_mean"] = float(np.abs(adv).mean())
-        out["explained_variance"] = explained
-        if ad is not None:
-            out["adaptor_reward_mean"] = float(ad["reward_sum"] / max(ad["chains"], 1))
+        out.update(env_adv_abs_mean=float(np.abs(adv).mean()), explained_variance=explained, minibatch=minibatch)
+        if adaptor is not None:
+            out["adaptor_reward_mean"] = adaptor.reward_mean
+            out["adaptor_minibatch"] = adaptor_minibatch
+            out["stride_adv_corr"] = _corr(t.stride, adaptor.adv)
         if self.policy.adaptor is not None:
             out["adaptor_std"] = float(self.policy.adaptor.log_std.detach().exp())
             if ro.adaptive:
                 out["adaptor_stride_mean"] = float(t.stride.mean())
         return out
 
-    def _adaptor_targets(self, ro: Rollout, env_adv: np.ndarray) -> dict[str, Any]:
+    def _adaptor_targets(self, ro: Rollout, env_adv: np.ndarray) -> AdaptorBatch:
         """The adaptor's reward (eq. 5) at each chain's last transition, then GAE over the denoising
         steps of each env in time order; an episode's end is terminal."""
         cfg = self.cfg
@@ -450,48 +476,53 @@ class Trainer:
         adv, ret = gae(reward[order], v, nv, d, cfg.adaptor_gamma, cfg.adaptor_lambda)
         inv = np.empty_like(order)
         inv[order] = np.arange(order.size)
-        return {
-            "adv": torch.as_tensor(adv[inv], dtype=torch.float32),
-            "ret": torch.as_tensor(ret[inv], dtype=torch.float32),
-            "reward_sum": float(r_chain[last].sum()),
-            "chains": int(last.sum()),
-        }
+        return AdaptorBatch(
+            adv=torch.as_tensor(adv[inv], dtype=torch.float32),
+            ret=torch.as_tensor(ret[inv], dtype=torch.float32),
+            reward_mean=float(r_chain[last].mean()) if last.any() else 0.0,
+        )
 
     def _adaptor_epoch(
         self,
         ro: Rollout,
         obs_t: torch.Tensor,
-        ad: dict[str, Any],
+        batch: AdaptorBatch,
+        minibatch: int,
         train_policy: bool,
         rng: np.random.Generator,
         acc: dict[str, list[float]],
     ) -> None:
+        """One pass of PPO on the adaptor (clipped surrogate + entropy bonus) and its critic; during
+        the critic's warm-up only the critic learns."""
         cfg = self.cfg
         t = ro.transitions
         assert self.policy.adaptor is not None and self.adaptor_critic is not None and self.adaptor_opt is not None
-        for idx in _minibatches(len(t), cfg.adaptor_batch_size, rng):
-            dist = self.policy.adaptor.stride_distribution(obs_t[idx], t.x_from[idx], t.level_from[idx])
-            logp = dist.log_prob(t.stride[idx])
-            pg, st = clipped_pg_loss(logp, t.logp_stride[idx], normalize(ad["adv"][idx]), cfg.adaptor_clip)
-            v_loss = ((self.adaptor_critic(obs_t[idx], t.x_from[idx], t.level_from[idx]) - ad["ret"][idx]) ** 2).mean()
-            ent = dist.entropy().mean()
-            policy_loss = pg - cfg.adaptor_ent_coef * ent
-            loss = (policy_loss if train_policy else policy_loss.detach()) + cfg.adaptor_vf_coef * v_loss
+        for idx in _minibatches(len(t), minibatch, rng):
+            v_loss = ((self.adaptor_critic(obs_t[idx], t.x_from[idx], t.level_from[idx]) - batch.ret[idx]) ** 2).mean()
+            loss = cfg.adaptor_vf_coef * v_loss
+            if train_policy:
+                dist = self.policy.adaptor.stride_distribution(obs_t[idx], t.x_from[idx], t.level_from[idx])
+                pg, st = clipped_pg_loss(dist.log_prob(t.stride[idx]), t.logp_stride[idx], normalize(batch.adv[idx]), cfg.adaptor_clip)
+                ent = dist.entropy().mean()
+                loss = loss + pg - cfg.adaptor_ent_coef * ent
+                _append(acc, adaptor_pg_loss=st.pg_loss, adaptor_kl=st.approx_kl, adaptor_clipfrac=st.clipfrac, adaptor_entropy=ent.item())
             self.adaptor_opt.zero_grad()
             loss.backward()
-            if not train_policy:
-                for p in self.policy.adaptor.parameters():
-                    p.grad = None
             torch.nn.utils.clip_grad_norm_([p for g in self.adaptor_opt.param_groups for p in g["params"]], cfg.adaptor_max_grad_norm)
             self.adaptor_opt.step()
-            for k, v in (
-                ("adaptor_pg_loss", st.pg_loss),
-                ("adaptor_v_loss", v_loss.item()),
-                ("adaptor_kl", st.approx_kl),
-                ("adaptor_clipfrac", st.clipfrac),
-                ("adaptor_entropy", ent.item()),
-            ):
-                acc.setdefault(k, []).append(v)
+            _append(acc, adaptor_v_loss=v_loss.item())
+
+
+def _append(acc: dict[str, list[float]], **values: float) -> None:
+    for k, v in values.items():
+        acc.setdefault(k, []).append(v)
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Pearson correlation of two (M,) tensors; NaN when either is constant."""
+    a, b = a.double() - a.double().mean(), b.double() - b.double().mean()
+    den = float(a.norm() * b.norm())
+    return float("nan") if den == 0 else float((a * b).sum()) / den
 
 
 def _minibatches(m: int, size: int, rng: np.random.Generator) -> list[torch.Tensor]:

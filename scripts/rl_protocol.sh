@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# One seed of the equal-data comparison on one task, in the fixed results layout:
+#   1. D3P from the task's BC checkpoint        -> checkpoints/TASK-d3p-sSEED
+#   2. DPPO (fixed K = 10) from the same BC checkpoint, with the same seed, the same iterations and
+#      so the same environment steps           -> checkpoints/TASK-dppo-sSEED
+#   3. 100 episodes per cell on seeds 100000-100099 (the same initial states in every cell):
+#      D3P with its adaptor                     -> results/rl/TASK/d3p-sSEED/episodes-d3p.jsonl
+#      DPPO at K = 10, 5, 4, 3, 2 and ceil(D3P's mean NFE)
+#                                               -> results/rl/TASK/dppo-sSEED/episodes-fixedK.jsonl
+#      BC at the same K                         -> results/rl/TASK/bc/episodes-fixedK.jsonl
+# Every step resumes: rerun the same line after an interruption (training continues from its last
+# checkpoint, evaluation keeps the finished episodes). Extra arguments go to both training runs
+# (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
+#   nohup scripts/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
+# STAGE=train or STAGE=eval runs only that half.
+set -euo pipefail
+task=$1; seed=$2; iterations=$3; shift 3
+cd "$(dirname "$0")/.."
+case $task in
+  square) bc=checkpoints/square-bc-recovery ;;
+  *) bc=checkpoints/$task-bc ;;
+esac
+d3p=checkpoints/$task-d3p-s$seed
+dppo=checkpoints/$task-dppo-s$seed
+stage=${STAGE:-all}
+episodes=${EPISODES:-100}
+
+if [ "$stage" != eval ]; then
+  .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@"
+  .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$iterations" "$@"
+fi
+[ "$stage" = train ] && exit 0
+
+ev() { .venv/bin/d3p-train evaluate --episodes "$episodes" --workers 2 "$@"; }
+ev --checkpoint "$d3p" --out "results/rl/$task/d3p-s$seed" --sampler d3p
+nfe_k=$(.venv/bin/python - "$task" "$seed" <<'EOF'
+import json, math, sys
+s = json.load(open(f"results/rl/{sys.argv[1]}/d3p-s{sys.argv[2]}/summary.json"))
+print(max(1, min(10, math.ceil(s["samplers"]["d3p"]["nfe_mean"]))))
+EOF
+)
+samplers=()
+for k in 10 5 4 3 2 "$nfe_k"; do
+  case " ${samplers[*]} " in *" --sampler fixed:$k "*) ;; *) samplers+=(--sampler "fixed:$k") ;; esac
+done
+ev --checkpoint "$dppo" --out "results/rl/$task/dppo-s$seed" "${samplers[@]}"
+ev --checkpoint "$bc" --out "results/rl/$task/bc" "${samplers[@]}"
