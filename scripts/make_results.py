@@ -99,6 +99,130 @@ def _rl_section() -> list[str]:
     return out
 
 
+PAPER_RACC = {"lift": 2.56, "can": 2.70, "square": 2.47}
+
+
+def _cells(summary: dict | None) -> dict[str, dict]:
+    return (summary or {}).get("samplers", {})
+
+
+def _mean_std(xs: list[float]) -> tuple[float, float]:
+    import statistics
+
+    return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
+
+
+def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list[str]:
+    """One table row over the seeds' cells (empty when there are none)."""
+    if not cells:
+        return []
+    succ = _mean_std([100 * c["success_rate"] for c in cells])
+    ret = _mean_std([c["return_mean"] for c in cells])
+    nfe = _mean_std([c["nfe_mean"] for c in cells])
+    racc = [r["nfe_total"] / c["nfe_total"] for c, r in zip(cells, ref) if r and c["nfe_total"] and c["episodes"] == r["episodes"]]
+    ra = f"{_mean_std(racc)[0]:.2f} ± {_mean_std(racc)[1]:.2f}" if racc else "—"
+    return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {succ[0]:.0f} ± {succ[1]:.0f}% | {ret[0]:.1f} ± {ret[1]:.1f} | {ra} |"]
+
+
+def _protocol_section() -> list[str]:
+    """The equal-data comparison (scripts/rl_protocol.sh): per task and training seed, D3P and a DPPO
+    run from the same BC checkpoint with the same env steps; cells of 100 episodes; mean ± std over
+    seeds, in the paper's format."""
+    out: list[str] = []
+    for t in TASKS:
+        base = ROOT / "results" / "rl" / t
+        seeds = sorted(
+            int(d.name[len("d3p-s") :]) for d in base.glob("d3p-s*") if d.name[len("d3p-s") :].isdigit() and (d / "summary.json").exists()
+        )
+        if not seeds:
+            continue
+        if not out:
+            out += ["## Equal-data comparison: D3P against DPPO and BC at fixed K, two seeds", ""]
+            out += [
+                "Made by `scripts/rl_protocol.sh TASK SEED ITERATIONS`: for each training seed a D3P run and a DPPO run",
+                "(fixed K = 10) from the same BC checkpoint with the same seed and the same environment steps;",
+                "every cell is 100 episodes on seeds 100000–100099. Success and return are mean ± std over the",
+                "training seeds; r_acc = Σ NFE of that seed's DPPO at K = 10 / Σ NFE of the row's policy (eq. 15).",
+                "",
+            ]
+        d3p = {sd: _cells(_load(base / f"d3p-s{sd}" / "summary.json")).get("d3p") for sd in seeds}
+        dppo = {sd: _cells(_load(base / f"dppo-s{sd}" / "summary.json")) for sd in seeds}
+        bc = _cells(_load(base / "bc" / "summary.json"))
+        ks = sorted({int(k.split(":")[1]) for sd in seeds for k in dppo[sd]}, reverse=True)
+        out += [f"### {t}", "", "| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
+
+        refs = [dppo[sd].get("fixed:10") for sd in seeds]
+        ds = [d3p[sd] for sd in seeds if d3p[sd]]
+        out += _protocol_row("D3P", ds, [dppo[sd].get("fixed:10") for sd in seeds if d3p[sd]])
+        for k in ks:
+            cells = [dppo[sd][f"fixed:{k}"] for sd in seeds if f"fixed:{k}" in dppo[sd]]
+            out += _protocol_row(f"DPPO K = {k}", cells, [dppo[sd].get("fixed:10") for sd in seeds if f"fixed:{k}" in dppo[sd]])
+        for k in ks:
+            if f"fixed:{k}" in bc:
+                out += _protocol_row(f"BC K = {k}", [bc[f"fixed:{k}"]], [refs[0]])
+        out.append("")
+        if ds:
+            import math
+
+            nfe = _mean_std([c["nfe_mean"] for c in ds])[0]
+            k = max(1, min(10, math.ceil(nfe)))
+            at_k = [dppo[sd].get(f"fixed:{k}") for sd in seeds if d3p[sd]]
+            lines = [f"Targets (paper r_acc {PAPER_RACC[t]:.2f}): D3P mean NFE {nfe:.2f}, compared with DPPO at K = ⌈NFE⌉ = {k}."]
+            if all(at_k) and at_k:
+                dr = _mean_std([c["return_mean"] for c in ds])[0] / _mean_std([c["return_mean"] for c in at_k])[0] - 1
+                dsucc = _mean_std([100 * c["success_rate"] for c in ds])[0] - _mean_std([100 * c["success_rate"] for c in at_k])[0]
+                lines.append(f"D3P return {dr:+.1%} and success {dsucc:+.0f} points against it (target: ≥ +5% and ≥ 0).")
+            out += [" ".join(lines), ""]
+        runs = []
+        for name in [f"{t}-{mode}-s{sd}" for sd in seeds for mode in ("d3p", "dppo")]:
+            m = _load(ROOT / "checkpoints" / name / "manifest.json")
+            if not m:
+                continue
+            p = m["provenance"]
+            sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
+            runs.append(
+                f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
+                f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
+            )
+        if runs:
+            out += [
+                "| run | iterations | env steps | wall time | env steps/s | stage switches | command |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            out += [*runs, ""]
+        png = base / "frontier.png"
+        _plot_frontier(t, ds, [d3p[sd] for sd in seeds], dppo, bc, ks, png)
+        out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
+    return out
+
+
+def _plot_frontier(
+    task: str, ds: list[dict], per_seed: list[dict | None], dppo: dict[int, dict], bc: dict, ks: list[int], path: Path
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for ax, key, name, scale in ((axes[0], "success_rate", "success rate (%)", 100), (axes[1], "return_mean", "return", 1)):
+        line = [(k, _mean_std([c[f"fixed:{k}"][key] * scale for c in dppo.values() if f"fixed:{k}" in c])[0]) for k in ks]
+        ax.plot([k for k, _ in line], [v for _, v in line], "o-", color="C0", label="DPPO, fixed K (mean over seeds)")
+        bl = [(k, bc[f"fixed:{k}"][key] * scale) for k in ks if f"fixed:{k}" in bc]
+        if bl:
+            ax.plot([k for k, _ in bl], [v for _, v in bl], "s--", color="C7", label="BC, fixed K")
+        for i, c in enumerate(x for x in per_seed if x):
+            ax.plot([c["nfe_mean"]], [c[key] * scale], "*", ms=14, color="C3", label="D3P, one point per seed" if i == 0 else None)
+        ax.set_xlabel("NFE per action")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{task}: D3P against the fixed-step frontier (equal data)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], path: Path) -> None:
     import matplotlib
 
@@ -213,6 +337,7 @@ def main() -> None:
         ]
         out += [f"![{t}](../results/bc/{t}/plot.png)", ""]
 
+    out += _protocol_section()
     out += _rl_section()
     b = _load(ROOT / "results" / "bench" / "forward.json")
     if b:
