@@ -285,8 +285,8 @@ def main() -> None:
     out += [
         "## Behaviour cloning",
         "",
-        "| checkpoint | demos | iterations | final loss | BC wall time | command |",
-        "|---|---|---|---|---|---|",
+        "| checkpoint | demos | width | iterations | final loss | BC wall time | command |",
+        "|---|---|---|---|---|---|---|",
     ]
     for ckpt in sorted((ROOT / "checkpoints").iterdir()):
         m = _load(ckpt / "manifest.json")
@@ -296,7 +296,8 @@ def main() -> None:
         log = (ckpt / "log.csv").read_text().splitlines()
         loss = log[-1].split(",")[1] if len(log) > 1 else "—"
         out.append(
-            f"| {ckpt.name} | {p['dataset']['episodes']} | {p['iterations']} | {loss} | {_fmt_min(p['wall_time_s'])} | `{p['command']}` |"
+            f"| {ckpt.name} | {p['dataset']['episodes']} | {m['network']['hidden_dim']} | {p['iterations']} | {loss} | "
+            f"{_fmt_min(p['wall_time_s'])} | `{p['command']}` |"
         )
     out.append("")
 

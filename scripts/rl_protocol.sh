@@ -17,7 +17,7 @@ set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
 cd "$(dirname "$0")/.."
 case $task in
-  square) bc=checkpoints/square-bc-recovery ;;
+  square) bc=checkpoints/square-bc-dppo-size ;;
   *) bc=checkpoints/$task-bc ;;
 esac
 d3p=checkpoints/$task-d3p-s$seed
