@@ -1,4 +1,5 @@
-"""Build docs/results.md from the committed JSON (nothing in the document is typed by hand).
+"""Build docs/results.md from the committed JSON (nothing in the document is typed by hand), and
+the table of RL runs in docs/training.md (between its ``runs:begin`` / ``runs:end`` markers).
 
 .venv/bin/python scripts/make_results.py
 """
@@ -221,6 +222,45 @@ def _plot_frontier(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+RUNS_BEGIN, RUNS_END = "<!-- runs:begin (scripts/make_results.py) -->", "<!-- runs:end -->"
+
+
+def _rl_runs_table() -> list[str]:
+    """Every committed RL run: command, wall time, environment steps and steps per second. Runs
+    whose manifest predates the env-step count get it from log.csv (chunk steps × Ta)."""
+    import csv
+
+    rows = ["| run | mode | iterations | env steps | wall time | env steps/s | command |", "|---|---|---|---|---|---|---|"]
+    dirs = sorted(d for d in (ROOT / "checkpoints").glob("**/manifest.json"))
+    for man in dirs:
+        m = _load(man)
+        p = (m or {}).get("provenance", {})
+        if p.get("stage") not in ("d3p", "dppo") or man.parent.name == "stage1":
+            continue
+        steps = p.get("env_steps")
+        log = man.parent / "log.csv"
+        if steps is None and log.exists():
+            ta = m["spec"]["act_steps"]
+            steps = sum(int(r.get("chunk_steps") or r["env_steps"]) * ta for r in csv.DictReader(log.open()))
+        wall = p.get("wall_time_s")
+        rate = p.get("env_steps_per_s") or (round(steps / wall, 1) if steps and wall else None)
+        name = man.parent.relative_to(ROOT / "checkpoints")
+        rows.append(
+            f"| {name} | {p['stage']} | {p.get('iterations')} | {steps or 0:,} | {_fmt_min(wall)} | {rate or '—'} | `{p.get('command', '')}` |"
+        )
+    return rows
+
+
+def _write_runs_table() -> None:
+    doc = ROOT / "docs" / "training.md"
+    text = doc.read_text()
+    if RUNS_BEGIN not in text or RUNS_END not in text:
+        return
+    head, rest = text.split(RUNS_BEGIN, 1)
+    _, tail = rest.split(RUNS_END, 1)
+    doc.write_text(head + RUNS_BEGIN + "\n" + "\n".join(_rl_runs_table()) + "\n" + RUNS_END + tail)
 
 
 def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], path: Path) -> None:
@@ -502,6 +542,7 @@ def main() -> None:
         out += [notes.read_text().strip(), ""]
     (ROOT / "docs" / "results.md").write_text("\n".join(out) + "\n")
     print(f"wrote {ROOT / 'docs' / 'results.md'}")
+    _write_runs_table()
 
 
 if __name__ == "__main__":
