@@ -80,7 +80,7 @@ def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypa
     from d3p_training.rl.trainer import Trainer
 
     base = make_checkpoint(tmp_path / "base", adaptor=False)
-    cfg = preset("lift", iterations=2, n_envs=2, env_workers=2, horizon=12, critic_warmup_iterations=1, zeta1=-1.0,
+    cfg = preset("lift", iterations=2, n_envs=2, episodes_per_iteration=1, env_workers=2, horizon=12, critic_warmup_iterations=1, zeta1=-1.0,
                  batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1)  # fmt: skip
     calls = {"n": 0}
     step = vecenv.VecEnv.step

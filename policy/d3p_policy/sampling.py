@@ -109,7 +109,7 @@ def initial_noise(batch: int, horizon_steps: int, action_dim: int, generator: to
 
 class ChainStep(Protocol):
     def __call__(
-        self, rows: torch.Tensor, x: torch.Tensor, level: torch.Tensor, nfe_done: torch.Tensor
+        self, rows: torch.Tensor, x: torch.Tensor, level: torch.Tensor, nfe_done: torch.Tensor, /
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """For the still-denoising ``rows`` (A,) of the batch, at ``level`` (A,) with chunks x
         (A, Tp, Da) after ``nfe_done`` (A,) evaluations: (x at the next level, the next level)."""
