@@ -7,6 +7,7 @@ the table of RL runs in docs/training.md (between its ``runs:begin`` / ``runs:en
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -163,8 +164,6 @@ def _protocol_section() -> list[str]:
                 out += _protocol_row(f"BC K = {k}", [bc[f"fixed:{k}"]], [refs[0]])
         out.append("")
         if ds:
-            import math
-
             nfe = _mean_std([c["nfe_mean"] for c in ds])[0]
             k = max(1, min(10, math.ceil(nfe)))
             at_k = [dppo[sd].get(f"fixed:{k}") for sd in seeds if d3p[sd]]
@@ -197,6 +196,22 @@ def _protocol_section() -> list[str]:
     return out
 
 
+def _label_axes(ax, ylabel: str) -> None:
+    ax.set_xlabel("NFE per action")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+
+
+def _finish(fig, axes, title: str, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_frontier(
     task: str, ds: list[dict], per_seed: list[dict | None], dppo: dict[int, dict], bc: dict, ks: list[int], path: Path
 ) -> None:
@@ -214,14 +229,8 @@ def _plot_frontier(
             ax.plot([k for k, _ in bl], [v for _, v in bl], "s--", color="C7", label="BC, fixed K")
         for i, c in enumerate(x for x in per_seed if x):
             ax.plot([c["nfe_mean"]], [c[key] * scale], "*", ms=14, color="C3", label="D3P, one point per seed" if i == 0 else None)
-        ax.set_xlabel("NFE per action")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{task}: D3P against the fixed-step frontier (equal data)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _label_axes(ax, name)
+    _finish(fig, axes, f"{task}: D3P against the fixed-step frontier (equal data)", path)
 
 
 RUNS_BEGIN, RUNS_END = "<!-- runs:begin (scripts/make_results.py) -->", "<!-- runs:end -->"
@@ -285,14 +294,8 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
             color, marker = style.get(label, ("k", "o-"))
             xs, ys = [p[0] for p in pts], [p[col] for p in pts]
             ax.plot(xs, ys, marker, color=color, ms=14 if label.startswith("D3P,") or label == "D3P" else 5, label=label)
-        ax.set_xlabel("NFE per action")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{task}: D3P against fixed-step DPPO and BC", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        _label_axes(ax, name)
+    _finish(fig, axes, f"{task}: D3P against fixed-step DPPO and BC", path)
 
 
 def main() -> None:
