@@ -1,4 +1,4 @@
-# d3p-server with the bundled Lift policies.
+# d3p-server with the bundled policies (Lift D3P, the Lift BC it started from, Square D3P).
 #   docker build -t d3p-server .
 #   docker run -p 50051:50051 -p 8000:8000 d3p-server
 # Build arguments:
@@ -37,8 +37,9 @@ RUN set -e; \
 
 COPY checkpoints/lift-d3p/manifest.json checkpoints/lift-d3p/model.safetensors /app/checkpoints/lift-d3p/
 COPY checkpoints/lift-bc/manifest.json checkpoints/lift-bc/model.safetensors /app/checkpoints/lift-bc/
+COPY checkpoints/square-d3p-s0/manifest.json checkpoints/square-d3p-s0/model.safetensors /app/checkpoints/square-d3p-s0/
 
-ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-bc" \
+ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-bc,square=/app/checkpoints/square-d3p-s0" \
     D3P_HOST=0.0.0.0 \
     PYTHONUNBUFFERED=1
 USER d3p

@@ -93,6 +93,9 @@ for url in (f"grpc://127.0.0.1:{grpc_port}", f"http://127.0.0.1:{http_port}"):
         d = c.act(obs, seed=0)  # the default policy (Lift D3P) in its default mode
         b = c.act(obs, policy="lift-bc", seed=0)
         assert r.nfe == 5 and r.actions.shape == (4, 7) and d.mode == "d3p" and b.mode == "fixed" and b.nfe == 10, (r, d, b)
+        sq = c.info("square")
+        s = c.act({o.name: np.zeros(o.shape, np.float32) for o in sq.observation}, policy="square", seed=0)
+        assert sq.task == "square" and s.mode == "d3p" and 1 <= s.nfe <= 10 and s.actions.shape == (4, 7), (sq, s)
         print(f"[docker-smoke] {url}: policy {info.name}, nfe {r.nfe}, latency {r.latency_ms:.1f} ms, d3p nfe {d.nfe}")
 PYEOF
   log "stopping (SIGTERM)"

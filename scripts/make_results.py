@@ -122,8 +122,12 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
     ret = _mean_std([c["return_mean"] for c in cells])
     nfe = _mean_std([c["nfe_mean"] for c in cells])
     racc = [r["nfe_total"] / c["nfe_total"] for c, r in zip(cells, ref) if r and c["nfe_total"] and c["episodes"] == r["episodes"]]
-    ra = f"{_mean_std(racc)[0]:.2f} ± {_mean_std(racc)[1]:.2f}" if racc else "—"
-    return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {succ[0]:.0f} ± {succ[1]:.0f}% | {ret[0]:.1f} ± {ret[1]:.1f} | {ra} |"]
+
+    def pm(m: tuple[float, float], f: str, unit: str = "") -> str:  # no spread to show over one seed
+        return f"{m[0]:{f}}{unit}" if len(cells) == 1 else f"{m[0]:{f}} ± {m[1]:{f}}{unit}"
+
+    ra = (pm(_mean_std(racc), ".2f") if len(racc) == len(cells) else f"{_mean_std(racc)[0]:.2f}") if racc else "—"
+    return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {pm(succ, '.0f', '%')} | {pm(ret, '.1f')} | {ra} |"]
 
 
 def _protocol_section() -> list[str]:
@@ -149,7 +153,7 @@ def _protocol_section() -> list[str]:
             ]
         d3p = {sd: _cells(_load(base / f"d3p-s{sd}" / "summary.json")).get("d3p") for sd in seeds}
         dppo = {sd: _cells(_load(base / f"dppo-s{sd}" / "summary.json")) for sd in seeds}
-        bc = _cells(_load(base / "bc" / "summary.json"))
+        bc = _cells(_load(base / "protocol-bc" / "summary.json"))
         ks = sorted({int(k.split(":")[1]) for sd in seeds for k in dppo[sd]}, reverse=True)
         out += [f"### {t}", "", "| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
 
@@ -184,6 +188,8 @@ def _protocol_section() -> list[str]:
                 f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
                 f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
             )
+        out += [_stage3_line(t, sd) for sd in seeds if _stage3_line(t, sd)]
+        out += [""] if any(_stage3_line(t, sd) for sd in seeds) else []
         if runs:
             out += [
                 "| run | iterations | env steps | wall time | env steps/s | stage switches | command |",
@@ -194,6 +200,34 @@ def _protocol_section() -> list[str]:
         _plot_frontier(t, ds, [d3p[sd] for sd in seeds], dppo, bc, ks, png)
         out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
     return out
+
+
+def _stage3_line(task: str, seed: int, window: int = 20) -> str:
+    """Whether the seed's D3P run reached stage 3 (mean NFE below ζ2) and, if not, how far off it was:
+    the stochastic rollouts' NFE per iteration, its least-squares slope over the last ``window``
+    iterations, and the iterations that slope would still need."""
+    run = ROOT / "checkpoints" / f"{task}-d3p-s{seed}"
+    m, cfg = _load(run / "manifest.json"), _load(run / "rl_config.json")
+    if not m or not cfg or not (run / "log.csv").exists():
+        return ""
+    switches = m["provenance"].get("stages", {}).get("switches", [])
+    to3 = [x for x in switches if x["to"] == 3]
+    if to3:
+        return f"Seed {seed}: stage 3 from iteration {to3[0]['iteration']} (NFE {to3[0]['nfe_mean']:.2f} < ζ2 = {cfg['zeta2']:g})."
+    lines = (run / "log.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    rows = [dict(zip(head, r.split(","), strict=True)) for r in lines[1:]]
+    pts = [(int(r["iteration"]), float(r["nfe_mean"])) for r in rows if r["stage"] == "2"][-window:]
+    if len(pts) < 2:
+        return f"Seed {seed}: stage 3 not reached (ζ2 = {cfg['zeta2']:g})."
+    xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
+    need = f"about {(ys[-1] - cfg['zeta2']) / -slope:.0f} more iterations at that rate" if slope < 0 else "never at that rate"
+    return (
+        f"Seed {seed}: stage 3 **not reached** in {len(rows)} iterations: the rollouts' mean NFE was {ys[-1]:.2f} at the last "
+        f"iteration against ζ2 = {cfg['zeta2']:g}, falling {-slope:.3f} per iteration over the last {len(pts)} ({need})."
+    )
 
 
 def _label_axes(ax, ylabel: str) -> None:

@@ -7,7 +7,7 @@
 #      D3P with its adaptor                     -> results/rl/TASK/d3p-sSEED/episodes-d3p.jsonl
 #      DPPO at K = 10, 5, 4, 3, 2 and ceil(D3P's mean NFE)
 #                                               -> results/rl/TASK/dppo-sSEED/episodes-fixedK.jsonl
-#      BC at the same K                         -> results/rl/TASK/bc/episodes-fixedK.jsonl
+#      BC at the same K                         -> results/rl/TASK/protocol-bc/episodes-fixedK.jsonl
 # Every step resumes: rerun the same line after an interruption (training continues from its last
 # checkpoint, evaluation keeps the finished episodes). Extra arguments go to both training runs
 # (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
@@ -44,4 +44,4 @@ for k in 10 5 4 3 2 "$nfe_k"; do
   case " ${samplers[*]} " in *" --sampler fixed:$k "*) ;; *) samplers+=(--sampler "fixed:$k") ;; esac
 done
 ev --checkpoint "$dppo" --out "results/rl/$task/dppo-s$seed" "${samplers[@]}"
-ev --checkpoint "$bc" --out "results/rl/$task/bc" "${samplers[@]}"
+ev --checkpoint "$bc" --out "results/rl/$task/protocol-bc" "${samplers[@]}"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -75,10 +76,28 @@ def test_train_evaluate(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     _one_line_error(capsys, train_main([*base, "--device", "cuda:99"]), "cuda:99")
     _one_line_error(capsys, train_main(["trace", "--checkpoint", str(no_adaptor), "--out", str(tmp_path / "t")]), "adaptor")
     assert not (tmp_path / "out").exists()  # refused before any worker or file
+    # A folder holding another checkpoint's episodes is not finished with this one (they would mix).
+    other = tmp_path / "other-eval"
+    other.mkdir()
+    (other / "episodes-fixed10.jsonl").write_text('{"seed": 100000}\n')
+    sha = json.loads((no_adaptor / "manifest.json").read_text())["weights"]["sha256"]
+    (other / "summary.json").write_text(json.dumps({"checkpoint": str(no_adaptor), "checkpoint_sha256": sha}))
+    _one_line_error(capsys, train_main([*base[:3], "--out", str(other)]), str(no_adaptor), "another --out")
+    # The same for a folder an interrupted evaluation left (source.json, no summary yet), and for another horizon.
+    (other / "summary.json").unlink()
+    (other / "source.json").write_text(json.dumps({"checkpoint": str(no_adaptor), "checkpoint_sha256": sha, "horizon": None}))
+    _one_line_error(capsys, train_main([*base[:3], "--out", str(other)]), str(no_adaptor), "another --out")
+    _one_line_error(capsys, train_main(["evaluate", "--checkpoint", str(no_adaptor), "--out", str(other), "--horizon", "8"]), "horizon")
+    assert (other / "episodes-fixed10.jsonl").read_text() == '{"seed": 100000}\n'  # nothing lost
 
 
 def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     missing = tmp_path / "none.hdf5"
+    collect = ["collect", "--task", "square", "--num-demos", "1", "--out", str(tmp_path / "d.hdf5")]
+    _one_line_error(capsys, train_main([*collect, "--fault-rate", "1.5"]), "--fault-rate", "[0, 1]", "1.5")
+    _one_line_error(capsys, train_main([*collect, "--turn-fault-rate", "-0.1"]), "--turn-fault-rate", "-0.1")
+    _one_line_error(capsys, train_main([*collect, "--action-noise", "-1"]), "--action-noise", ">= 0")
+    assert not (tmp_path / "d.hdf5").exists()
     _one_line_error(
         capsys, train_main(["bc", "--task", "lift", "--dataset", str(missing), "--out", str(tmp_path / "b")]), "dataset", "does not exist"
     )

@@ -39,23 +39,30 @@ def test_checkpoint_reproduces_its_golden_chunks(name: str) -> None:
         np.testing.assert_allclose(actions, GOLDEN[f"{name}/{sampler}/actions"], rtol=0, atol=1e-5, err_msg=f"{name} {sampler}")
 
 
-def test_the_bundled_policy_serves_its_golden_chunks() -> None:
-    """Through the server and client, as a robot gets them."""
+def test_the_bundled_policies_serve_their_golden_chunks() -> None:
+    """Every policy `make serve` loads, through the server and client, as a robot gets them."""
     from conftest import ServerThread
 
     from d3p_client import PolicyClient
+    from d3p_server.settings import ServerSettings
 
-    s = ServerThread(policies=[f"lift={ROOT / 'checkpoints' / 'lift-d3p'}"])
+    bundled = ServerSettings().policy_map()
+    assert {"lift", "square"} <= set(bundled)
+    s = ServerThread(policies=[f"{name}={path}" for name, path in bundled.items()])
     try:
         with PolicyClient(s.grpc_url) as c:
-            spec = c.info()
-            obs = GOLDEN["lift-d3p/obs"]
-            sizes = np.cumsum([0, *[int(np.prod(t.shape)) for t in spec.observation]])
-            for i, row in enumerate(obs):
-                o = {t.name: row[sizes[j] : sizes[j + 1]].reshape(t.shape) for j, t in enumerate(spec.observation)}
-                for sampler, mode, steps in (("d3p", "d3p", 0), ("fixed:3", "fixed", 3)):
-                    served = c.act(o, mode=mode, steps=steps, seed=make_golden.SEED + i)
-                    np.testing.assert_allclose(served.actions, GOLDEN[f"lift-d3p/{sampler}/actions"][i], rtol=0, atol=1e-5)
-                    assert served.nfe == GOLDEN[f"lift-d3p/{sampler}/nfe"][i]
+            for name, path in bundled.items():
+                key = path.name  # golden outputs are stored per checkpoint folder
+                spec = c.info(name)
+                obs = GOLDEN[f"{key}/obs"]
+                sizes = np.cumsum([0, *[int(np.prod(t.shape)) for t in spec.observation]])
+                samplers = [("d3p", "d3p", 0)] if spec.has_adaptor else []
+                for i, row in enumerate(obs):
+                    o = {t.name: row[sizes[j] : sizes[j + 1]].reshape(t.shape) for j, t in enumerate(spec.observation)}
+                    for sampler, mode, steps in (*samplers, ("fixed:3", "fixed", 3)):
+                        served = c.act(o, policy=name, mode=mode, steps=steps, seed=make_golden.SEED + i)
+                        want = GOLDEN[f"{key}/{sampler}/actions"][i]
+                        np.testing.assert_allclose(served.actions, want, rtol=0, atol=1e-5, err_msg=f"{name} {sampler}")
+                        assert served.nfe == GOLDEN[f"{key}/{sampler}/nfe"][i]
     finally:
         s.stop()

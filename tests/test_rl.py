@@ -314,8 +314,8 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    # Resume reads the resume state, written just after the checkpoint: a kill between the two
-    # leaves the manifest one save ahead, so the resume point is the state's iteration.
+    # Resume reads the resume state; a kill in the middle of a save is finished (or its staged
+    # checkpoint dropped) on resume, so the resume point is the state's iteration.
     saved = int(json.loads((out / "resume.json").read_text())["state"]["iteration"])
     done = subprocess.run(_rl_args(base, out, saved + 2), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -489,3 +489,58 @@ def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path)
     assert result["resumed"] and result["iterations"] == 3 and result["stage"] == 2
     iters = [int(r.split(",")[0]) for r in (clone / "log.csv").read_text().splitlines()[1:]]
     assert iters == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two iterations, a stop, and a third give the weights three in a row give. The resume state
+    does not hold the weights a second time: a resumed trainer takes the base network and adaptor
+    from the checkpoint it names. A save cut short after the resume state was written (the staged
+    checkpoint not yet moved into place) is finished on resume; a resume state naming other
+    weights than the checkpoint's is refused, not mixed."""
+    from safetensors import safe_open
+
+    from d3p_training.rl import trainer as trainer_mod
+    from d3p_training.rl.trainer import NEXT_DIR, Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", iterations=3, n_envs=2, env_workers=1, horizon=8, critic_warmup_iterations=1, zeta1=-1.0,
+                 batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1, save_every=1)  # fmt: skip
+    straight = tmp_path / "straight"
+    Trainer(cfg, base, straight).run()
+    out = tmp_path / "run"
+    Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 2}), base, out).run()
+    with safe_open(str(out / "resume.safetensors"), "pt") as f:
+        assert not [k for k in f.keys() if k.startswith(("/model/", "/adaptor/"))], "weights stored twice"
+    assert json.loads((out / "resume.json").read_text())["state"]["weights_sha256"] == read_manifest(out)["weights"]["sha256"]
+    fresh = Trainer(cfg, base, out)
+    assert fresh._resume() and fresh.iteration == 2
+    saved = load_checkpoint(out)
+    for mine, theirs in ((fresh.policy.model, saved.model), (fresh.policy.adaptor, saved.adaptor)):
+        assert mine is not None and theirs is not None
+        for (k, a), b in zip(mine.state_dict().items(), theirs.state_dict().values(), strict=True):
+            assert torch.equal(a, b), k
+
+    # The third iteration's save stops after its resume state is written.
+    monkeypatch.setattr(trainer_mod.Trainer, "_finish_staged_move", lambda self: (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, base, out).run()
+    monkeypatch.undo()
+    staged = read_manifest(out / NEXT_DIR)["weights"]["sha256"]
+    assert json.loads((out / "resume.json").read_text())["state"]["iteration"] == 3
+    assert read_manifest(out)["provenance"]["iterations"] == 2  # the checkpoint in place is one save behind
+    assert Trainer(cfg, base, out).run() == {"iterations": 3, "resumed": True, "stage": 2}  # only finishes the save
+    assert not (out / NEXT_DIR).exists()
+    assert read_manifest(out)["weights"]["sha256"] == staged and read_manifest(out)["provenance"]["iterations"] == 3
+    assert staged == read_manifest(straight)["weights"]["sha256"]  # the same weights as the run without a stop
+
+    def logged(run: Path) -> list[str]:  # every column but the last three: rollout, update and wall seconds
+        assert LOG_FIELDS[-3:] == ["rollout_s", "update_s", "wall_s"]
+        return [r.rsplit(",", 3)[0] for r in (run / "log.csv").read_text().splitlines()]
+
+    assert len(logged(out)) == 4 and logged(out) == logged(straight)
+    state = json.loads((out / "resume.json").read_text())
+    state["state"]["weights_sha256"] = "0" * 64
+    (out / "resume.json").write_text(json.dumps(state))
+    with pytest.raises(ValueError, match="different saves"):
+        Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 4}), base, out).run()

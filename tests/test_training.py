@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -22,7 +23,7 @@ from d3p_training.cli import main as cli_main
 from d3p_training.collect import rollout_expert
 from d3p_training.data import DatasetError, read_dataset, write_dataset
 from d3p_training.evaluate import EvalConfig, evaluate
-from d3p_training.experts import ExpertConfig
+from d3p_training.experts import ExpertConfig, SquareExpert
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +69,56 @@ def test_square_expert_recovers_from_an_executed_fault() -> None:
     assert len(closing) >= 2, closing
 
 
+def test_square_expert_turns_back_from_a_wrong_way_turn() -> None:
+    """With a turn fault in every episode the wrist first turns toward the other grasp (executed
+    only); the expert turns it back, grasps and inserts. The labels never turn the wrong way."""
+    from d3p_training.experts import _yaw_of
+
+    env = TaskEnv("square")
+    ep, ok, recoveries = rollout_expert(env, seed=5001, config=ExpertConfig(turn_fault_rate=1.0), post_success_steps=0)
+    env.close()
+    assert ok and "wrist turned toward the other grasp" in recoveries, recoveries
+    quat = ep.obs["robot0_eef_quat"]  # (x, y, z, w)
+    yaw = np.unwrap([_yaw_of(_quat_matrix(q)) for q in quat[:80]])
+    turned_to = yaw[60] - yaw[0]  # where the wrist ended up turning, by the end of the orientation
+    wrong = np.sign(yaw[1:15] - yaw[0]) == -np.sign(turned_to)
+    assert abs(turned_to) > 0.3 and wrong.sum() >= 5, (yaw[:20], turned_to)
+    # The recorded rotation commands (about z) point the right way from the first step on.
+    assert np.all(np.sign(ep.actions[:10, 5]) == np.sign(turned_to)), ep.actions[:10, 5]
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def test_square_grasp_yaw_choices() -> None:
+    """Both rules grip the handle (nut yaw + pi/2, mod pi). "current" always stays inside the
+    wrist's reachable range and, where both grasps are reachable, keeps the one the wrist is
+    turned to; "home" takes the one nearer the home yaw, even just past the range's end."""
+    home, current = SquareExpert(ExpertConfig()), SquareExpert(ExpertConfig(grasp_yaw="current"))
+    lo, hi = SquareExpert.yaw_range
+    for nut_yaw in np.linspace(-math.pi, math.pi, 721):
+        for gripper_yaw in (lo, 0.5, 1.55, 2.6, hi):
+            g = current._grasp_yaw(float(nut_yaw), gripper_yaw)
+            assert lo <= g <= hi, (nut_yaw, gripper_yaw, g)
+            assert abs(math.remainder(g - nut_yaw - math.pi / 2, math.pi)) < 1e-9
+            assert abs(math.remainder(home._grasp_yaw(float(nut_yaw), gripper_yaw) - g, math.pi)) < 1e-9
+    both = -0.3  # a grasp yaw with its partner (2.84) also in range
+    nut_yaw = both - math.pi / 2
+    assert current._grasp_yaw(nut_yaw, 0.0) == pytest.approx(both)
+    assert current._grasp_yaw(nut_yaw, 2.5) == pytest.approx(both + math.pi)
+    assert home._grasp_yaw(1.45, 1.55) > hi  # the range the "home" rule overlooks
+    with pytest.raises(ValueError, match="grasp_yaw"):
+        ExpertConfig(grasp_yaw="nearest")
+
+
 @pytest.mark.parametrize("bad", [{"fault_rate": 1.5}, {"fault_rate": -0.1}, {"action_noise": -1.0}])
 def test_expert_config_rejects_out_of_range_values(bad: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
@@ -80,6 +131,12 @@ def test_reset_seed_fixes_initial_state() -> None:
     env.reset(seed=12)
     b = env.reset(seed=11)
     np.testing.assert_allclose(a[:3], b[:3], atol=1e-6)  # cube position
+    # A second environment (as another worker process builds it) has the same cube, so the same
+    # episode seed gives the same first observation whichever environment runs it.
+    other = TaskEnv("lift")
+    np.testing.assert_array_equal(other.raw.sim.model.geom_size, env.raw.sim.model.geom_size)
+    np.testing.assert_array_equal(other.reset(seed=11), a)
+    other.close()
     env.close()
 
 

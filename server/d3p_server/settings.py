@@ -10,10 +10,12 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 # The bundled policies: the Lift D3P policy (base policy + trained stride adaptor; the default,
-# d3p mode unless a request asks for fixed steps) and the behaviour-cloning policy it started from.
+# d3p mode unless a request asks for fixed steps), the behaviour-cloning policy it started from,
+# and the Square D3P policy (seed 0 of the equal-data comparison, DPPO's 1024-wide network).
 BUNDLED_POLICIES = [
     f"lift={REPO_ROOT / 'checkpoints' / 'lift-d3p'}",
     f"lift-bc={REPO_ROOT / 'checkpoints' / 'lift-bc'}",
+    f"square={REPO_ROOT / 'checkpoints' / 'square-d3p-s0'}",
 ]
 
 

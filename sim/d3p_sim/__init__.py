@@ -87,8 +87,9 @@ class TaskEnv:
     """A robosuite task with a flat observation, a sparse reward and per-episode seeding.
 
     ``reset(seed)`` makes the initial object placement a function of the seed, so two policies can
-    be evaluated on the same initial states. Physics with ``hard_reset=False`` is not bit-exact
-    across runs, so success rates remain statistics.
+    be evaluated on the same initial states. ``seed`` here fixes what robosuite draws once when it
+    builds the model (Lift's cube size): 0 unless given, so every process builds the same scene
+    and an episode's seed alone decides it, whichever worker runs it.
     """
 
     def __init__(self, task: str, seed: int | None = None):
@@ -106,7 +107,7 @@ class TaskEnv:
             horizon=self.spec.horizon,
             ignore_done=True,
             hard_reset=False,
-            seed=seed,
+            seed=0 if seed is None else seed,
         )
         self.t = 0
         self._obs: dict[str, np.ndarray] = {}

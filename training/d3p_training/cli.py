@@ -19,6 +19,8 @@ from typing import Any
 
 from d3p_sim import TASKS
 
+from .experts import GRASP_YAW_CHOICES
+
 
 class UsageError(Exception):
     """A command that cannot run as given: ``main`` prints it as one line and exits 2."""
@@ -38,6 +40,18 @@ def _add_collect(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="share of episodes with one executed gripper fault the expert recovers from (Square only; default 0)",
     )
+    p.add_argument(
+        "--turn-fault-rate",
+        type=float,
+        default=0.0,
+        help="share of episodes whose first wrist turn goes, executed only, toward the other grasp (Square only; default 0)",
+    )
+    p.add_argument(
+        "--grasp-yaw",
+        choices=GRASP_YAW_CHOICES,
+        default="home",
+        help="Square: of the two grasps, the one nearer the wrist's home yaw or its current yaw (default home)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed+i (default 0)")
     p.add_argument("--post-success-steps", type=int, default=20, help="steps recorded after the first success (default 20)")
 
@@ -49,6 +63,12 @@ def _add_check_expert(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
     p.add_argument("--action-noise", type=float, default=0.0, help="std of executed-action noise (default 0: clean)")
     p.add_argument("--jitter", type=float, default=0.0, help="waypoint jitter in metres (default 0)")
+    p.add_argument(
+        "--grasp-yaw",
+        choices=GRASP_YAW_CHOICES,
+        default="home",
+        help="Square: of the two grasps, the one nearer the wrist's home yaw or its current yaw (default home)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     p.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
 
@@ -279,6 +299,12 @@ def _run(argv: list[str]) -> int:
 
     if args.command == "collect":
         from .collect import CollectConfig, collect
+        from .experts import ExpertConfig
+
+        try:  # the expert's settings, checked before any worker starts
+            ExpertConfig(args.action_noise, args.jitter, args.fault_rate, args.grasp_yaw, args.turn_fault_rate)
+        except ValueError as e:
+            raise UsageError(str(e).replace("ExpertConfig.", "--").replace("_", "-")) from None
 
         stats = collect(
             CollectConfig(
@@ -289,6 +315,8 @@ def _run(argv: list[str]) -> int:
                 action_noise=args.action_noise,
                 jitter=args.jitter,
                 fault_rate=args.fault_rate,
+                grasp_yaw=args.grasp_yaw,
+                turn_fault_rate=args.turn_fault_rate,
                 seed=args.seed,
                 post_success_steps=args.post_success_steps,
             )
@@ -300,7 +328,7 @@ def _run(argv: list[str]) -> int:
     elif args.command == "check-expert":
         from .collect import check_expert
 
-        result = check_expert(args.task, args.episodes, args.workers, args.action_noise, args.jitter, args.seed)
+        result = check_expert(args.task, args.episodes, args.workers, args.action_noise, args.jitter, args.seed, args.grasp_yaw)
         result["command"] = " ".join(command)
         text = json.dumps(result, indent=2)
         print(text)
@@ -361,7 +389,7 @@ def _run(argv: list[str]) -> int:
         )
         print(json.dumps(train_bc(cfg), indent=2))
     elif args.command == "evaluate":
-        from .evaluate import EvalConfig, evaluate
+        from .evaluate import EvalConfig, OutputFolderError, evaluate
 
         check_evaluate_args(args.checkpoint, args.sampler or ["fixed:10"])
         resolve_device(args.device)
@@ -376,7 +404,10 @@ def _run(argv: list[str]) -> int:
             device=args.device,
             command=command,
         )
-        result = evaluate(cfg)
+        try:
+            result = evaluate(cfg)
+        except OutputFolderError as e:
+            raise UsageError(str(e)) from None
         for name, s in result["samplers"].items():
             print(
                 f"{name:>9}: success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%})  "

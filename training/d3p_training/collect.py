@@ -28,6 +28,8 @@ class CollectConfig:
     action_noise: float = 0.1
     jitter: float = 0.01
     fault_rate: float = 0.0  # share of episodes with one executed gripper fault (Square; see experts.py)
+    grasp_yaw: str = "home"  # Square's choice between its two grasps (see ExpertConfig)
+    turn_fault_rate: float = 0.0  # share of episodes whose first wrist turn goes the wrong way (Square)
     seed: int = 0
     post_success_steps: int = 20  # steps kept after the first success (holding, releasing)
 
@@ -89,7 +91,13 @@ def collect(cfg: CollectConfig) -> dict:
     kept: list[Episode] = []
     tried = succeeded = 0
     recoveries: dict[str, int] = {}  # in the kept episodes
-    expert = ExpertConfig(action_noise=cfg.action_noise, jitter=cfg.jitter, fault_rate=cfg.fault_rate)
+    expert = ExpertConfig(
+        action_noise=cfg.action_noise,
+        jitter=cfg.jitter,
+        fault_rate=cfg.fault_rate,
+        grasp_yaw=cfg.grasp_yaw,
+        turn_fault_rate=cfg.turn_fault_rate,
+    )
     workers = max(1, min(cfg.workers, cfg.num_demos))
     max_tries = cfg.num_demos * 3
     ctx = mp.get_context("spawn")
@@ -121,6 +129,8 @@ def collect(cfg: CollectConfig) -> dict:
         "action_noise": cfg.action_noise,
         "jitter": cfg.jitter,
         "fault_rate": cfg.fault_rate,
+        "grasp_yaw": cfg.grasp_yaw,
+        "turn_fault_rate": cfg.turn_fault_rate,
         "recoveries_in_demos": recoveries,
         "mean_length": float(np.mean([len(e) for e in kept])),
         "wall_time_s": round(wall, 1),
@@ -132,11 +142,14 @@ def collect(cfg: CollectConfig) -> dict:
     return stats
 
 
-def check_expert(task: str, episodes: int, workers: int = 2, action_noise: float = 0.0, jitter: float = 0.0, seed: int = 0) -> dict:
+def check_expert(
+    task: str, episodes: int, workers: int = 2, action_noise: float = 0.0, jitter: float = 0.0, seed: int = 0, grasp_yaw: str = "home"
+) -> dict:
     """Success rate of the scripted expert over exactly ``episodes`` seeded episodes."""
     start = time.time()
     ctx = mp.get_context("spawn")
-    jobs = [(seed + i, ExpertConfig(action_noise=action_noise, jitter=jitter), 0) for i in range(episodes)]
+    config = ExpertConfig(action_noise=action_noise, jitter=jitter, grasp_yaw=grasp_yaw)
+    jobs = [(seed + i, config, 0) for i in range(episodes)]
     with ProcessPoolExecutor(max(1, min(workers, episodes)), mp_context=ctx, initializer=_init_worker, initargs=(task,)) as pool:
         results = list(tqdm(pool.map(_work, jobs), total=episodes, desc=f"expert {task}", unit="ep"))
     ok = [s for _, s, _ in results]
@@ -149,5 +162,6 @@ def check_expert(task: str, episodes: int, workers: int = 2, action_noise: float
         "failed_seeds": failed,
         "action_noise": action_noise,
         "jitter": jitter,
+        "grasp_yaw": grasp_yaw,
         "wall_time_s": round(time.time() - start, 1),
     }

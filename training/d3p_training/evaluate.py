@@ -3,7 +3,8 @@
 Every sampler runs on the same initial states (episode seeds), episodes run to the horizon, and
 each finished episode is appended to ``episodes-<sampler>.jsonl`` at once, so an interrupted
 evaluation resumes where it stopped. ``summary.json`` and a success/return-vs-NFE plot are
-rebuilt from those files at the end.
+rebuilt from those files at the end. An output folder belongs to one checkpoint and horizon
+(``source.json``): finishing it with another is refused, so episodes of two policies never mix.
 """
 
 from __future__ import annotations
@@ -160,6 +161,38 @@ def plot_summary(summaries: dict[str, dict[str, Any]], path: Path, title: str) -
     plt.close(fig)
 
 
+class OutputFolderError(ValueError):
+    """The output folder holds another evaluation's episodes."""
+
+
+def _claim(out: Path, checkpoint: Path, sha256: str, horizon: int | None) -> None:
+    """Refuse an output folder holding episodes of another checkpoint or horizon; else mark it ours.
+
+    The owner is read from ``source.json`` (written before the first episode) or, for folders
+    made before it existed, from ``summary.json``.
+    """
+    mine = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256, "horizon": horizon}
+    for name in ("source.json", "summary.json"):
+        path = out / name
+        if not path.exists():
+            continue
+        try:
+            theirs = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise OutputFolderError(f"{path} is not valid JSON ({e}); move the folder aside or use another --out") from e
+        if theirs.get("checkpoint_sha256") != sha256:
+            raise OutputFolderError(
+                f"{out} holds episodes of {theirs.get('checkpoint')} (weights sha256 {str(theirs.get('checkpoint_sha256'))[:12]}…), "
+                f"not of {checkpoint} ({sha256[:12]}…); use another --out, or delete that folder to start over"
+            )
+        if name == "source.json" and theirs.get("horizon") != horizon:
+            raise OutputFolderError(f"{out} holds episodes with horizon {theirs.get('horizon')}, not {horizon}; use another --out")
+        break
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "source.json").exists():
+        (out / "source.json").write_text(json.dumps(mine, indent=2) + "\n")
+
+
 def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Run (or finish) every sampler's episodes; write summary.json and plot.png. Returns the summary."""
     manifest = read_manifest(cfg.checkpoint)
@@ -170,7 +203,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             raise ValueError(f"sampler {s!r}: K must be in 1..{n_levels}")
         if mode == "d3p" and not manifest.get("adaptor"):
             raise ValueError(f"sampler 'd3p' needs a checkpoint with an adaptor; {cfg.checkpoint} has none")
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    _claim(cfg.out, cfg.checkpoint, manifest["weights"]["sha256"], cfg.horizon)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     todo = []
     for s in cfg.samplers:

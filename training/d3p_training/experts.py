@@ -9,8 +9,11 @@ teaches how to recover from perturbed states (DART-style data collection).
 The Square expert also notices its own failures (a grasp that missed, a nut that slipped out, an
 insertion that jammed on the peg) and starts that part again. So that such recoveries appear in the
 data, ``fault_rate`` makes a share of episodes suffer one fault in *execution only*: the gripper
-opens for a few steps while the nut is carried. The recorded labels stay the expert's clean
-commands, so the dataset shows the state after a fault and the way back, never the fault itself.
+opens for a few steps while the nut is carried. ``turn_fault_rate`` does the same for the first
+turn of the wrist: it turns toward the other of the two grasps pi apart for a few steps, as a
+policy does near the nut yaws where the expert's choice between them jumps. The recorded labels
+stay the expert's clean commands, so the dataset shows the state after a fault and the way back,
+never the fault itself.
 """
 
 from __future__ import annotations
@@ -59,6 +62,9 @@ def _yaw_of(mat: np.ndarray) -> float:
     return math.atan2(mat[1, 0], mat[0, 0])
 
 
+GRASP_YAW_CHOICES = ("home", "current")
+
+
 @dataclass
 class ExpertConfig:
     """Diversity settings for scripted demonstrations."""
@@ -66,13 +72,21 @@ class ExpertConfig:
     action_noise: float = 0.0  # std of Gaussian noise added to executed position/rotation actions
     jitter: float = 0.0  # scale (metres) of per-episode waypoint jitter
     fault_rate: float = 0.0  # share of episodes with one executed (never recorded) fault, where the expert has them
+    # Square: of the two grasps pi apart, take the one nearer the wrist's home yaw ("home"), or the one
+    # nearer the wrist's yaw now ("current"), so a wrist already turning one way keeps going.
+    grasp_yaw: str = "home"
+    # Square: share of episodes whose first wrist turn goes, in execution only, toward the other grasp.
+    turn_fault_rate: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("action_noise", "jitter"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ExpertConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.fault_rate <= 1.0:
-            raise ValueError(f"ExpertConfig.fault_rate must be in [0, 1], got {self.fault_rate}")
+        for name in ("fault_rate", "turn_fault_rate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ExpertConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.grasp_yaw not in GRASP_YAW_CHOICES:
+            raise ValueError(f"ExpertConfig.grasp_yaw must be one of {', '.join(GRASP_YAW_CHOICES)}, got {self.grasp_yaw!r}")
 
 
 class Expert:
@@ -85,6 +99,7 @@ class Expert:
         self.rng = rng or np.random.default_rng()
         self.phase = ""
         self.fault_steps = 0  # while > 0, the executed gripper command is "open" (see SquareExpert)
+        self.executed: np.ndarray | None = None  # set by command(): execute this instead of the label
         self.recoveries: list[str] = []  # what the expert started again, in order
 
     # --- to implement -----------------------------------------------------------------------------
@@ -99,7 +114,8 @@ class Expert:
     def act(self, env: TaskEnv) -> tuple[np.ndarray, np.ndarray]:
         """Returns (clean action to record, noisy action to execute)."""
         clean = self.command(env)
-        noisy = clean.copy()
+        noisy = (clean if self.executed is None else self.executed).copy()
+        self.executed = None
         if self.config.action_noise > 0:
             noisy[:6] += self.rng.normal(0.0, self.config.action_noise, size=6)
         if self.fault_steps > 0:
@@ -256,6 +272,7 @@ class SquareExpert(Expert):
     preferred_yaw = 1.5
     held_gap = 0.03  # the grip site this far (m) above the nut means the nut is not in the fingers
     fault_length = 8  # executed steps of an open gripper in a fault
+    turn_fault_steps = (6, 20)  # executed steps of a wrist turn toward the other grasp (drawn per episode)
 
     def reset(self, env: TaskEnv) -> None:
         self._advance("orient")
@@ -266,6 +283,10 @@ class SquareExpert(Expert):
         self.fault_steps = 0
         # One fault in a share of episodes: the gripper opens this many steps into the lift.
         self.fault_at = int(self.rng.integers(4, 30)) if self.rng.random() < self.config.fault_rate else None
+        # And one wrong-way first turn (no draw at all when off, so other datasets keep their streams).
+        self.turn_fault = 0
+        if self.config.turn_fault_rate > 0 and self.rng.random() < self.config.turn_fault_rate:
+            self.turn_fault = int(self.rng.integers(*self.turn_fault_steps, endpoint=True))
 
     def _start_over(self, why: str) -> None:
         """Back to the beginning of the pick: open, turn the wrist to the nut, approach again."""
@@ -278,6 +299,17 @@ class SquareExpert(Expert):
         bid = raw.obj_body_id[raw.nuts[0].name]
         return np.array(raw.sim.data.body_xpos[bid]), _yaw_of(raw.sim.data.body_xmat[bid].reshape(3, 3))
 
+    def _grasp_yaw(self, nut_yaw: float, gripper_yaw: float) -> float:
+        """Of the two grasps pi apart, the one nearer the home yaw or (``grasp_yaw="current"``) the
+        one inside ``yaw_range`` nearer the wrist's yaw now. Near the nut yaws where the two are
+        equally far from home, "home" flips between them from one episode to the next; "current"
+        keeps the one the wrist has started to turn to, a choice the state itself shows."""
+        if self.config.grasp_yaw == "home":
+            return _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
+        first = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.yaw_range[0])
+        inside = [g for g in (first - math.pi, first, first + math.pi, first + 2 * math.pi) if self.yaw_range[0] <= g <= self.yaw_range[1]]
+        return min(inside, key=lambda g: abs(g - gripper_yaw))
+
     def command(self, env: TaskEnv) -> np.ndarray:
         raw = env.raw
         nut, nut_yaw = self._nut(env)
@@ -286,8 +318,7 @@ class SquareExpert(Expert):
         pos, rot = self.eef(env)
         handle_dir = np.array([math.cos(nut_yaw), math.sin(nut_yaw), 0.0])
         # Fingers close along the eef x axis: put the eef y axis along the handle.
-        # Of the two grasps (pi apart) take the one inside the wrist's comfortable range.
-        grasp_yaw = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
+        grasp_yaw = self._grasp_yaw(nut_yaw, _yaw_of(rot))
         grasp = nut + self.handle_reach * handle_dir + self.offset
         grasp[2] = nut[2] + 0.004
         if self.phase == "orient":
@@ -295,7 +326,15 @@ class SquareExpert(Expert):
             # while it also translates.
             if self._phase_steps == 1:
                 self.hold = pos.copy()
-            if abs(_wrap(_yaw_of(rot) - grasp_yaw)) < 0.05 or self._phase_steps > 40:
+                self.orient_budget = 40 + 2 * self.turn_fault
+            if self.turn_fault > 0:
+                # Execute a turn toward the other grasp (the label stays the turn toward this one).
+                self.turn_fault -= 1
+                other = grasp_yaw - math.pi if grasp_yaw - math.pi >= self.yaw_range[0] else grasp_yaw + math.pi
+                self.executed = self.move(env, self.hold, float(np.clip(other, *self.yaw_range)), _OPEN)
+                if self.turn_fault == 0:
+                    self.recoveries.append("wrist turned toward the other grasp")
+            elif abs(_wrap(_yaw_of(rot) - grasp_yaw)) < 0.05 or self._phase_steps > self.orient_budget:
                 self._advance("approach")
             return self.move(env, self.hold, grasp_yaw, _OPEN)
         picking = self._pick(

@@ -9,8 +9,9 @@
 
 Every iteration appends a row to ``log.csv`` (and TensorBoard under ``tb/``); every
 ``save_every`` iterations the policy is written as a checkpoint the server and ``evaluate`` load,
-and the resume state (``resume.safetensors`` + ``resume.json``: networks, critics, optimisers, reward
-scaler, stage, iteration) is replaced with it, so a killed run resumes from its last checkpoint when
+and the resume state (``resume.safetensors`` + ``resume.json``: critics, optimisers, reward scaler,
+stage, iteration, and the sha256 of the checkpoint's weights, which it does not store a second
+time) is replaced with it, so a killed run resumes from its last checkpoint when
 the same command runs again, on this machine or from a fresh clone where it is committed. The
 random streams need no state of their own: each iteration seeds its rollout noise and minibatch
 order from the run's seed and the iteration number.
@@ -20,6 +21,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +32,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from d3p_policy import AdaptorConfig, AdaptorStrides, DiffusionPolicy, load_checkpoint, save_checkpoint
+from d3p_policy import AdaptorConfig, AdaptorStrides, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
+from d3p_policy.checkpoint import MANIFEST, WEIGHTS
 from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
@@ -53,6 +57,7 @@ from .vecenv import EnvWorkerLost, VecEnv
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
+NEXT_DIR = ".next"  # a checkpoint being saved, until the resume state naming it is written
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
     "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "explained_variance", "approx_kl", "clipfrac", "ratio",
@@ -176,15 +181,16 @@ class Trainer:
         self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
 
     # --- persistence ------------------------------------------------------------------------------
-    def _state(self) -> dict[str, Any]:
+    def _state(self, weights_sha256: str) -> dict[str, Any]:
         return {
             "config": self.cfg.to_dict(),
             "iteration": self.iteration,
             "wall_s": self.wall_s,
             "env_steps": self.env_steps,
             "stage": self.stage.__dict__,
-            "model": self.policy.model.state_dict(),
-            "adaptor": None if self.policy.adaptor is None else self.policy.adaptor.state_dict(),
+            # The base network and the adaptor are the checkpoint's weights (model.safetensors),
+            # not stored twice: this names the weights the rest of the state belongs with.
+            "weights_sha256": weights_sha256,
             "critic": self.critic.state_dict(),
             "adaptor_critic": None if self.adaptor_critic is None else self.adaptor_critic.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
@@ -206,9 +212,12 @@ class Trainer:
         self.iteration, self.wall_s = int(s["iteration"]), float(s["wall_s"])
         self.env_steps = int(s.get("env_steps", 0))  # states saved before it was counted: 0
         self.stage = StageState(**s["stage"])
-        self.policy.model.load_state_dict(s["model"])
-        if self.policy.adaptor is not None:
-            self.policy.adaptor.load_state_dict(s["adaptor"])
+        if "model" in s:  # states saved before the weights were left to the checkpoint
+            self.policy.model.load_state_dict(s["model"])
+            if self.policy.adaptor is not None:
+                self.policy.adaptor.load_state_dict(s["adaptor"])
+        else:
+            self._load_weights(s["weights_sha256"], path)
         self.critic.load_state_dict(s["critic"])
         if self.adaptor_critic is not None:
             self.adaptor_critic.load_state_dict(s["adaptor_critic"])
@@ -241,10 +250,42 @@ class Trainer:
         return prov
 
     def save(self) -> None:
+        """The checkpoint and the resume state, so that an interruption anywhere leaves one whole
+        save: the checkpoint is staged in ``out/.next``, the resume state (naming the staged
+        weights) replaces the old one, then the staged files move into ``out``. ``_resume`` finishes
+        a move that was cut short."""
         self.out.mkdir(parents=True, exist_ok=True)
         prov = self._provenance("d3p" if self.cfg.mode == "d3p" else "dppo", self._note())
-        save_checkpoint(self.policy, self.out, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
-        save_state(self.out, self._state())
+        staged = self.out / NEXT_DIR
+        shutil.rmtree(staged, ignore_errors=True)
+        save_checkpoint(self.policy, staged, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
+        save_state(self.out, self._state(read_manifest(staged)["weights"]["sha256"]))
+        self._finish_staged_move()
+
+    def _finish_staged_move(self) -> None:
+        staged = self.out / NEXT_DIR
+        for name in (WEIGHTS, MANIFEST):  # the manifest last: it names the weights' sha256
+            if (staged / name).exists():
+                os.replace(staged / name, self.out / name)
+        shutil.rmtree(staged, ignore_errors=True)
+
+    def _load_weights(self, sha256: str, state_path: Path) -> None:
+        """Load the base network and adaptor from the checkpoint the resume state names: the one in
+        ``out``, or a staged one whose move into ``out`` an interruption cut short."""
+        staged = self.out / NEXT_DIR
+        if (staged / MANIFEST).exists() and read_manifest(staged)["weights"]["sha256"] == sha256:
+            self._finish_staged_move()
+        if read_manifest(self.out)["weights"]["sha256"] != sha256:
+            raise ValueError(
+                f"{state_path} belongs with weights {sha256[:12]}…, but {self.out / WEIGHTS} holds others; "
+                "the checkpoint and its resume state come from different saves (restore both from one copy)"
+            )
+        saved = load_checkpoint(self.out)
+        self.policy.model.load_state_dict(saved.model.state_dict())
+        if self.policy.adaptor is not None:
+            if saved.adaptor is None:
+                raise ValueError(f"{self.out} has no adaptor, but this run trains one")
+            self.policy.adaptor.load_state_dict(saved.adaptor.state_dict())
 
     def save_stage1(self) -> None:
         """Keep the policy at the end of stage 1 in ``out/stage1``: DPPO with the fixed grid for the

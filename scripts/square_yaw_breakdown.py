@@ -1,0 +1,69 @@
+"""Success of a Square evaluation by the nut's initial yaw, and where the expert's grasp jumps.
+
+    .venv/bin/python scripts/square_yaw_breakdown.py results/bc/square-dppo-size/episodes-fixed10.jsonl
+
+Each episode's initial state is rebuilt from its seed (a reset, no policy), so any committed
+``episodes-*.jsonl`` of a Square evaluation can be broken down. The expert takes, of the two grasps
+pi apart, the one chosen by ``ExpertConfig.grasp_yaw``; the nut yaws where that choice jumps from one
+grasp to the other are printed too, since a policy trained on its demonstrations sees two targets
+there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from d3p_sim import TaskEnv
+from d3p_training.experts import GRASP_YAW_CHOICES, ExpertConfig, SquareExpert, _yaw_of
+
+
+def nut_yaws(seeds: list[int]) -> list[float]:
+    env = TaskEnv("square")
+    out = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        raw = env.raw
+        bid = raw.obj_body_id[raw.nuts[0].name]
+        out.append(_yaw_of(raw.sim.data.body_xmat[bid].reshape(3, 3)))
+    env.close()
+    return out
+
+
+def grasp_jumps(grasp_yaw: str, gripper_yaw: float = 1.55, n: int = 3601) -> list[float]:
+    """Nut yaws where the chosen grasp yaw jumps, for a wrist at ``gripper_yaw`` (home: about 1.55)."""
+    expert = SquareExpert(ExpertConfig(grasp_yaw=grasp_yaw))
+    grid = np.linspace(-math.pi, math.pi, n)
+    g = np.array([expert._grasp_yaw(float(y), gripper_yaw) for y in grid])
+    return [float((grid[i] + grid[i + 1]) / 2) for i in np.flatnonzero(np.abs(np.diff(g)) > 1.0)]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("episodes", type=Path, help="an episodes-*.jsonl of a Square evaluation")
+    p.add_argument("--bins", type=int, default=16, help="yaw bins over [-pi, pi) (default 16)")
+    p.add_argument("--grasp-yaw", choices=GRASP_YAW_CHOICES, default="home", help="the expert's grasp rule (default home)")
+    args = p.parse_args()
+    rows = [json.loads(line) for line in args.episodes.read_text().splitlines() if line.strip()]
+    yaws = nut_yaws([r["seed"] for r in rows])
+    ok = np.array([bool(r["success"]) for r in rows])
+    edges = np.linspace(-math.pi, math.pi, args.bins + 1)
+    idx = np.clip(np.digitize(yaws, edges) - 1, 0, args.bins - 1)
+    print(f"{args.episodes}: {ok.sum()}/{len(ok)} successes")
+    for b in range(args.bins):
+        m = idx == b
+        rate = f"{ok[m].mean():.0%}" if m.any() else "—"
+        print(f"  nut yaw [{edges[b]:+.2f}, {edges[b + 1]:+.2f}): {int(m.sum()):3d} episodes, success {rate}")
+    print("  failed at nut yaws:", " ".join(f"{y:+.2f}" for y, s in sorted(zip(yaws, ok, strict=True)) if not s))
+    print(
+        f"  the expert's grasp jumps ({args.grasp_yaw} rule, wrist at home) at nut yaws:",
+        " ".join(f"{y:+.2f}" for y in grasp_jumps(args.grasp_yaw)),
+    )
+
+
+if __name__ == "__main__":
+    main()
