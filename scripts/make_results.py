@@ -130,16 +130,37 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
     return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {pm(succ, '.0f', '%')} | {pm(ret, '.1f')} | {ra} |"]
 
 
+# D3P runs beside the protocol's, in results/rl/TASK/d3p-TAG-sSEED (checkpoint TASK-d3p-TAG-sSEED),
+# compared with the same seed's equal-data DPPO.
+VARIANT_LABELS = {"init3": "D3P, adaptor started at stride 3"}
+
+
+def _seeds(base: Path, prefix: str) -> list[int]:
+    return sorted(
+        int(d.name[len(prefix) :]) for d in base.glob(f"{prefix}*") if d.name[len(prefix) :].isdigit() and (d / "summary.json").exists()
+    )
+
+
+def _targets_line(label: str, task: str, ds: list[dict], at_k: dict[int, list[dict | None]]) -> str:
+    nfe = _mean_std([c["nfe_mean"] for c in ds])[0]
+    k = max(1, min(10, math.ceil(nfe)))
+    line = f"{label}: mean NFE {nfe:.2f} (paper r_acc {PAPER_RACC[task]:.2f}), compared with DPPO at K = ⌈NFE⌉ = {k}."
+    cells = at_k.get(k, [])
+    if cells and all(cells):
+        dr = _mean_std([c["return_mean"] for c in ds])[0] / _mean_std([c["return_mean"] for c in cells])[0] - 1
+        dsucc = _mean_std([100 * c["success_rate"] for c in ds])[0] - _mean_std([100 * c["success_rate"] for c in cells])[0]
+        line += f" Return {dr:+.1%} and success {dsucc:+.0f} points against it (target: ≥ +5% and ≥ 0)."
+    return line
+
+
 def _protocol_section() -> list[str]:
     """The equal-data comparison (scripts/rl_protocol.sh): per task and training seed, D3P and a DPPO
     run from the same BC checkpoint with the same env steps; cells of 100 episodes; mean ± std over
-    seeds, in the paper's format."""
+    seeds, in the paper's format. D3P variants (``VARIANT_LABELS``) get rows of their own."""
     out: list[str] = []
     for t in TASKS:
         base = ROOT / "results" / "rl" / t
-        seeds = sorted(
-            int(d.name[len("d3p-s") :]) for d in base.glob("d3p-s*") if d.name[len("d3p-s") :].isdigit() and (d / "summary.json").exists()
-        )
+        seeds = _seeds(base, "d3p-s")
         if not seeds:
             continue
         if not out:
@@ -151,15 +172,21 @@ def _protocol_section() -> list[str]:
                 "training seeds; r_acc = Σ NFE of that seed's DPPO at K = 10 / Σ NFE of the row's policy (eq. 15).",
                 "",
             ]
-        d3p = {sd: _cells(_load(base / f"d3p-s{sd}" / "summary.json")).get("d3p") for sd in seeds}
         dppo = {sd: _cells(_load(base / f"dppo-s{sd}" / "summary.json")) for sd in seeds}
         bc = _cells(_load(base / "protocol-bc" / "summary.json"))
         ks = sorted({int(k.split(":")[1]) for sd in seeds for k in dppo[sd]}, reverse=True)
+        at_k = {k: [dppo[sd].get(f"fixed:{k}") for sd in seeds] for k in range(1, 11)}
+        # (label, results/checkpoint tag, {seed: its D3P cell}); the protocol's own run first
+        runs_d3p = [("D3P", "", {sd: _cells(_load(base / f"d3p-s{sd}" / "summary.json")).get("d3p") for sd in seeds})]
+        for tag, label in VARIANT_LABELS.items():
+            vs = [sd for sd in _seeds(base, f"d3p-{tag}-s") if sd in seeds]
+            if vs:
+                runs_d3p.append((label, f"{tag}-", {sd: _cells(_load(base / f"d3p-{tag}-s{sd}" / "summary.json")).get("d3p") for sd in vs}))
         out += [f"### {t}", "", "| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
-
         refs = [dppo[sd].get("fixed:10") for sd in seeds]
-        ds = [d3p[sd] for sd in seeds if d3p[sd]]
-        out += _protocol_row("D3P", ds, [dppo[sd].get("fixed:10") for sd in seeds if d3p[sd]])
+        for label, _, cells in runs_d3p:
+            have = [sd for sd in cells if cells[sd]]
+            out += _protocol_row(label, [cells[sd] for sd in have], [dppo[sd].get("fixed:10") for sd in have])
         for k in ks:
             cells = [dppo[sd][f"fixed:{k}"] for sd in seeds if f"fixed:{k}" in dppo[sd]]
             out += _protocol_row(f"DPPO K = {k}", cells, [dppo[sd].get("fixed:10") for sd in seeds if f"fixed:{k}" in dppo[sd]])
@@ -167,18 +194,29 @@ def _protocol_section() -> list[str]:
             if f"fixed:{k}" in bc:
                 out += _protocol_row(f"BC K = {k}", [bc[f"fixed:{k}"]], [refs[0]])
         out.append("")
-        if ds:
-            nfe = _mean_std([c["nfe_mean"] for c in ds])[0]
-            k = max(1, min(10, math.ceil(nfe)))
-            at_k = [dppo[sd].get(f"fixed:{k}") for sd in seeds if d3p[sd]]
-            lines = [f"Targets (paper r_acc {PAPER_RACC[t]:.2f}): D3P mean NFE {nfe:.2f}, compared with DPPO at K = ⌈NFE⌉ = {k}."]
-            if all(at_k) and at_k:
-                dr = _mean_std([c["return_mean"] for c in ds])[0] / _mean_std([c["return_mean"] for c in at_k])[0] - 1
-                dsucc = _mean_std([100 * c["success_rate"] for c in ds])[0] - _mean_std([100 * c["success_rate"] for c in at_k])[0]
-                lines.append(f"D3P return {dr:+.1%} and success {dsucc:+.0f} points against it (target: ≥ +5% and ≥ 0).")
-            out += [" ".join(lines), ""]
+        for label, _, cells in runs_d3p:
+            have = [sd for sd in cells if cells[sd]]
+            if have:
+                out += [
+                    _targets_line(label, t, [cells[sd] for sd in have], {k: [at_k[k][seeds.index(sd)] for sd in have] for k in at_k}),
+                    "",
+                ]
+        notes = []
+        for label, tag, cells in runs_d3p:
+            for sd in cells:
+                run = ROOT / "checkpoints" / f"{t}-d3p-{tag}s{sd}"
+                notes += [
+                    x
+                    for x in (
+                        _stage3_line(run, f"{label}, seed {sd}"),
+                        _nfe_where_line(base / f"d3p-{tag}s{sd}", run, f"{label}, seed {sd}"),
+                    )
+                    if x
+                ]
+        out += [x for n in notes for x in (n, "")]
         runs = []
-        for name in [f"{t}-{mode}-s{sd}" for sd in seeds for mode in ("d3p", "dppo")]:
+        names = [f"{t}-d3p-{tag}s{sd}" for _, tag, cells in runs_d3p for sd in cells] + [f"{t}-dppo-s{sd}" for sd in seeds]
+        for name in names:
             m = _load(ROOT / "checkpoints" / name / "manifest.json")
             if not m:
                 continue
@@ -188,8 +226,6 @@ def _protocol_section() -> list[str]:
                 f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
                 f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
             )
-        out += [_stage3_line(t, sd) for sd in seeds if _stage3_line(t, sd)]
-        out += [""] if any(_stage3_line(t, sd) for sd in seeds) else []
         if runs:
             out += [
                 "| run | iterations | env steps | wall time | env steps/s | stage switches | command |",
@@ -197,36 +233,62 @@ def _protocol_section() -> list[str]:
             ]
             out += [*runs, ""]
         png = base / "frontier.png"
-        _plot_frontier(t, ds, [d3p[sd] for sd in seeds], dppo, bc, ks, png)
+        _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png)
         out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
     return out
 
 
-def _stage3_line(task: str, seed: int, window: int = 20) -> str:
-    """Whether the seed's D3P run reached stage 3 (mean NFE below ζ2) and, if not, how far off it was:
-    the stochastic rollouts' NFE per iteration, its least-squares slope over the last ``window``
+def _nfe_where_line(results: Path, run: Path, label: str) -> str:
+    """Where a D3P run spent its network evaluations over its evaluation episodes: the chunks before
+    an episode's first success, those after it (the task holds while the episode runs to its
+    horizon), and every chunk of the failed episodes."""
+    path = results / "episodes-d3p.jsonl"
+    m = _load(run / "manifest.json")
+    if not path.exists() or not m:
+        return ""
+    chunk = m["spec"]["act_steps"]  # env steps per chunk: the chunk that holds a step is step // chunk
+    pre: list[int] = []
+    post: list[int] = []
+    failed: list[int] = []
+    for line in path.read_text().splitlines():
+        e = json.loads(line)
+        if e["success"]:
+            cut = e["first_success_step"] // chunk
+            pre += e["nfe"][:cut]
+            post += e["nfe"][cut:]
+        else:
+            failed += e["nfe"]
+
+    def mean(xs: list[int]) -> str:
+        return f"{sum(xs) / len(xs):.2f} ({len(xs):,} chunks)" if xs else "—"
+
+    return f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {mean(failed)} in the failed episodes."
+
+
+def _stage3_line(run: Path, label: str, window: int = 20) -> str:
+    """Whether a D3P run reached stage 3 (mean NFE below ζ2) and, if not, how far off it was: the
+    stochastic rollouts' NFE per iteration, its least-squares slope over the last ``window``
     iterations, and the iterations that slope would still need."""
-    run = ROOT / "checkpoints" / f"{task}-d3p-s{seed}"
     m, cfg = _load(run / "manifest.json"), _load(run / "rl_config.json")
     if not m or not cfg or not (run / "log.csv").exists():
         return ""
     switches = m["provenance"].get("stages", {}).get("switches", [])
     to3 = [x for x in switches if x["to"] == 3]
     if to3:
-        return f"Seed {seed}: stage 3 from iteration {to3[0]['iteration']} (NFE {to3[0]['nfe_mean']:.2f} < ζ2 = {cfg['zeta2']:g})."
+        return f"{label}: stage 3 from iteration {to3[0]['iteration']} (NFE {to3[0]['nfe_mean']:.2f} < ζ2 = {cfg['zeta2']:g})."
     lines = (run / "log.csv").read_text().splitlines()
     head = lines[0].split(",")
     rows = [dict(zip(head, r.split(","), strict=True)) for r in lines[1:]]
     pts = [(int(r["iteration"]), float(r["nfe_mean"])) for r in rows if r["stage"] == "2"][-window:]
     if len(pts) < 2:
-        return f"Seed {seed}: stage 3 not reached (ζ2 = {cfg['zeta2']:g})."
+        return f"{label}: stage 3 not reached (ζ2 = {cfg['zeta2']:g})."
     xs, ys = [p[0] for p in pts], [p[1] for p in pts]
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sum((x - mx) ** 2 for x in xs)
     need = f"about {(ys[-1] - cfg['zeta2']) / -slope:.0f} more iterations at that rate" if slope < 0 else "never at that rate"
     return (
-        f"Seed {seed}: stage 3 **not reached** in {len(rows)} iterations: the rollouts' mean NFE was {ys[-1]:.2f} at the last "
-        f"iteration against ζ2 = {cfg['zeta2']:g}, falling {-slope:.3f} per iteration over the last {len(pts)} ({need})."
+        f"{label}: stage 3 **not reached** in {len(rows)} iterations: the rollouts' mean NFE was {ys[-1]:.2f} at the last "
+        f"iteration against ζ2 = {cfg['zeta2']:g}, {'falling' if slope < 0 else 'rising'} {abs(slope):.3f} per iteration over the last {len(pts)} ({need})."
     )
 
 
@@ -247,7 +309,7 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 
 def _plot_frontier(
-    task: str, ds: list[dict], per_seed: list[dict | None], dppo: dict[int, dict], bc: dict, ks: list[int], path: Path
+    task: str, d3p_runs: list[tuple[str, list[dict | None]]], dppo: dict[int, dict], bc: dict, ks: list[int], path: Path
 ) -> None:
     import matplotlib
 
@@ -261,8 +323,16 @@ def _plot_frontier(
         bl = [(k, bc[f"fixed:{k}"][key] * scale) for k in ks if f"fixed:{k}" in bc]
         if bl:
             ax.plot([k for k, _ in bl], [v for _, v in bl], "s--", color="C7", label="BC, fixed K")
-        for i, c in enumerate(x for x in per_seed if x):
-            ax.plot([c["nfe_mean"]], [c[key] * scale], "*", ms=14, color="C3", label="D3P, one point per seed" if i == 0 else None)
+        for j, (label, per_seed) in enumerate(d3p_runs):
+            for i, c in enumerate(x for x in per_seed if x):
+                ax.plot(
+                    [c["nfe_mean"]],
+                    [c[key] * scale],
+                    "*P"[j % 2],
+                    ms=13,
+                    color=f"C{3 + j}",
+                    label=f"{label}, one point per seed" if i == 0 else None,
+                )
         _label_axes(ax, name)
     _finish(fig, axes, f"{task}: D3P against the fixed-step frontier (equal data)", path)
 

@@ -539,6 +539,7 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
         return [r.rsplit(",", 3)[0] for r in (run / "log.csv").read_text().splitlines()]
 
     assert len(logged(out)) == 4 and logged(out) == logged(straight)
+    assert b"\r" not in (out / "log.csv").read_bytes()  # the resumed log has one line ending throughout
     state = json.loads((out / "resume.json").read_text())
     state["state"]["weights_sha256"] = "0" * 64
     (out / "resume.json").write_text(json.dumps(state))

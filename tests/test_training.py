@@ -289,6 +289,7 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
     assert f"resuming from iteration {saved}" in done.stdout
     iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
     assert iters == sorted(set(iters)) and iters[-1] == saved + 30  # no row from the lost stretch survives
+    assert b"\r" not in (out / "log.csv").read_bytes()  # rows kept and rows appended end alike
     assert read_manifest(out)["provenance"]["iterations"] == saved + 30
 
 

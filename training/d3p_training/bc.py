@@ -102,7 +102,7 @@ def train_bc(cfg: BCConfig) -> dict:
     if not new_log:
         truncate_log(log_path, step + 1)  # rows are logged at completed steps: keep those up to the state's
     log_f = open(log_path, "w" if new_log else "a", newline="")
-    log = csv.writer(log_f)
+    log = csv.writer(log_f, lineterminator="\n")
     if new_log:
         log.writerow(["iteration", "loss", "lr", "elapsed_s"])
 

@@ -299,28 +299,25 @@ def _run(argv: list[str]) -> int:
 
     if args.command == "collect":
         from .collect import CollectConfig, collect
-        from .experts import ExpertConfig
 
+        config = CollectConfig(
+            task=args.task,
+            num_demos=args.num_demos,
+            out=args.out,
+            workers=args.workers,
+            action_noise=args.action_noise,
+            jitter=args.jitter,
+            fault_rate=args.fault_rate,
+            grasp_yaw=args.grasp_yaw,
+            turn_fault_rate=args.turn_fault_rate,
+            seed=args.seed,
+            post_success_steps=args.post_success_steps,
+        )
         try:  # the expert's settings, checked before any worker starts
-            ExpertConfig(args.action_noise, args.jitter, args.fault_rate, args.grasp_yaw, args.turn_fault_rate)
+            config.expert()
         except ValueError as e:
             raise UsageError(str(e).replace("ExpertConfig.", "--").replace("_", "-")) from None
-
-        stats = collect(
-            CollectConfig(
-                task=args.task,
-                num_demos=args.num_demos,
-                out=args.out,
-                workers=args.workers,
-                action_noise=args.action_noise,
-                jitter=args.jitter,
-                fault_rate=args.fault_rate,
-                grasp_yaw=args.grasp_yaw,
-                turn_fault_rate=args.turn_fault_rate,
-                seed=args.seed,
-                post_success_steps=args.post_success_steps,
-            )
-        )
+        stats = collect(config)
         stats["command"] = " ".join(command)
         text = json.dumps(stats, indent=2)
         args.out.with_suffix(".stats.json").write_text(text + "\n")

@@ -33,6 +33,16 @@ class CollectConfig:
     seed: int = 0
     post_success_steps: int = 20  # steps kept after the first success (holding, releasing)
 
+    def expert(self) -> ExpertConfig:
+        """The expert's settings; raises ValueError naming the first one out of range."""
+        return ExpertConfig(
+            action_noise=self.action_noise,
+            jitter=self.jitter,
+            fault_rate=self.fault_rate,
+            grasp_yaw=self.grasp_yaw,
+            turn_fault_rate=self.turn_fault_rate,
+        )
+
 
 def _init_worker(task: str) -> None:
     global _ENV
@@ -91,13 +101,7 @@ def collect(cfg: CollectConfig) -> dict:
     kept: list[Episode] = []
     tried = succeeded = 0
     recoveries: dict[str, int] = {}  # in the kept episodes
-    expert = ExpertConfig(
-        action_noise=cfg.action_noise,
-        jitter=cfg.jitter,
-        fault_rate=cfg.fault_rate,
-        grasp_yaw=cfg.grasp_yaw,
-        turn_fault_rate=cfg.turn_fault_rate,
-    )
+    expert = cfg.expert()
     workers = max(1, min(cfg.workers, cfg.num_demos))
     max_tries = cfg.num_demos * 3
     ctx = mp.get_context("spawn")

@@ -316,7 +316,7 @@ class Trainer:
         log_path = self.out / "log.csv"
         new_log = not resumed or not log_path.exists()  # no saved state: the run starts over, so does its log
         with self._envs() as vec, open(log_path, "w" if new_log else "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS, lineterminator="\n")
             if new_log:
                 writer.writeheader()
             bar = tqdm(total=cfg.iterations, initial=self.iteration, desc=f"{cfg.mode} {cfg.task}", unit="it")
