@@ -3,6 +3,7 @@ stage switching, and short real runs on Lift (end to end, and killed then resume
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -30,7 +31,7 @@ from d3p_training.rl.ppo import (
     gae,
 )
 from d3p_training.rl.rollout import Transitions, chain_log_prob, sample_chains
-from d3p_training.rl.trainer import LOG_FIELDS, StageState, epochs_for, next_stage
+from d3p_training.rl.trainer import LOG_FIELDS, TIMING_FIELDS, StageState, epochs_for, next_stage
 
 # --- GAE ---------------------------------------------------------------------------------------
 
@@ -534,14 +535,60 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
     assert read_manifest(out)["weights"]["sha256"] == staged and read_manifest(out)["provenance"]["iterations"] == 3
     assert staged == read_manifest(straight)["weights"]["sha256"]  # the same weights as the run without a stop
 
-    def logged(run: Path) -> list[str]:  # every column but the last three: rollout, update and wall seconds
-        assert LOG_FIELDS[-3:] == ["rollout_s", "update_s", "wall_s"]
-        return [r.rsplit(",", 3)[0] for r in (run / "log.csv").read_text().splitlines()]
+    def logged(run: Path) -> list[dict[str, str]]:  # every column but the timings
+        with open(run / "log.csv", newline="") as f:
+            return [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in csv.DictReader(f)]
 
-    assert len(logged(out)) == 4 and logged(out) == logged(straight)
+    assert len(logged(out)) == 3 and logged(out) == logged(straight)
     assert b"\r" not in (out / "log.csv").read_bytes()  # the resumed log has one line ending throughout
     state = json.loads((out / "resume.json").read_text())
     state["state"]["weights_sha256"] = "0" * 64
     (out / "resume.json").write_text(json.dumps(state))
     with pytest.raises(ValueError, match="different saves"):
         Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 4}), base, out).run()
+
+
+@pytest.mark.slow
+def test_evaluation_during_training_is_logged_and_changes_no_training(tmp_path: Path) -> None:
+    """Every eval_every iterations the log gets the served policy's (η = 0) success, return and
+    NFE; those episodes draw from no training stream, so the weights are those of a run without
+    them. A log begun before the eval columns existed is carried over when the run resumes."""
+    from d3p_training.rl.trainer import Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    common = dict(iterations=3, n_envs=2, env_workers=1, horizon=8, critic_warmup_iterations=1, zeta1=-1.0, batch_size=64,
+                  adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1, save_every=1)  # fmt: skip
+    with_eval, without = tmp_path / "with", tmp_path / "without"
+    Trainer(preset("lift", eval_every=2, eval_episodes_per_env=1, **common), base, with_eval).run()
+    Trainer(preset("lift", eval_every=None, **common), base, without).run()
+    assert read_manifest(with_eval)["weights"]["sha256"] == read_manifest(without)["weights"]["sha256"]
+    rows = list(csv.DictReader((with_eval / "log.csv").open(newline="")))
+    assert [r["eval_success_rate"] != "" for r in rows] == [True, False, True]  # iterations 0 and 2
+    for r in (rows[0], rows[2]):
+        assert 0.0 <= float(r["eval_success_rate"]) <= 1.0 and float(r["eval_s"]) > 0
+    assert float(rows[0]["eval_nfe_mean"]) == 10.0  # stage 1 at iteration 0: c fixed steps
+    assert float(rows[2]["eval_nfe_mean"]) <= 10.0 and rows[2]["stage"] == "2"  # the adaptor's mean stride
+    assert all(r["eval_s"] == "" for r in list(csv.DictReader((without / "log.csv").open(newline=""))))
+
+    # A log written before the eval columns: resuming rewrites it under today's header, values kept.
+    old_fields = [f for f in LOG_FIELDS if not f.startswith("eval_")]
+    with open(without / "log.csv", newline="") as f:
+        old_rows = [{k: r[k] for k in old_fields} for r in csv.DictReader(f)]
+    with open(without / "log.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=old_fields, lineterminator="\n")
+        w.writeheader()
+        w.writerows(old_rows)
+    Trainer(preset("lift", eval_every=None, **{**common, "iterations": 4}), base, without).run()
+    with open(without / "log.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        assert reader.fieldnames == LOG_FIELDS
+        resumed = list(reader)
+    assert [int(r["iteration"]) for r in resumed] == [0, 1, 2, 3]
+    assert [{k: r[k] for k in old_fields} for r in resumed[:3]] == old_rows
+    # A log with a column this version does not write is refused, not cut.
+    from d3p_training.resume import upgrade_log_header
+
+    (tmp_path / "odd.csv").write_text("iteration,mystery\n0,1\n")
+    with pytest.raises(ValueError, match="mystery"):
+        upgrade_log_header(tmp_path / "odd.csv", LOG_FIELDS)
+    assert (tmp_path / "odd.csv").read_text() == "iteration,mystery\n0,1\n"

@@ -238,6 +238,14 @@ def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None
     assert (out / "plot.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["checkpoint_sha256"] == read_manifest(ckpt)["weights"]["sha256"]
+    # Rerunning a finished evaluation runs nothing and leaves its summary (wall times included) as it was.
+    written = (out / "summary.json").read_bytes()
+    again = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3", "fixed:1"], episodes=2, workers=1, horizon=12))
+    assert (out / "summary.json").read_bytes() == written and again == summary
+    # Asking for one more episode runs only that one and adds its time to the total.
+    more = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3"], episodes=3, workers=1, horizon=12))
+    assert more["samplers"]["fixed:3"]["episodes"] == 3 and more["wall_time_s_total"] >= summary["wall_time_s_total"]
+    assert len((out / "episodes-fixed3.jsonl").read_text().splitlines()) == 3
 
 
 def test_evaluate_refuses_d3p_without_adaptor(lift_dataset: Path, tmp_path: Path) -> None:

@@ -241,6 +241,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     if previous.exists():
         try:
             old = json.loads(previous.read_text())
+            if not todo and json.loads(json.dumps(summaries)) == old.get("samplers"):
+                return old  # nothing ran and nothing changed: keep the summary (and its wall times) as written
             result["wall_time_s_total"] = round(float(old.get("wall_time_s_total", 0.0)) + wall, 1)
         except (json.JSONDecodeError, ValueError):
             result["wall_time_s_total"] = round(wall, 1)

@@ -10,11 +10,12 @@ temporary names first and carry the same random generation id, so a save interru
 two renames is detected and refused instead of being mixed.
 
 Also ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC
-both use it).
+both use it), and ``upgrade_log_header``: carry a log begun under fewer columns over to today's.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import secrets
@@ -94,3 +95,25 @@ def truncate_log(path: Path, below: int) -> None:
     lines = path.read_text().splitlines(keepends=True)
     kept = lines[:1] + [ln for ln in lines[1:] if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) < below]
     path.write_text("".join(kept))
+
+
+def upgrade_log_header(path: Path, fields: list[str]) -> None:
+    """Rewrite a csv log whose header is not ``fields`` (a run begun before a column was added)
+    under ``fields``: every kept value stays in its named column, new columns are empty. A log
+    with a column ``fields`` lacks is refused rather than cut."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header, rows = reader.fieldnames, list(reader)
+    if header is None or list(header) == fields:
+        return
+    lost = sorted(set(header) - set(fields))
+    if lost:
+        raise ValueError(f"{path} has columns this version does not log ({', '.join(lost)}); move it aside to resume")
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields, restval="", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)

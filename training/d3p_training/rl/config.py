@@ -88,6 +88,16 @@ class RLConfig:
     # iteration, where DPPO alone does not lift the return to ζ1 within the hour.
     stage1_max_iterations: int | None = None
 
+    # --- evaluation during training ---------------------------------------------------------------
+    # Every ``eval_every`` iterations (iteration 0 first), before that iteration's rollout, the
+    # policy also runs as it is served: η = 0 and, once the adaptor trains, its mean stride, for
+    # ``eval_episodes_per_env`` episodes in each env from fixed seeds (the same initial states every
+    # time). The log then shows the inference-time success beside the rollout's (η = 1). Nothing of
+    # it is trained on, and it draws from none of the training random streams.
+    eval_every: int | None = 10  # None: never
+    eval_episodes_per_env: int = 2
+    eval_seed_base: int = 20_000_000  # apart from training, demonstration and evaluation seeds
+
     # --- bookkeeping ------------------------------------------------------------------------------
     save_every: int = 5  # iterations between checkpoints
     threads: int = 2  # torch threads of the learner
@@ -104,11 +114,14 @@ class RLConfig:
             "batch_size",
             "adaptor_batch_size",
             "fixed_steps",
+            "eval_episodes_per_env",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.batch_reference_chunk_steps is not None and self.batch_reference_chunk_steps < 1:
             raise ValueError(f"batch_reference_chunk_steps must be >= 1 or null, got {self.batch_reference_chunk_steps}")
+        if self.eval_every is not None and self.eval_every < 1:
+            raise ValueError(f"eval_every must be >= 1 or null, got {self.eval_every}")
         if self.stage1_max_iterations is not None and self.stage1_max_iterations < 1:
             raise ValueError(f"stage1_max_iterations must be >= 1 or null, got {self.stage1_max_iterations}")
         if self.env_workers > self.n_envs:
@@ -141,8 +154,8 @@ class RLConfig:
         return max(1, round(batch * chunk_steps / self.batch_reference_chunk_steps))
 
 
-# Fields a resumed run may change: how long it runs, not how it learns.
-RESUMABLE_FIELDS = ("iterations", "stage1_max_iterations")
+# Fields a resumed run may change: how long it runs and what it measures, not how it learns.
+RESUMABLE_FIELDS = ("iterations", "stage1_max_iterations", "eval_every", "eval_episodes_per_env", "eval_seed_base")
 
 
 # Per-task values of the paper's "Task-specific hyperparameters" table (update epochs, adaptor

@@ -157,7 +157,7 @@ def collect(
     """Run ``cfg.episodes_per_iteration`` episodes in every env to the horizon; record everything."""
     t0 = time.time()
     spec = policy.spec
-    horizon = cfg.horizon or _task_horizon(spec.task)
+    horizon = cfg.horizon or task_horizon(spec.task)
     ta = spec.act_steps
     chunks = math.ceil(horizon / ta)
     n_env = cfg.n_envs
@@ -250,7 +250,7 @@ def _flatten(per_step: list[tuple[int, list[dict[str, torch.Tensor]]]], nfe: tor
     )
 
 
-def _task_horizon(task: str) -> int:
+def task_horizon(task: str) -> int:
     from d3p_sim import get_task
 
     return get_task(task).horizon

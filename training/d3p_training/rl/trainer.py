@@ -38,7 +38,7 @@ from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
 from ..provenance import provenance
-from ..resume import load_state, save_state, truncate_log
+from ..resume import load_state, save_state, truncate_log, upgrade_log_header
 from .config import RESUMABLE_FIELDS, RLConfig
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import (
@@ -52,7 +52,7 @@ from .ppo import (
     normalize,
 )
 from .ray_envs import RayVecEnv
-from .rollout import Rollout, collect, transition_log_prob
+from .rollout import Rollout, collect, task_horizon, transition_log_prob
 from .vecenv import EnvWorkerLost, VecEnv
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
@@ -62,9 +62,10 @@ LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
     "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "explained_variance", "approx_kl", "clipfrac", "ratio",
     "adaptor_pg_loss", "adaptor_v_loss", "adaptor_kl", "adaptor_clipfrac", "adaptor_entropy", "adaptor_reward_mean", "env_adv_abs_mean",
-    "stride_adv_corr", "minibatch", "adaptor_minibatch", "transitions", "chunk_steps", "env_steps", "env_steps_total", "rollout_s",
-    "update_s", "wall_s",
+    "stride_adv_corr", "minibatch", "adaptor_minibatch", "eval_success_rate", "eval_return_mean", "eval_nfe_mean", "transitions",
+    "chunk_steps", "env_steps", "env_steps_total", "eval_s", "rollout_s", "update_s", "wall_s",
 ]  # fmt: skip
+TIMING_FIELDS = ("eval_s", "rollout_s", "update_s", "wall_s")  # the columns that differ between two runs of one config
 # TensorBoard tags as CleanRL names them: losses/… for the optimisation, charts/… for the run.
 TB_TAGS = {
     "pg_loss": "losses/policy_loss", "v_loss": "losses/value_loss", "explained_variance": "losses/explained_variance",
@@ -72,6 +73,7 @@ TB_TAGS = {
     "adaptor_pg_loss": "losses/adaptor_policy_loss", "adaptor_v_loss": "losses/adaptor_value_loss", "adaptor_kl": "losses/adaptor_approx_kl",
     "adaptor_clipfrac": "losses/adaptor_clipfrac", "adaptor_entropy": "losses/adaptor_entropy",
     "return_mean": "charts/episodic_return", "success_rate": "charts/success_rate", "nfe_mean": "charts/nfe",
+    "eval_return_mean": "eval/episodic_return", "eval_success_rate": "eval/success_rate", "eval_nfe_mean": "eval/nfe",
 }  # fmt: skip
 
 
@@ -227,6 +229,7 @@ class Trainer:
             self.adaptor_opt.load_state_dict(s["adaptor_opt"])
         self.scaler.load_state_dict(s["scaler"])
         truncate_log(self.out / "log.csv", self.iteration)
+        upgrade_log_header(self.out / "log.csv", LOG_FIELDS)  # logs begun before a column was added
         return True
 
     def _provenance(self, stage: str, note: str) -> dict[str, Any]:
@@ -360,23 +363,64 @@ class Trainer:
             return RayVecEnv(cfg.task, cfg.n_envs, cfg.env_workers, address=self.ray_address)
         return VecEnv(cfg.task, cfg.n_envs, cfg.env_workers)
 
-    def _collect(self, vec: VecEnv | RayVecEnv, adaptive: bool) -> Rollout:
-        """This iteration's rollout. If an environment worker dies, the workers are replaced and
-        the rollout is redone from its first episode with the same seeds and noise (nothing of the
-        broken one is used), up to ``MAX_REDOS`` times."""
-        cfg, it = self.cfg, self.iteration
+    def _redone_on_lost_worker(self, vec: VecEnv | RayVecEnv, run: Any, what: str) -> Any:
+        """``run()``, redone from its start if an environment worker dies: the workers are
+        replaced and ``run`` starts over with the same seeds and noise (nothing of the broken try is
+        used), up to ``MAX_REDOS`` times."""
         attempt = 0
         while True:
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
             try:
-                return collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
+                return run()
             except EnvWorkerLost as e:
                 attempt += 1
                 if attempt > MAX_REDOS:
                     raise
                 self.rollouts_redone += 1
-                tqdm.write(f"iteration {it}: {e}; replacing the environment workers and redoing the rollout")
+                tqdm.write(f"iteration {self.iteration}: {e}; replacing the environment workers and redoing the {what}")
                 vec.restart()
+
+    def _collect(self, vec: VecEnv | RayVecEnv, adaptive: bool) -> Rollout:
+        """This iteration's rollout (redone whole if an environment worker dies)."""
+        cfg, it = self.cfg, self.iteration
+
+        def run() -> Rollout:
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + it)
+            return collect(vec, self.policy, cfg, it, adaptive, self.adaptor_critic, gen)
+
+        return self._redone_on_lost_worker(vec, run, "rollout")
+
+    def evaluate_served(self, vec: VecEnv | RayVecEnv, adaptive: bool) -> dict[str, float]:
+        """The policy as the server runs it (η = 0; the adaptor's mean stride once ``adaptive``,
+        else c fixed steps) for ``eval_episodes_per_env`` episodes per env from the fixed seeds
+        ``eval_seed_base + …``, with fixed initial noise: a number comparable across iterations.
+        → eval_success_rate, eval_return_mean, eval_nfe_mean, eval_s."""
+        cfg = self.cfg
+        sampler = "d3p" if adaptive else f"fixed:{cfg.fixed_steps}"
+        horizon = cfg.horizon or task_horizon(cfg.task)
+        ta = self.policy.spec.act_steps
+
+        def run() -> dict[str, float]:
+            t0 = time.time()
+            gen = torch.Generator().manual_seed(cfg.eval_seed_base)
+            success, returns, nfe = [], [], []
+            for ep in range(cfg.eval_episodes_per_env):
+                obs = vec.reset(cfg.eval_seed_base + ep * cfg.n_envs + np.arange(cfg.n_envs))
+                ret, succ = np.zeros(cfg.n_envs), np.zeros(cfg.n_envs, bool)
+                for c in range(-(-horizon // ta)):
+                    actions, chain = self.policy.sample(obs, sampler, generator=gen)
+                    obs, rew, s = vec.step(actions[:, : min(ta, horizon - c * ta)])
+                    ret, succ = ret + rew, succ | s
+                    nfe.append(chain.nfe.numpy())
+                success.append(succ)
+                returns.append(ret)
+            return {
+                "eval_success_rate": float(np.concatenate(success).mean()),
+                "eval_return_mean": float(np.concatenate(returns).mean()),
+                "eval_nfe_mean": float(np.concatenate(nfe).mean()),
+                "eval_s": round(time.time() - t0, 2),
+            }
+
+        return self._redone_on_lost_worker(vec, run, "evaluation")
 
     def iteration_step(self, vec: VecEnv | RayVecEnv) -> dict[str, Any]:
         cfg = self.cfg
@@ -384,6 +428,9 @@ class Trainer:
         stage = self.stage.stage
         adaptive = stage >= 2
         self.policy.model.eval()
+        evaluation: dict[str, Any] = {}
+        if cfg.eval_every is not None and it % cfg.eval_every == 0:
+            evaluation = self.evaluate_served(vec, adaptive)
         ro = self._collect(vec, adaptive)
         t1 = time.time()
         epochs = epochs_for(stage, cfg)
@@ -407,6 +454,7 @@ class Trainer:
             "rollout_s": round(ro.wall_s, 2),
             "update_s": round(time.time() - t1, 2),
             **stats,
+            **evaluation,
         }
         self.env_steps += ro.env_steps
         self.stage = next_stage(self.stage, cfg, it, row["return_mean"], row["nfe_mean"])
