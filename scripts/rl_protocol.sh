@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
 # One seed of the equal-data comparison on one task, in the fixed results layout:
-#   1. D3P from the task's BC checkpoint        -> checkpoints/TASK-d3p-sSEED
+#   1. D3P from the task's BC checkpoint        -> checkpoints/TASK-d3p-[BASE-]sSEED
 #   2. DPPO (fixed K = 10) from the same BC checkpoint, with the same seed, the same iterations and
-#      so the same environment steps           -> checkpoints/TASK-dppo-sSEED
+#      so the same environment steps           -> checkpoints/TASK-dppo-[BASE-]sSEED
 #   3. 100 episodes per cell on seeds 100000-100099 (the same initial states in every cell):
-#      D3P with its adaptor                     -> results/rl/TASK/d3p-sSEED/episodes-d3p.jsonl
+#      D3P with its adaptor                     -> results/rl/TASK/d3p-[BASE-]sSEED/episodes-d3p.jsonl
 #      DPPO at K = 10, 5, 4, 3, 2 and ceil(D3P's mean NFE)
-#                                               -> results/rl/TASK/dppo-sSEED/episodes-fixedK.jsonl
-#      BC at the same K                         -> results/rl/TASK/protocol-bc/episodes-fixedK.jsonl
+#                                               -> results/rl/TASK/dppo-[BASE-]sSEED/episodes-fixedK.jsonl
+#      BC at the same K                         -> results/rl/TASK/protocol-bc[-BASE]/episodes-fixedK.jsonl
+# BASE names the BC checkpoint when a task's base changed after runs on an earlier one had been
+# committed: Square's protocol base is square-bc-t (91/100 at K = 10, tag "t"); its first runs,
+# untagged, started from square-bc-dppo-size (86/100). BC=path and TAG=name (TAG= for none)
+# override both, e.g. to finish the earlier base's cells:
+#   BC=checkpoints/square-bc-dppo-size TAG= STAGE=eval scripts/rl_protocol.sh square 0 60 ...
 # Every step resumes: rerun the same line after an interruption (training continues from its last
 # checkpoint, evaluation keeps the finished episodes). Extra arguments go to both training runs
 # (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
@@ -17,11 +22,15 @@ set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
 cd "$(dirname "$0")/.."
 case $task in
-  square) bc=checkpoints/square-bc-dppo-size ;;
-  *) bc=checkpoints/$task-bc ;;
+  square) bc=checkpoints/square-bc-t tag=t ;;
+  *) bc=checkpoints/$task-bc tag= ;;
 esac
-d3p=checkpoints/$task-d3p-s$seed
-dppo=checkpoints/$task-dppo-s$seed
+bc=${BC:-$bc}
+tag=${TAG-$tag}
+run=${tag:+$tag-}s$seed  # the run's name after the mode: s0, or t-s0 on a tagged base
+d3p=checkpoints/$task-d3p-$run
+dppo=checkpoints/$task-dppo-$run
+bc_cells=results/rl/$task/protocol-bc${tag:+-$tag}
 stage=${STAGE:-all}
 episodes=${EPISODES:-100}
 
@@ -32,10 +41,10 @@ fi
 [ "$stage" = train ] && exit 0
 
 ev() { .venv/bin/d3p-train evaluate --episodes "$episodes" --workers 2 "$@"; }
-ev --checkpoint "$d3p" --out "results/rl/$task/d3p-s$seed" --sampler d3p
-nfe_k=$(.venv/bin/python - "$task" "$seed" <<'EOF'
+ev --checkpoint "$d3p" --out "results/rl/$task/d3p-$run" --sampler d3p
+nfe_k=$(.venv/bin/python - "results/rl/$task/d3p-$run/summary.json" <<'EOF'
 import json, math, sys
-s = json.load(open(f"results/rl/{sys.argv[1]}/d3p-s{sys.argv[2]}/summary.json"))
+s = json.load(open(sys.argv[1]))
 print(max(1, min(10, math.ceil(s["samplers"]["d3p"]["nfe_mean"]))))
 EOF
 )
@@ -43,5 +52,5 @@ samplers=()
 for k in 10 5 4 3 2 "$nfe_k"; do
   case " ${samplers[*]} " in *" --sampler fixed:$k "*) ;; *) samplers+=(--sampler "fixed:$k") ;; esac
 done
-ev --checkpoint "$dppo" --out "results/rl/$task/dppo-s$seed" "${samplers[@]}"
-ev --checkpoint "$bc" --out "results/rl/$task/protocol-bc" "${samplers[@]}"
+ev --checkpoint "$dppo" --out "results/rl/$task/dppo-$run" "${samplers[@]}"
+ev --checkpoint "$bc" --out "$bc_cells" "${samplers[@]}"
