@@ -131,7 +131,7 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
 
 
 # D3P runs beside the protocol's, in results/rl/TASK/d3p-TAG-sSEED (checkpoint TASK-d3p-TAG-sSEED),
-# compared with the same seed's equal-data DPPO.
+# compared with the same seed's equal-data DPPO on the untagged base.
 VARIANT_LABELS = {"init3": "D3P, adaptor started at stride 3"}
 
 
@@ -139,6 +139,13 @@ def _seeds(base: Path, prefix: str) -> list[int]:
     return sorted(
         int(d.name[len(prefix) :]) for d in base.glob(f"{prefix}*") if d.name[len(prefix) :].isdigit() and (d / "summary.json").exists()
     )
+
+
+def _protocol_bases(base: Path) -> list[str]:
+    """The BC bases a task's protocol ran on, newest first: "" (the task's first base, untagged runs)
+    and every tag with a ``protocol-bc-TAG`` folder (runs ``d3p-TAG-sSEED``, ``dppo-TAG-sSEED``)."""
+    tags = sorted(d.name[len("protocol-bc-") :] for d in base.glob("protocol-bc-*") if d.is_dir())
+    return [*tags, ""]
 
 
 def _targets_line(label: str, task: str, ds: list[dict], at_k: dict[int, list[dict | None]]) -> str:
@@ -154,88 +161,125 @@ def _targets_line(label: str, task: str, ds: list[dict], at_k: dict[int, list[di
 
 
 def _protocol_section() -> list[str]:
-    """The equal-data comparison (scripts/rl_protocol.sh): per task and training seed, D3P and a DPPO
-    run from the same BC checkpoint with the same env steps; cells of 100 episodes; mean ± std over
-    seeds, in the paper's format. D3P variants (``VARIANT_LABELS``) get rows of their own."""
+    """The equal-data comparison (scripts/rl_protocol.sh): per task, BC base and training seed, D3P
+    and a DPPO run from the same BC checkpoint with the same env steps; cells of 100 episodes; mean
+    ± std over seeds, in the paper's format."""
     out: list[str] = []
     for t in TASKS:
         base = ROOT / "results" / "rl" / t
-        seeds = _seeds(base, "d3p-s")
-        if not seeds:
-            continue
-        if not out:
-            out += ["## Equal-data comparison: D3P against DPPO and BC at fixed K, two seeds", ""]
-            out += [
-                "Made by `scripts/rl_protocol.sh TASK SEED ITERATIONS`: for each training seed a D3P run and a DPPO run",
-                "(fixed K = 10) from the same BC checkpoint with the same seed and the same environment steps;",
-                "every cell is 100 episodes on seeds 100000–100099. Success and return are mean ± std over the",
-                "training seeds; r_acc = Σ NFE of that seed's DPPO at K = 10 / Σ NFE of the row's policy (eq. 15).",
-                "",
-            ]
-        dppo = {sd: _cells(_load(base / f"dppo-s{sd}" / "summary.json")) for sd in seeds}
-        bc = _cells(_load(base / "protocol-bc" / "summary.json"))
-        ks = sorted({int(k.split(":")[1]) for sd in seeds for k in dppo[sd]}, reverse=True)
-        at_k = {k: [dppo[sd].get(f"fixed:{k}") for sd in seeds] for k in range(1, 11)}
-        # (label, results/checkpoint tag, {seed: its D3P cell}); the protocol's own run first
-        runs_d3p = [("D3P", "", {sd: _cells(_load(base / f"d3p-s{sd}" / "summary.json")).get("d3p") for sd in seeds})]
-        for tag, label in VARIANT_LABELS.items():
-            vs = [sd for sd in _seeds(base, f"d3p-{tag}-s") if sd in seeds]
-            if vs:
-                runs_d3p.append((label, f"{tag}-", {sd: _cells(_load(base / f"d3p-{tag}-s{sd}" / "summary.json")).get("d3p") for sd in vs}))
-        out += [f"### {t}", "", "| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
-        refs = [dppo[sd].get("fixed:10") for sd in seeds]
-        for label, _, cells in runs_d3p:
-            have = [sd for sd in cells if cells[sd]]
-            out += _protocol_row(label, [cells[sd] for sd in have], [dppo[sd].get("fixed:10") for sd in have])
-        for k in ks:
-            cells = [dppo[sd][f"fixed:{k}"] for sd in seeds if f"fixed:{k}" in dppo[sd]]
-            out += _protocol_row(f"DPPO K = {k}", cells, [dppo[sd].get("fixed:10") for sd in seeds if f"fixed:{k}" in dppo[sd]])
-        for k in ks:
-            if f"fixed:{k}" in bc:
-                out += _protocol_row(f"BC K = {k}", [bc[f"fixed:{k}"]], [refs[0]])
-        out.append("")
-        for label, _, cells in runs_d3p:
-            have = [sd for sd in cells if cells[sd]]
-            if have:
+        for tag in _protocol_bases(base):
+            block = _protocol_block(t, base, tag)
+            if block and not out:
+                out += ["## Equal-data comparison: D3P against DPPO and BC at fixed K, two seeds", ""]
                 out += [
-                    _targets_line(label, t, [cells[sd] for sd in have], {k: [at_k[k][seeds.index(sd)] for sd in have] for k in at_k}),
+                    "Made by `scripts/rl_protocol.sh TASK SEED ITERATIONS`: for each training seed a D3P run and a DPPO run",
+                    "(fixed K = 10) from the same BC checkpoint with the same seed and the same environment steps;",
+                    "every cell is 100 episodes on seeds 100000–100099. Success and return are mean ± std over the",
+                    "training seeds; r_acc = Σ NFE of that seed's DPPO at K = 10 / Σ NFE of the row's policy (eq. 15).",
+                    "Where a task's BC base changed after runs had been committed, each base has its own table, the",
+                    "protocol's present base first; runs on a later base carry its tag (`d3p-TAG-sSEED`).",
                     "",
                 ]
-        notes = []
-        for label, tag, cells in runs_d3p:
-            for sd in cells:
-                run = ROOT / "checkpoints" / f"{t}-d3p-{tag}s{sd}"
-                notes += [
-                    x
-                    for x in (
-                        _stage3_line(run, f"{label}, seed {sd}"),
-                        _nfe_where_line(base / f"d3p-{tag}s{sd}", run, f"{label}, seed {sd}"),
-                    )
-                    if x
-                ]
-        out += [x for n in notes for x in (n, "")]
-        runs = []
-        names = [f"{t}-d3p-{tag}s{sd}" for _, tag, cells in runs_d3p for sd in cells] + [f"{t}-dppo-s{sd}" for sd in seeds]
-        for name in names:
-            m = _load(ROOT / "checkpoints" / name / "manifest.json")
-            if not m:
-                continue
-            p = m["provenance"]
-            sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
-            runs.append(
-                f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
-                f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
-            )
-        if runs:
+            out += block
+    return out
+
+
+def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
+    """One task's comparison on one BC base (``tag`` "" for the task's first base). D3P variants
+    (``VARIANT_LABELS``, on the first base) get rows of their own."""
+    pre = f"{tag}-" if tag else ""  # runs are MODE-{pre}sSEED
+    seeds = _seeds(base, f"d3p-{pre}s")
+    if not seeds:
+        return []
+    bc_dir = base / (f"protocol-bc-{tag}" if tag else "protocol-bc")
+    dppo = {sd: _cells(_load(base / f"dppo-{pre}s{sd}" / "summary.json")) for sd in seeds}
+    bc_summary = _load(bc_dir / "summary.json") or _load(bc_dir / "source.json") or {}
+    bc = _cells(bc_summary)
+    ks = sorted({int(k.split(":")[1]) for sd in seeds for k in dppo[sd]}, reverse=True)
+    at_k = {k: [dppo[sd].get(f"fixed:{k}") for sd in seeds] for k in range(1, 11)}
+    # (label, results/checkpoint tag, {seed: its D3P cell}); the protocol's own run first
+    runs_d3p = [("D3P", pre, {sd: _cells(_load(base / f"d3p-{pre}s{sd}" / "summary.json")).get("d3p") for sd in seeds})]
+    for vtag, label in VARIANT_LABELS.items() if not tag else ():
+        vs = [sd for sd in _seeds(base, f"d3p-{vtag}-s") if sd in seeds]
+        if vs:
+            runs_d3p.append((label, f"{vtag}-", {sd: _cells(_load(base / f"d3p-{vtag}-s{sd}" / "summary.json")).get("d3p") for sd in vs}))
+    bc_name = Path(bc_summary.get("checkpoint", "?")).name
+    out = [f"### {t}" + (f", base {bc_name}" if bc_name != "?" else ""), ""]
+    out += ["| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
+    refs = [dppo[sd].get("fixed:10") for sd in seeds]
+    for label, _, cells in runs_d3p:
+        have = [sd for sd in cells if cells[sd]]
+        out += _protocol_row(label, [cells[sd] for sd in have], [dppo[sd].get("fixed:10") for sd in have])
+    for k in ks:
+        cells = [dppo[sd][f"fixed:{k}"] for sd in seeds if f"fixed:{k}" in dppo[sd]]
+        out += _protocol_row(f"DPPO K = {k}", cells, [dppo[sd].get("fixed:10") for sd in seeds if f"fixed:{k}" in dppo[sd]])
+    for k in sorted({*ks, *(int(k.split(":")[1]) for k in bc)}, reverse=True):
+        if f"fixed:{k}" in bc:
+            out += _protocol_row(f"BC K = {k}", [bc[f"fixed:{k}"]], [refs[0]])
+    out.append("")
+    for label, _, cells in runs_d3p:
+        have = [sd for sd in cells if cells[sd]]
+        if have:
             out += [
-                "| run | iterations | env steps | wall time | env steps/s | stage switches | command |",
-                "|---|---|---|---|---|---|---|",
+                _targets_line(label, t, [cells[sd] for sd in have], {k: [at_k[k][seeds.index(sd)] for sd in have] for k in at_k}),
+                "",
             ]
-            out += [*runs, ""]
-        png = base / "frontier.png"
+    notes = []
+    for label, rtag, cells in runs_d3p:
+        for sd in cells:
+            run = ROOT / "checkpoints" / f"{t}-d3p-{rtag}s{sd}"
+            notes += [
+                x
+                for x in (
+                    _stage3_line(run, f"{label}, seed {sd}"),
+                    _nfe_where_line(base / f"d3p-{rtag}s{sd}", run, f"{label}, seed {sd}"),
+                    _served_gap_line(run, f"{label}, seed {sd}"),
+                )
+                if x
+            ]
+    out += [x for n in notes for x in (n, "")]
+    runs = []
+    names = [f"{t}-d3p-{rtag}s{sd}" for _, rtag, cells in runs_d3p for sd in cells] + [f"{t}-dppo-{pre}s{sd}" for sd in seeds]
+    for name in names:
+        m = _load(ROOT / "checkpoints" / name / "manifest.json")
+        if not m:
+            continue
+        p = m["provenance"]
+        sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
+        runs.append(
+            f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
+            f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
+        )
+    if runs:
+        out += [
+            "| run | iterations | env steps | wall time | env steps/s | stage switches | command |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        out += [*runs, ""]
+    png = base / (f"frontier-{tag}.png" if tag else "frontier.png")
+    if any(dppo.values()) or bc:
         _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png)
         out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
     return out
+
+
+def _served_gap_line(run: Path, label: str) -> str:
+    """The rollouts' success (η = 1, sampled strides) beside the served policy's (η = 0, the
+    adaptor's mean stride) at the iterations where the trainer measured both (``eval_every``)."""
+    import csv
+
+    log = run / "log.csv"
+    if not log.exists():
+        return ""
+    with open(log, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("eval_success_rate")]
+    if not rows:
+        return ""
+    pairs = ", ".join(
+        f"it {r['iteration']}: {float(r['success_rate']):.2f} / {float(r['eval_success_rate']):.2f} at NFE {float(r['eval_nfe_mean']):.2f}"
+        for r in rows
+    )
+    return f"{label}, success of the rollouts (η = 1) / of the served policy (η = 0, fixed seeds) during training: {pairs}."
 
 
 def _nfe_where_line(results: Path, run: Path, label: str) -> str:
