@@ -3,6 +3,7 @@ rollout redone by the trainer, and the same training command on a two-node Ray c
 
 from __future__ import annotations
 
+import csv
 import os
 import secrets
 import shutil
@@ -72,16 +73,19 @@ def test_a_killed_env_worker_is_reported_and_replaced(backend: str) -> None:
 
 
 @pytest.mark.slow
-def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A worker killed mid-rollout: that iteration's rollout is collected again from its start with
-    fresh workers, and each iteration is logged once."""
+@pytest.mark.parametrize("evaluate", [False, True])
+def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, evaluate: bool) -> None:
+    """A worker killed mid-rollout (or mid-evaluation, which comes first in an iteration that has
+    one): that rollout or evaluation is run again from its start with fresh workers, and each
+    iteration is logged once."""
     from d3p_training.rl import vecenv
     from d3p_training.rl.config import preset
     from d3p_training.rl.trainer import Trainer
 
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     cfg = preset("lift", iterations=2, n_envs=2, episodes_per_iteration=1, env_workers=2, horizon=12, critic_warmup_iterations=1, zeta1=-1.0,
-                 batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1)  # fmt: skip
+                 batch_size=64, adaptor_batch_size=64, batch_reference_chunk_steps=None, threads=1,
+                 eval_every=1 if evaluate else None, eval_episodes_per_env=1)  # fmt: skip
     calls = {"n": 0}
     step = vecenv.VecEnv.step
 
@@ -96,7 +100,12 @@ def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypa
     assert result["rollouts_redone"] == 1 and result["iterations"] == 2
     iters = [int(r.split(",")[0]) for r in (tmp_path / "out" / "log.csv").read_text().splitlines()[1:]]
     assert iters == [0, 1]
-    assert calls["n"] == 2 + 3 + 3  # 3 chunk steps per 12-step episode: 2 until the loss, the redo, iteration 1
+    # 3 chunk steps per 12-step episode: 2 until the loss, the redo, then the rest of the iterations
+    if evaluate:  # the loss hits iteration 0's evaluation; each iteration then evaluates and rolls out
+        assert calls["n"] == 2 + 3 + 3 + 3 + 3
+        assert all(r["eval_success_rate"] != "" for r in csv.DictReader((tmp_path / "out" / "log.csv").open(newline="")))
+    else:
+        assert calls["n"] == 2 + 3 + 3
 
 
 CLUSTER_CHECK = """
