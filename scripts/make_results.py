@@ -6,6 +6,7 @@ the table of RL runs in docs/training.md (between its ``runs:begin`` / ``runs:en
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -14,6 +15,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("lift", "can", "square")
 PHASES = ("approach", "grasp", "lift", "place")  # d3p_training.trace.PHASES (kept import-free)
+
+
+def _log_rows(path: Path) -> list[dict[str, str]]:
+    """A training log (log.csv) as one dict per row, keyed by its header; [] when there is none."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def _load(path: Path) -> dict | None:
@@ -266,13 +275,7 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
 def _served_gap_line(run: Path, label: str) -> str:
     """The rollouts' success (η = 1, sampled strides) beside the served policy's (η = 0, the
     adaptor's mean stride) at the iterations where the trainer measured both (``eval_every``)."""
-    import csv
-
-    log = run / "log.csv"
-    if not log.exists():
-        return ""
-    with open(log, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("eval_success_rate")]
+    rows = [r for r in _log_rows(run / "log.csv") if r.get("eval_success_rate")]
     if not rows:
         return ""
     pairs = ", ".join(
@@ -320,9 +323,7 @@ def _stage3_line(run: Path, label: str, window: int = 20) -> str:
     to3 = [x for x in switches if x["to"] == 3]
     if to3:
         return f"{label}: stage 3 from iteration {to3[0]['iteration']} (NFE {to3[0]['nfe_mean']:.2f} < ζ2 = {cfg['zeta2']:g})."
-    lines = (run / "log.csv").read_text().splitlines()
-    head = lines[0].split(",")
-    rows = [dict(zip(head, r.split(","), strict=True)) for r in lines[1:]]
+    rows = _log_rows(run / "log.csv")
     pts = [(int(r["iteration"]), float(r["nfe_mean"])) for r in rows if r["stage"] == "2"][-window:]
     if len(pts) < 2:
         return f"{label}: stage 3 not reached (ζ2 = {cfg['zeta2']:g})."
@@ -387,8 +388,6 @@ RUNS_BEGIN, RUNS_END = "<!-- runs:begin (scripts/make_results.py) -->", "<!-- ru
 def _rl_runs_table() -> list[str]:
     """Every committed RL run: command, wall time, environment steps and steps per second. Runs
     whose manifest predates the env-step count get it from log.csv (chunk steps × Ta)."""
-    import csv
-
     rows = ["| run | mode | iterations | env steps | wall time | env steps/s | command |", "|---|---|---|---|---|---|---|"]
     dirs = sorted(d for d in (ROOT / "checkpoints").glob("**/manifest.json"))
     for man in dirs:
@@ -400,7 +399,7 @@ def _rl_runs_table() -> list[str]:
         log = man.parent / "log.csv"
         if steps is None and log.exists():
             ta = m["spec"]["act_steps"]
-            steps = sum(int(r.get("chunk_steps") or r["env_steps"]) * ta for r in csv.DictReader(log.open()))
+            steps = sum(int(r.get("chunk_steps") or r["env_steps"]) * ta for r in _log_rows(log))
         wall = p.get("wall_time_s")
         rate = p.get("env_steps_per_s") or (round(steps / wall, 1) if steps and wall else None)
         name = man.parent.relative_to(ROOT / "checkpoints")
@@ -484,8 +483,8 @@ def main() -> None:
         if not m or m["provenance"].get("stage") != "bc":
             continue
         p = m["provenance"]
-        log = (ckpt / "log.csv").read_text().splitlines()
-        loss = log[-1].split(",")[1] if len(log) > 1 else "—"
+        log = _log_rows(ckpt / "log.csv")
+        loss = log[-1]["loss"] if log else "—"
         out.append(
             f"| {ckpt.name} | {p['dataset']['episodes']} | {m['network']['hidden_dim']} | {p['iterations']} | {loss} | "
             f"{_fmt_min(p['wall_time_s'])} | `{p['command']}` |"

@@ -72,6 +72,25 @@ def test_a_killed_env_worker_is_reported_and_replaced(backend: str) -> None:
         assert vec.step(_chunk(2))[0].shape == (2, 19)
 
 
+def test_an_env_worker_whose_parent_is_gone_exits_cleanly() -> None:
+    """A worker answering a parent that has died (here: closed its end of the pipe) stops with exit
+    code 0, not a BrokenPipeError traceback per worker on the terminal of a killed run."""
+    import multiprocessing as mp
+
+    from d3p_training.rl.vecenv import _worker
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    p = ctx.Process(target=_worker, args=(child, "lift", 1), daemon=True)
+    p.start()
+    child.close()
+    assert parent.poll(120) and parent.recv() == ("ok", None)
+    parent.send(("reset", np.array([1])))
+    parent.close()  # gone before the answer: the worker's send meets a closed pipe
+    p.join(60)
+    assert p.exitcode == 0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("evaluate", [False, True])
 def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, evaluate: bool) -> None:

@@ -30,7 +30,7 @@ from d3p_training.rl.ppo import (
     dppo_policy_loss,
     gae,
 )
-from d3p_training.rl.rollout import Transitions, chain_log_prob, sample_chains
+from d3p_training.rl.rollout import Transitions, chain_log_prob, episode_chunk_steps, sample_chains
 from d3p_training.rl.trainer import LOG_FIELDS, TIMING_FIELDS, StageState, epochs_for, next_stage
 
 # --- GAE ---------------------------------------------------------------------------------------
@@ -186,6 +186,17 @@ def test_chain_log_prob_is_the_sum_over_its_transitions(adaptive: bool) -> None:
 
 
 # --- stages ---------------------------------------------------------------------------------------
+
+
+def test_episode_chunk_steps_cut_the_last_chunk_at_the_horizon() -> None:
+    assert episode_chunk_steps(10, "lift", 4) == [4, 4, 2]
+    assert episode_chunk_steps(8, "lift", 4) == [4, 4]
+    assert episode_chunk_steps(3, "lift", 8) == [3]
+    # None: the task's own horizon, covered exactly.
+    from d3p_sim import get_task
+
+    steps = episode_chunk_steps(None, "square", 8)
+    assert sum(steps) == get_task("square").horizon and all(0 < n <= 8 for n in steps)
 
 
 def test_stage_switching_on_synthetic_statistics() -> None:

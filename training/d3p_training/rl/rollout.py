@@ -10,7 +10,6 @@ log-likelihood and the adaptor critic's value.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -157,9 +156,8 @@ def collect(
     """Run ``cfg.episodes_per_iteration`` episodes in every env to the horizon; record everything."""
     t0 = time.time()
     spec = policy.spec
-    horizon = cfg.horizon or task_horizon(spec.task)
-    ta = spec.act_steps
-    chunks = math.ceil(horizon / ta)
+    chunk_steps = episode_chunk_steps(cfg.horizon, spec.task, spec.act_steps)
+    chunks = len(chunk_steps)
     n_env = cfg.n_envs
     s_total = chunks * cfg.episodes_per_iteration
     sched = policy.schedule
@@ -184,7 +182,7 @@ def collect(
             on = policy.normalizer.normalize_obs(o)
             x0, nfe, records = sample_chains(policy, tables, on, cfg, generator, adaptor_critic, fixed)
             actions = policy.normalizer.unnormalize_action(x0.clamp(-1, 1)).numpy()
-            n_exec = min(ta, horizon - c * ta)
+            n_exec = chunk_steps[c]
             next_obs, rew, succ = vec.step(actions[:, :n_exec])
             env_steps += n_exec * n_env
             obs_all[s], next_all[s] = on.numpy(), policy.normalizer.normalize_obs(torch.as_tensor(next_obs, dtype=torch.float32)).numpy()
@@ -250,7 +248,10 @@ def _flatten(per_step: list[tuple[int, list[dict[str, torch.Tensor]]]], nfe: tor
     )
 
 
-def task_horizon(task: str) -> int:
+def episode_chunk_steps(horizon: int | None, task: str, act_steps: int) -> list[int]:
+    """The env steps each action chunk of one episode executes: Ta each, the last one cut at the
+    horizon (``horizon``, or the task's when None)."""
     from d3p_sim import get_task
 
-    return get_task(task).horizon
+    h = horizon or get_task(task).horizon
+    return [min(act_steps, h - c) for c in range(0, h, act_steps)]

@@ -52,7 +52,7 @@ from .ppo import (
     normalize,
 )
 from .ray_envs import RayVecEnv
-from .rollout import Rollout, collect, task_horizon, transition_log_prob
+from .rollout import Rollout, collect, episode_chunk_steps, transition_log_prob
 from .vecenv import EnvWorkerLost, VecEnv
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
@@ -396,8 +396,7 @@ class Trainer:
         → eval_success_rate, eval_return_mean, eval_nfe_mean, eval_s."""
         cfg = self.cfg
         sampler = "d3p" if adaptive else f"fixed:{cfg.fixed_steps}"
-        horizon = cfg.horizon or task_horizon(cfg.task)
-        ta = self.policy.spec.act_steps
+        chunk_steps = episode_chunk_steps(cfg.horizon, cfg.task, self.policy.spec.act_steps)
 
         def run() -> dict[str, float]:
             t0 = time.time()
@@ -406,9 +405,9 @@ class Trainer:
             for ep in range(cfg.eval_episodes_per_env):
                 obs = vec.reset(cfg.eval_seed_base + ep * cfg.n_envs + np.arange(cfg.n_envs))
                 ret, succ = np.zeros(cfg.n_envs), np.zeros(cfg.n_envs, bool)
-                for c in range(-(-horizon // ta)):
+                for n_exec in chunk_steps:
                     actions, chain = self.policy.sample(obs, sampler, generator=gen)
-                    obs, rew, s = vec.step(actions[:, : min(ta, horizon - c * ta)])
+                    obs, rew, s = vec.step(actions[:, :n_exec])
                     ret, succ = ret + rew, succ | s
                     nfe.append(chain.nfe.numpy())
                 success.append(succ)

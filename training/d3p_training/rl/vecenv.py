@@ -57,22 +57,27 @@ def _worker(conn: Connection, task: str, count: int) -> None:
     while True:
         try:
             cmd, arg = conn.recv()
-        except EOFError:
+            conn.send(_answer(envs, cmd, arg))
+        except (EOFError, BrokenPipeError, ConnectionResetError):
+            return  # the parent closed its end or died: there is no one left to answer
+        if cmd == "close":
             return
-        try:
-            if cmd == "reset":
-                conn.send(("ok", reset_envs(envs, arg)))
-            elif cmd == "step":
-                conn.send(("ok", step_chunks(envs, arg)))
-            elif cmd == "close":
-                for env in envs:
-                    env.close()
-                conn.send(("ok", None))
-                return
-            else:
-                conn.send(("error", f"unknown command {cmd!r}"))
-        except Exception:
-            conn.send(("error", traceback.format_exc()))
+
+
+def _answer(envs: list[Any], cmd: str, arg: Any) -> tuple[str, Any]:
+    """One command of the worker protocol → ("ok", result) or ("error", what went wrong)."""
+    try:
+        if cmd == "reset":
+            return "ok", reset_envs(envs, arg)
+        if cmd == "step":
+            return "ok", step_chunks(envs, arg)
+        if cmd == "close":
+            for env in envs:
+                env.close()
+            return "ok", None
+        return "error", f"unknown command {cmd!r}"
+    except Exception:
+        return "error", traceback.format_exc()
 
 
 class EnvWorkerLost(RuntimeError):
