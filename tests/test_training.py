@@ -248,6 +248,18 @@ def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None
     assert len((out / "episodes-fixed3.jsonl").read_text().splitlines()) == 3
 
 
+def test_bc_records_the_revision_it_started_from(lift_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A commit made while a run trains is not the code it ran: the manifest names the start's."""
+    import d3p_training.bc as bc
+    import d3p_training.provenance as prov
+
+    monkeypatch.setattr(bc, "git_revision", lambda: "rev-at-start")
+    monkeypatch.setattr(prov, "git_revision", lambda: "rev-at-save")
+    ckpt = tmp_path / "bc"
+    train_bc(BCConfig(dataset=lift_dataset, out=ckpt, task="lift", iterations=2, batch_size=8, hidden_dim=16))
+    assert read_manifest(ckpt)["provenance"]["git_revision"] == "rev-at-start"
+
+
 def test_evaluate_refuses_d3p_without_adaptor(lift_dataset: Path, tmp_path: Path) -> None:
     ckpt = tmp_path / "bc"
     train_bc(BCConfig(dataset=lift_dataset, out=ckpt, task="lift", iterations=2, batch_size=8, hidden_dim=16))

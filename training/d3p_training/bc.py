@@ -25,7 +25,7 @@ from d3p_policy.losses import ddpm_loss
 from d3p_sim import OBS_KEYS, get_task
 
 from .data import make_chunks, read_dataset
-from .provenance import provenance
+from .provenance import git_revision, provenance
 from .resume import load_state, save_state, truncate_log
 
 
@@ -69,6 +69,7 @@ def _lr_at(cfg: BCConfig, step: int) -> float:
 def train_bc(cfg: BCConfig) -> dict:
     """Train (or resume) a BC policy; returns a summary dict."""
     torch.set_num_threads(cfg.threads)
+    revision = git_revision()  # the code this run executes, whatever is committed while it trains
     episodes, _ = read_dataset(cfg.dataset, OBS_KEYS)
     task = get_task(cfg.task)
     obs_np, chunks_np = make_chunks(episodes, OBS_KEYS, task.horizon_steps)
@@ -109,7 +110,7 @@ def train_bc(cfg: BCConfig) -> dict:
     def checkpoint(final: bool = False) -> None:
         policy_ema = _build_policy(cfg, normalizer, obs_shapes)
         policy_ema.model.load_state_dict(ema.state_dict() if step >= cfg.ema_start else model.state_dict())
-        prov = provenance(cfg.command, wall_time_s=elapsed)
+        prov = provenance(cfg.command, wall_time_s=elapsed, revision=revision)
         prov.update({"stage": "bc", "iterations": step, "final": final, "config": _jsonable(asdict(cfg))})
         prov["dataset"] = {"path": str(cfg.dataset), "episodes": len(episodes), "samples": int(obs_np.shape[0])}
         save_checkpoint(policy_ema, cfg.out, provenance=prov)

@@ -25,12 +25,14 @@ def git_revision() -> str:
         return "unknown"
 
 
-def provenance(command: list[str] | None, wall_time_s: float | None = None) -> dict[str, Any]:
+def provenance(command: list[str] | None, wall_time_s: float | None = None, revision: str | None = None) -> dict[str, Any]:
+    """``revision``: the checkout's commit when the run started (a long run read at save time would
+    name a commit made while it ran, not the code it ran); read now when None."""
     import torch
 
     return {
         "command": " ".join(command) if command else " ".join(sys.argv),
-        "git_revision": git_revision(),
+        "git_revision": revision or git_revision(),
         "wall_time_s": None if wall_time_s is None else round(wall_time_s, 1),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "machine": {

@@ -37,7 +37,7 @@ from d3p_policy.checkpoint import MANIFEST, WEIGHTS
 from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
-from ..provenance import provenance
+from ..provenance import git_revision, provenance
 from ..resume import load_state, save_state, truncate_log, upgrade_log_header
 from .config import RESUMABLE_FIELDS, RLConfig
 from .critics import AdaptorCritic, ObsCritic
@@ -147,6 +147,7 @@ class Trainer:
         self.cfg, self.out = cfg, Path(out)
         self.base_checkpoint = Path(base_checkpoint)
         self.command = command
+        self.revision = git_revision()  # the code this process runs, whatever is committed while it trains
         torch.manual_seed(cfg.seed)
         src = load_checkpoint(self.base_checkpoint)
         if src.spec.task != cfg.task:
@@ -233,7 +234,7 @@ class Trainer:
         return True
 
     def _provenance(self, stage: str, note: str) -> dict[str, Any]:
-        prov = provenance(self.command, self.wall_s)
+        prov = provenance(self.command, self.wall_s, revision=self.revision)
         prov.update(
             {
                 "stage": stage,
