@@ -46,20 +46,24 @@ def step_chunks(envs: list, chunks: np.ndarray) -> tuple[np.ndarray, np.ndarray,
 
 
 def _worker(conn: Connection, task: str, count: int) -> None:
+    try:
+        _serve(conn, task, count)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        return  # the parent closed its end or died: there is no one left to answer
+
+
+def _serve(conn: Connection, task: str, count: int) -> None:
     from d3p_sim import TaskEnv
 
     try:
         envs = [TaskEnv(task) for _ in range(count)]
-        conn.send(("ok", None))
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
+    conn.send(("ok", None))
     while True:
-        try:
-            cmd, arg = conn.recv()
-            conn.send(_answer(envs, cmd, arg))
-        except (EOFError, BrokenPipeError, ConnectionResetError):
-            return  # the parent closed its end or died: there is no one left to answer
+        cmd, arg = conn.recv()
+        conn.send(_answer(envs, cmd, arg))
         if cmd == "close":
             return
 
