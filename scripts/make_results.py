@@ -100,13 +100,7 @@ def _rl_section() -> list[str]:
             out += [f"![{t}: NFE along one episode]({os.path.relpath(trace, ROOT / 'docs')})", ""]
             more = [tr, *(_load(p) for p in sorted((base / "trace" / "seeds").glob("*/trace.json")))]
             if len(more) > 1:
-                out += ["Mean NFE by phase over the traced episodes (`d3p-train trace --seed S`):", ""]
-                out += ["| seed | success | " + " | ".join(PHASES) + " | all |", "|---|---|" + "---|" * (len(PHASES) + 1)]
-                for x in more:
-                    ph = x.get("nfe_by_phase", {})
-                    cells = " | ".join(f"{ph[k]:.2f}" if k in ph else "—" for k in PHASES)
-                    out.append(f"| {x.get('seed')} | {'yes' if x.get('success') else 'no'} | {cells} | {x.get('nfe_mean', 0):.2f} |")
-                out.append("")
+                out += ["Mean NFE by phase over the traced episodes (`d3p-train trace --seed S`):", "", *_phase_rows(more), ""]
     return out
 
 
@@ -135,7 +129,12 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
     def pm(m: tuple[float, float], f: str, unit: str = "") -> str:  # no spread to show over one seed
         return f"{m[0]:{f}}{unit}" if len(cells) == 1 else f"{m[0]:{f}} ± {m[1]:{f}}{unit}"
 
-    ra = (pm(_mean_std(racc), ".2f") if len(racc) == len(cells) else f"{_mean_std(racc)[0]:.2f}") if racc else "—"
+    # r_acc needs the seed's own DPPO at K = 10; while one is missing, say over how many seeds it is
+    ra = (
+        (pm(_mean_std(racc), ".2f") if len(racc) == len(cells) else f"{_mean_std(racc)[0]:.2f} ({len(racc)} of {len(cells)} seeds)")
+        if racc
+        else "—"
+    )
     return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {pm(succ, '.0f', '%')} | {pm(ret, '.1f')} | {ra} |"]
 
 
@@ -166,6 +165,10 @@ def _targets_line(label: str, task: str, ds: list[dict], at_k: dict[int, list[di
         dr = _mean_std([c["return_mean"] for c in ds])[0] / _mean_std([c["return_mean"] for c in cells])[0] - 1
         dsucc = _mean_std([100 * c["success_rate"] for c in ds])[0] - _mean_std([100 * c["success_rate"] for c in cells])[0]
         line += f" Return {dr:+.1%} and success {dsucc:+.0f} points against it (target: ≥ +5% and ≥ 0)."
+    elif cells:
+        line += (
+            f" Not compared yet: the equal-data DPPO cell at that K is missing for {sum(c is None for c in cells)} of {len(cells)} seeds."
+        )
     return line
 
 
@@ -247,6 +250,9 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
                 if x
             ]
     out += [x for n in notes for x in (n, "")]
+    for label, rtag, cells in runs_d3p:
+        for sd in cells:
+            out += _phase_table(base / f"d3p-{rtag}s{sd}" / "trace", f"{t}-d3p-{rtag}s{sd}", f"{label}, seed {sd}")
     runs = []
     names = [f"{t}-d3p-{rtag}s{sd}" for _, rtag, cells in runs_d3p for sd in cells] + [f"{t}-dppo-{pre}s{sd}" for sd in seeds]
     for name in names:
@@ -269,6 +275,25 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
     if any(dppo.values()) or bc:
         _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png)
         out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
+    return out
+
+
+def _phase_table(traces: Path, checkpoint: str, label: str) -> list[str]:
+    """Mean NFE by task phase over the episodes traced into ``traces/SEED/trace.json`` (`d3p-train trace --out DIR/SEED`)."""
+    rows = [x for x in (_load(f) for f in sorted(traces.glob("*/trace.json"))) if x]
+    if not rows:
+        return []
+    head = f"{label}, mean NFE by phase along traced episodes (`d3p-train trace --checkpoint checkpoints/{checkpoint} --seed S`):"
+    return [head, "", *_phase_rows(rows), ""]
+
+
+def _phase_rows(traces: list[dict]) -> list[str]:
+    """A markdown table of mean NFE per task phase, one row per traced episode."""
+    out = ["| seed | success | " + " | ".join(PHASES) + " | all |", "|---|---|" + "---|" * (len(PHASES) + 1)]
+    for x in traces:
+        ph = x.get("nfe_by_phase", {})
+        cells = " | ".join(f"{ph[k]:.2f}" if k in ph else "—" for k in PHASES)
+        out.append(f"| {x.get('seed')} | {'yes' if x.get('success') else 'no'} | {cells} | {x.get('nfe_mean', 0):.2f} |")
     return out
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import csv
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -36,6 +37,12 @@ def make_policy(adaptor: bool = True, hidden_dim: int = 64, seed: int = 0) -> Di
 
 def make_checkpoint(path: Path, adaptor: bool = True, seed: int = 0) -> Path:
     return save_checkpoint(make_policy(adaptor, seed=seed), path, provenance={"note": "test policy with random weights"})
+
+
+def log_column(path: Path, column: str, kind: type = int) -> list:
+    """One column of a training run's log.csv, read with the csv module, each value cast by ``kind``."""
+    with path.open(newline="") as f:
+        return [kind(row[column]) for row in csv.DictReader(f)]
 
 
 def wait_for(condition: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:

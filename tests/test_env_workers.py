@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_checkpoint
+from conftest import log_column, make_checkpoint
 
 from d3p_policy import read_manifest
 
@@ -117,7 +117,7 @@ def test_the_trainer_redoes_a_rollout_whose_worker_died(tmp_path: Path, monkeypa
     monkeypatch.setattr(vecenv.VecEnv, "step", step_and_kill_once)
     result = Trainer(cfg, base, tmp_path / "out").run()
     assert result["rollouts_redone"] == 1 and result["iterations"] == 2
-    iters = [int(r.split(",")[0]) for r in (tmp_path / "out" / "log.csv").read_text().splitlines()[1:]]
+    iters = log_column(tmp_path / "out" / "log.csv", "iteration")
     assert iters == [0, 1]
     # 3 chunk steps per 12-step episode: 2 until the loss, the redo, then the rest of the iterations
     if evaluate:  # the loss hits iteration 0's evaluation; each iteration then evaluates and rolls out

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ServerThread, make_checkpoint, make_policy, random_obs
+from conftest import ServerThread, log_column, make_checkpoint, make_policy, random_obs
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_policy.networks import next_level
@@ -332,7 +332,7 @@ def test_rl_killed_mid_run_resumes_from_last_checkpoint(tmp_path: Path) -> None:
     done = subprocess.run(_rl_args(base, out, saved + 2), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"resuming from iteration {saved}" in done.stdout
-    iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
+    iters = log_column(out / "log.csv", "iteration")
     assert iters == list(range(saved + 2))  # every iteration once; nothing from the lost stretch
     assert read_manifest(out)["provenance"]["iterations"] == saved + 2
     cfg = json.loads((out / "rl_config.json").read_text())
@@ -489,7 +489,7 @@ def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path)
 
     tags = set(EventAccumulator(str(first / "tb")).Reload().Tags()["scalars"])
     assert {"losses/policy_loss", "losses/value_loss", "losses/explained_variance", "charts/episodic_return", "charts/SPS"} <= tags
-    ev = [float(r.split(",")[LOG_FIELDS.index("explained_variance")]) for r in (first / "log.csv").read_text().splitlines()[1:]]
+    ev = log_column(first / "log.csv", "explained_variance", float)
     assert len(ev) == 2 and all(x <= 1.0 for x in ev)
     clone = tmp_path / "clone"
     clone.mkdir()
@@ -499,7 +499,7 @@ def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path)
     assert (clone / "resume.safetensors").stat().st_size < 20e6
     result = Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 3}), base, clone).run()
     assert result["resumed"] and result["iterations"] == 3 and result["stage"] == 2
-    iters = [int(r.split(",")[0]) for r in (clone / "log.csv").read_text().splitlines()[1:]]
+    iters = log_column(clone / "log.csv", "iteration")
     assert iters == [0, 1, 2]
 
 

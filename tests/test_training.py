@@ -14,7 +14,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import log_column, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_sim import OBS_KEYS, TASKS, TaskEnv
@@ -202,8 +202,7 @@ def test_tiny_bc_decreases_loss_writes_checkpoint_and_resumes(lift_dataset: Path
         command=["test"],
     )
     train_bc(cfg)
-    rows = (out / "log.csv").read_text().splitlines()[1:]
-    losses = [float(r.split(",")[1]) for r in rows]
+    losses = log_column(out / "log.csv", "loss", float)
     assert losses[-1] < 0.6 * losses[0], losses
     policy = load_checkpoint(out)
     manifest = read_manifest(out)
@@ -213,8 +212,7 @@ def test_tiny_bc_decreases_loss_writes_checkpoint_and_resumes(lift_dataset: Path
     # Resume: asking for more iterations continues from the saved state rather than restarting.
     cfg.iterations = 400
     train_bc(cfg)
-    rows = (out / "log.csv").read_text().splitlines()[1:]
-    iters = [int(r.split(",")[0]) for r in rows]
+    iters = log_column(out / "log.csv", "iteration")
     assert iters == sorted(iters) and iters[-1] == 400 and len(iters) == len(set(iters))
     assert read_manifest(out)["provenance"]["iterations"] == 400
 
@@ -279,8 +277,8 @@ def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str])
 
 
 def _last_logged(log: Path) -> int:
-    rows = [line.split(",")[0] for line in log.read_text().splitlines()[1:] if line]
-    return int(rows[-1]) if rows else -1
+    rows = log_column(log, "iteration")
+    return rows[-1] if rows else -1
 
 
 @pytest.mark.slow
@@ -307,7 +305,7 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
     done = subprocess.run([*args, "--iterations", str(saved + 30)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"resuming from iteration {saved}" in done.stdout
-    iters = [int(r.split(",")[0]) for r in (out / "log.csv").read_text().splitlines()[1:]]
+    iters = log_column(out / "log.csv", "iteration")
     assert iters == sorted(set(iters)) and iters[-1] == saved + 30  # no row from the lost stretch survives
     assert b"\r" not in (out / "log.csv").read_bytes()  # rows kept and rows appended end alike
     assert read_manifest(out)["provenance"]["iterations"] == saved + 30
