@@ -6,7 +6,8 @@ Each episode's initial state is rebuilt from its seed (a reset, no policy), so a
 ``episodes-*.jsonl`` of a Square evaluation can be broken down. The expert takes, of the two grasps
 pi apart, the one chosen by ``ExpertConfig.grasp_yaw``; the nut yaws where that choice jumps from one
 grasp to the other are printed too, since a policy trained on its demonstrations sees two targets
-there.
+there. With ``--nfe`` it also prints, per bin, the mean NFE of the chunks from each episode's first
+success on (the hold on the peg) and how many of those holds cost more than 7 NFE.
 """
 
 from __future__ import annotations
@@ -42,11 +43,17 @@ def grasp_jumps(grasp_yaw: str, gripper_yaw: float = 1.55, n: int = 3601) -> lis
     return [float((grid[i] + grid[i + 1]) / 2) for i in np.flatnonzero(np.abs(np.diff(g)) > 1.0)]
 
 
+def hold_nfe(row: dict, chunk_steps: int = 4) -> float:
+    """Mean NFE of an episode's chunks from the one holding its first successful step on."""
+    return float(np.mean(row["nfe"][row["first_success_step"] // chunk_steps :]))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("episodes", type=Path, help="an episodes-*.jsonl of a Square evaluation")
     p.add_argument("--bins", type=int, default=16, help="yaw bins over [-pi, pi) (default 16)")
     p.add_argument("--grasp-yaw", choices=GRASP_YAW_CHOICES, default="home", help="the expert's grasp rule (default home)")
+    p.add_argument("--nfe", action="store_true", help="also the NFE after the first success, per bin")
     args = p.parse_args()
     rows = [json.loads(line) for line in args.episodes.read_text().splitlines() if line.strip()]
     yaws = nut_yaws([r["seed"] for r in rows])
@@ -57,7 +64,11 @@ def main() -> None:
     for b in range(args.bins):
         m = idx == b
         rate = f"{ok[m].mean():.0%}" if m.any() else "—"
-        print(f"  nut yaw [{edges[b]:+.2f}, {edges[b + 1]:+.2f}): {int(m.sum()):3d} episodes, success {rate}")
+        line = f"  nut yaw [{edges[b]:+.2f}, {edges[b + 1]:+.2f}): {int(m.sum()):3d} episodes, success {rate}"
+        if args.nfe:
+            holds = [hold_nfe(r) for r, inside in zip(rows, m, strict=True) if inside and r.get("first_success_step") is not None]
+            line += f", NFE after success {np.mean(holds):.2f}, {sum(h > 7 for h in holds)}/{len(holds)} above 7" if holds else ""
+        print(line)
     print("  failed at nut yaws:", " ".join(f"{y:+.2f}" for y, s in sorted(zip(yaws, ok, strict=True)) if not s))
     print(
         f"  the expert's grasp jumps ({args.grasp_yaw} rule, wrist at home) at nut yaws:",
