@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from d3p_sim import TaskEnv
+from d3p_sim import TASKS, TaskEnv
 from d3p_training.experts import GRASP_YAW_CHOICES, ExpertConfig, SquareExpert, _yaw_of
 
 
@@ -43,9 +43,9 @@ def grasp_jumps(grasp_yaw: str, gripper_yaw: float = 1.55, n: int = 3601) -> lis
     return [float((grid[i] + grid[i + 1]) / 2) for i in np.flatnonzero(np.abs(np.diff(g)) > 1.0)]
 
 
-def hold_nfe(row: dict, chunk_steps: int = 4) -> float:
+def hold_nfe(row: dict, act_steps: int = TASKS["square"].act_steps) -> float:
     """Mean NFE of an episode's chunks from the one holding its first successful step on."""
-    return float(np.mean(row["nfe"][row["first_success_step"] // chunk_steps :]))
+    return float(np.mean(row["nfe"][row["first_success_step"] // act_steps :]))
 
 
 def main() -> None:
