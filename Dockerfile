@@ -37,9 +37,9 @@ RUN set -e; \
 
 COPY checkpoints/lift-d3p/manifest.json checkpoints/lift-d3p/model.safetensors /app/checkpoints/lift-d3p/
 COPY checkpoints/lift-bc/manifest.json checkpoints/lift-bc/model.safetensors /app/checkpoints/lift-bc/
-COPY checkpoints/square-d3p-t-s0/manifest.json checkpoints/square-d3p-t-s0/model.safetensors /app/checkpoints/square-d3p-t-s0/
+COPY checkpoints/square-d3p-t-s1/manifest.json checkpoints/square-d3p-t-s1/model.safetensors /app/checkpoints/square-d3p-t-s1/
 
-ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-bc,square=/app/checkpoints/square-d3p-t-s0" \
+ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-bc,square=/app/checkpoints/square-d3p-t-s1" \
     D3P_HOST=0.0.0.0 \
     PYTHONUNBUFFERED=1
 USER d3p

@@ -130,11 +130,12 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
         return f"{m[0]:{f}}{unit}" if len(cells) == 1 else f"{m[0]:{f}} ± {m[1]:{f}}{unit}"
 
     # r_acc needs the seed's own DPPO at K = 10; while one is missing, say over how many seeds it is
-    ra = (
-        (pm(_mean_std(racc), ".2f") if len(racc) == len(cells) else f"{_mean_std(racc)[0]:.2f} ({len(racc)} of {len(cells)} seeds)")
-        if racc
-        else "—"
-    )
+    if not racc:
+        ra = "—"
+    elif len(racc) < len(cells):
+        ra = f"{_mean_std(racc)[0]:.2f} ({len(racc)} of {len(cells)} seeds)"
+    else:
+        ra = pm(_mean_std(racc), ".2f")
     return [f"| {label} | {nfe[0]:.2f} | {len(cells)} | {pm(succ, '.0f', '%')} | {pm(ret, '.1f')} | {ra} |"]
 
 

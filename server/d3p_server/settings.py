@@ -11,11 +11,12 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 REPO_ROOT = Path(__file__).resolve().parents[2]
 # The bundled policies: the Lift D3P policy (base policy + trained stride adaptor; the default,
 # d3p mode unless a request asks for fixed steps), the behaviour-cloning policy it started from,
-# and the Square D3P policy (seed 0 on the 91%-at-K=10 BC base square-bc-t, DPPO's 1024-wide network).
+# and the Square D3P policy (seed 1 on the 91%-at-K=10 BC base square-bc-t, DPPO's 1024-wide network;
+# 97/100 at 5.88 NFE, the better of the protocol's two Square seeds).
 BUNDLED_POLICIES = [
     f"lift={REPO_ROOT / 'checkpoints' / 'lift-d3p'}",
     f"lift-bc={REPO_ROOT / 'checkpoints' / 'lift-bc'}",
-    f"square={REPO_ROOT / 'checkpoints' / 'square-d3p-t-s0'}",
+    f"square={REPO_ROOT / 'checkpoints' / 'square-d3p-t-s1'}",
 ]
 
 
