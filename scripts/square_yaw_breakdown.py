@@ -7,7 +7,9 @@ Each episode's initial state is rebuilt from its seed (a reset, no policy), so a
 pi apart, the one chosen by ``ExpertConfig.grasp_yaw``; the nut yaws where that choice jumps from one
 grasp to the other are printed too, since a policy trained on its demonstrations sees two targets
 there. With ``--nfe`` it also prints, per bin, the mean NFE of the chunks from each episode's first
-success on (the hold on the peg) and how many of those holds cost more than 7 NFE.
+success on (the hold on the peg), how many of those holds cost more than 7 NFE, and the share of
+the steps after the first success that are still successes (the reward is 1 per successful step and
+episodes run to the horizon, so that share is return / (horizon - first success step)).
 """
 
 from __future__ import annotations
@@ -48,6 +50,11 @@ def hold_nfe(row: dict, act_steps: int = TASKS["square"].act_steps) -> float:
     return float(np.mean(row["nfe"][row["first_success_step"] // act_steps :]))
 
 
+def hold_kept(row: dict, horizon: int = TASKS["square"].horizon) -> float:
+    """Share of an episode's steps from its first success to the horizon that are successes."""
+    return float(row["return"] / (horizon - row["first_success_step"]))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("episodes", type=Path, help="an episodes-*.jsonl of a Square evaluation")
@@ -66,8 +73,11 @@ def main() -> None:
         rate = f"{ok[m].mean():.0%}" if m.any() else "—"
         line = f"  nut yaw [{edges[b]:+.2f}, {edges[b + 1]:+.2f}): {int(m.sum()):3d} episodes, success {rate}"
         if args.nfe:
-            holds = [hold_nfe(r) for r, inside in zip(rows, m, strict=True) if inside and r.get("first_success_step") is not None]
-            line += f", NFE after success {np.mean(holds):.2f}, {sum(h > 7 for h in holds)}/{len(holds)} above 7" if holds else ""
+            held = [r for r, inside in zip(rows, m, strict=True) if inside and r.get("first_success_step") is not None]
+            holds = [hold_nfe(r) for r in held]
+            if held:
+                line += f", NFE after success {np.mean(holds):.2f}, {sum(h > 7 for h in holds)}/{len(holds)} above 7"
+                line += f", successful steps after it {np.mean([hold_kept(r) for r in held]):.1%} (lowest {min(hold_kept(r) for r in held):.1%})"
         print(line)
     print("  failed at nut yaws:", " ".join(f"{y:+.2f}" for y, s in sorted(zip(yaws, ok, strict=True)) if not s))
     print(
