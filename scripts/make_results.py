@@ -141,7 +141,7 @@ def _protocol_row(label: str, cells: list[dict], ref: list[dict | None]) -> list
 
 # D3P runs beside the protocol's, in results/rl/TASK/d3p-TAG-sSEED (checkpoint TASK-d3p-TAG-sSEED),
 # compared with the same seed's equal-data DPPO on the untagged base.
-VARIANT_LABELS = {"init3": "D3P, adaptor started at stride 3"}
+VARIANT_LABELS = {"init3": "D3P, adaptor started at stride 3", "beta0": "D3P, β = 0 (no success term in eq. 5)"}
 
 
 def _seeds(base: Path, prefix: str) -> list[int]:
