@@ -88,6 +88,9 @@ def _rl_section() -> list[str]:
                 runs.append(f"| {name} | {p.get('iterations')} | {_fmt_min(p.get('wall_time_s'))} | {sw} | `{p.get('command', '')}` |")
         if runs:
             out += ["| run | iterations | wall time | stage switches | command |", "|---|---|---|---|---|", *runs, ""]
+        for label, key, sampler in RL_ROWS:
+            if sampler == "d3p" and (line := _nfe_where_line(base / key, ROOT / "checkpoints" / f"{t}-{key}", label)):
+                out += [line, ""]
         if points:
             png = base / "comparison.png"
             _plot_rl(t, points, png)

@@ -74,10 +74,10 @@ def main() -> None:
         line = f"  nut yaw [{edges[b]:+.2f}, {edges[b + 1]:+.2f}): {int(m.sum()):3d} episodes, success {rate}"
         if args.nfe:
             held = [r for r, inside in zip(rows, m, strict=True) if inside and r.get("first_success_step") is not None]
-            holds = [hold_nfe(r) for r in held]
+            holds, kept = [hold_nfe(r) for r in held], [hold_kept(r) for r in held]
             if held:
                 line += f", NFE after success {np.mean(holds):.2f}, {sum(h > 7 for h in holds)}/{len(holds)} above 7"
-                line += f", successful steps after it {np.mean([hold_kept(r) for r in held]):.1%} (lowest {min(hold_kept(r) for r in held):.1%})"
+                line += f", successful steps after it {np.mean(kept):.1%} (lowest {min(kept):.1%})"
         print(line)
     print("  failed at nut yaws:", " ".join(f"{y:+.2f}" for y, s in sorted(zip(yaws, ok, strict=True)) if not s))
     print(
