@@ -15,6 +15,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TASKS = ("lift", "can", "square")
 PHASES = ("approach", "grasp", "lift", "place")  # d3p_training.trace.PHASES (kept import-free)
+HORIZONS = {"lift": 300, "can": 300, "square": 400}  # d3p_sim.TASKS[task].horizon (kept import-free)
 
 
 def _log_rows(path: Path) -> list[dict[str, str]]:
@@ -91,6 +92,13 @@ def _rl_section() -> list[str]:
         for label, key, sampler in RL_ROWS:
             if sampler == "d3p" and (line := _nfe_where_line(base / key, ROOT / "checkpoints" / f"{t}-{key}", label)):
                 out += [line, ""]
+        held = [
+            (label if sampler == "d3p" else f"{label} K = {sampler[6:]}", _episodes_file(base / key, sampler))
+            for label, key, sampler in RL_ROWS
+            if sums.get(key)
+        ]
+        if line := _hold_line(t, held):
+            out += [line, ""]
         if points:
             png = base / "comparison.png"
             _plot_rl(t, points, png)
@@ -219,7 +227,9 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
         vs = [sd for sd in _seeds(base, f"d3p-{vtag}-s") if sd in seeds]
         if vs:
             runs_d3p.append((label, f"{vtag}-", {sd: _cells(_load(base / f"d3p-{vtag}-s{sd}" / "summary.json")).get("d3p") for sd in vs}))
-    bc_name = Path(bc_summary.get("checkpoint", "?")).name
+    # the base's name from its cells, or (before they exist) from the first D3P run's manifest
+    first = _load(ROOT / "checkpoints" / f"{t}-d3p-{pre}s{seeds[0]}" / "manifest.json") or {}
+    bc_name = Path(bc_summary.get("checkpoint") or first.get("provenance", {}).get("base", {}).get("checkpoint", "?")).name
     out = [f"### {t}" + (f", base {bc_name}" if bc_name != "?" else ""), ""]
     out += ["| policy | NFE | seeds | success | return | r_acc |", "|---|---|---|---|---|---|"]
     refs = [dppo[sd].get("fixed:10") for sd in seeds]
@@ -253,7 +263,13 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
                 )
                 if x
             ]
-    out += [x for n in notes for x in (n, "")]
+    held = [(f"{label} seed {sd}", _episodes_file(base / f"d3p-{rtag}s{sd}", "d3p")) for label, rtag, cells in runs_d3p for sd in cells]
+    held += [(f"DPPO K = {k} seed {sd}", _episodes_file(base / f"dppo-{pre}s{sd}", f"fixed:{k}")) for k in ks for sd in seeds]
+    held += [
+        (f"BC K = {k}", _episodes_file(bc_dir, f"fixed:{k}")) for k in sorted({*ks, *(int(k.split(":")[1]) for k in bc)}, reverse=True)
+    ]
+    notes.append(_hold_line(t, held))
+    out += [x for n in notes if n for x in (n, "")]
     for label, rtag, cells in runs_d3p:
         for sd in cells:
             out += _phase_table(base / f"d3p-{rtag}s{sd}" / "trace", f"{t}-d3p-{rtag}s{sd}", f"{label}, seed {sd}")
@@ -339,6 +355,33 @@ def _nfe_where_line(results: Path, run: Path, label: str) -> str:
         return f"{sum(xs) / len(xs):.2f} ({len(xs):,} chunks)" if xs else "—"
 
     return f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {mean(failed)} in the failed episodes."
+
+
+def _episodes_file(results: Path, sampler: str) -> Path:
+    """A cell's per-episode file: sampler "fixed:10" -> episodes-fixed10.jsonl, "d3p" -> episodes-d3p.jsonl."""
+    return results / f"episodes-{sampler.replace(':', '')}.jsonl"
+
+
+def _hold_line(task: str, cells: list[tuple[str, Path]]) -> str:
+    """Whether the hold after an episode's first success needs network evaluations: per cell, the
+    share of the steps from the first success to the horizon that are still successes, averaged over
+    the cell's successful episodes. Episodes run to the horizon and the reward is 1 per successful
+    step, so that share is return / (horizon - first success step)."""
+    horizon = HORIZONS[task]
+    parts = []
+    for label, path in cells:
+        if not path.exists():
+            continue
+        kept = [
+            e["return"] / (horizon - e["first_success_step"])
+            for e in map(json.loads, path.read_text().splitlines())
+            if e["success"] and e.get("first_success_step") is not None
+        ]
+        if kept:
+            parts.append(f"{label} {sum(kept) / len(kept):.1%} (lowest {min(kept):.0%})")
+    if not parts:
+        return ""
+    return "Steps after the first success that stay successful (mean and lowest over the successful episodes): " + "; ".join(parts) + "."
 
 
 def _stage3_line(run: Path, label: str, window: int = 20) -> str:
