@@ -545,6 +545,9 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
     assert not (out / NEXT_DIR).exists()
     assert read_manifest(out)["weights"]["sha256"] == staged and read_manifest(out)["provenance"]["iterations"] == 3
     assert staged == read_manifest(straight)["weights"]["sha256"]  # the same weights as the run without a stop
+    # The manifest names both processes that trained it (the one that only finished a save did not train).
+    assert [x["from_iteration"] for x in read_manifest(out)["provenance"]["sittings"]] == [0, 2]
+    assert [x["from_iteration"] for x in read_manifest(straight)["provenance"]["sittings"]] == [0]
 
     def logged(run: Path) -> list[dict[str, str]]:  # every column but the timings
         with open(run / "log.csv", newline="") as f:
@@ -553,6 +556,13 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
     assert len(logged(out)) == 3 and logged(out) == logged(straight)
     assert b"\r" not in (out / "log.csv").read_bytes()  # the resumed log has one line ending throughout
     state = json.loads((out / "resume.json").read_text())
+    # A state saved before sittings were kept: the manifest's revision stands for the sittings before.
+    legacy = {**state, "state": {k: v for k, v in state["state"].items() if k != "sittings"}}
+    (out / "resume.json").write_text(json.dumps(legacy))
+    older = Trainer(RLConfig.from_dict({**cfg.to_dict(), "iterations": 4}), base, out)
+    assert older._resume() and older.sittings == [
+        {"from_iteration": None, "until_iteration": 3, "git_revision": read_manifest(out)["provenance"]["git_revision"], "started": None}
+    ]
     state["state"]["weights_sha256"] = "0" * 64
     (out / "resume.json").write_text(json.dumps(state))
     with pytest.raises(ValueError, match="different saves"):

@@ -20,6 +20,7 @@ order from the run's seed and the iteration number.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import json
 import os
 import shutil
@@ -181,6 +182,10 @@ class Trainer:
         self.iteration = 0
         self.wall_s = 0.0
         self.env_steps = 0  # environment steps of every rollout so far
+        # One entry per process that trained this run (a fresh start or a resume): the iteration it
+        # started from, the code it ran and when, so a run continued over several sittings names
+        # every revision that trained it, not only the last.
+        self.sittings: list[dict[str, Any]] = []
         self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
 
     # --- persistence ------------------------------------------------------------------------------
@@ -200,6 +205,7 @@ class Trainer:
             "critic_opt": self.critic_opt.state_dict(),
             "adaptor_opt": None if self.adaptor_opt is None else self.adaptor_opt.state_dict(),
             "scaler": self.scaler.state_dict(),
+            "sittings": self.sittings,
         }
 
     def _resume(self) -> bool:
@@ -229,9 +235,19 @@ class Trainer:
         if self.adaptor_opt is not None:
             self.adaptor_opt.load_state_dict(s["adaptor_opt"])
         self.scaler.load_state_dict(s["scaler"])
+        self.sittings = list(s.get("sittings") or self._sittings_before_they_were_kept())
         truncate_log(self.out / "log.csv", self.iteration)
         upgrade_log_header(self.out / "log.csv", LOG_FIELDS)  # logs begun before a column was added
         return True
+
+    def _sittings_before_they_were_kept(self) -> list[dict[str, Any]]:
+        """A state saved before sittings were recorded: what its checkpoint's manifest says of the
+        last sitting (its revision); where that sitting and the ones before it started is unknown."""
+        try:
+            revision = read_manifest(self.out)["provenance"].get("git_revision")
+        except (OSError, ValueError, KeyError):
+            return []
+        return [{"from_iteration": None, "until_iteration": self.iteration, "git_revision": revision, "started": None}]
 
     def _provenance(self, stage: str, note: str) -> dict[str, Any]:
         prov = provenance(self.command, self.wall_s, revision=self.revision)
@@ -244,6 +260,7 @@ class Trainer:
                 "env_steps_per_s": round(self.env_steps / self.wall_s, 1) if self.wall_s > 0 else None,
                 "rl_config": self.cfg.to_dict(),
                 "stages": self.stage.__dict__,
+                "sittings": self.sittings,
                 "base": {"checkpoint": str(self.base_checkpoint), **_manifest_provenance(self.base_checkpoint)},
                 "parameters": {
                     "base": count_parameters(self.policy.model),
@@ -315,6 +332,8 @@ class Trainer:
         if self.iteration >= cfg.iterations:
             return {"iterations": self.iteration, "resumed": resumed, "stage": self.stage.stage}
         self.out.mkdir(parents=True, exist_ok=True)
+        started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+        self.sittings.append({"from_iteration": self.iteration, "git_revision": self.revision, "started": started})
         (self.out / "rl_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
         tb = _tensorboard(self.out / "tb")
         log_path = self.out / "log.csv"
