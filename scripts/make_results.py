@@ -342,19 +342,27 @@ def _nfe_where_line(results: Path, run: Path, label: str) -> str:
     pre: list[int] = []
     post: list[int] = []
     failed: list[int] = []
+    fifths: list[list[int]] = [[] for _ in range(5)]  # the hold after the first success, in fifths of its length
     for line in path.read_text().splitlines():
         e = json.loads(line)
         if e["success"]:
             cut = e["first_success_step"] // chunk
             pre += e["nfe"][:cut]
-            post += e["nfe"][cut:]
+            hold = e["nfe"][cut:]
+            post += hold
+            for i, n in enumerate(hold):
+                fifths[i * 5 // len(hold)].append(n)
         else:
             failed += e["nfe"]
 
     def mean(xs: list[int]) -> str:
         return f"{sum(xs) / len(xs):.2f} ({len(xs):,} chunks)" if xs else "—"
 
-    return f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {mean(failed)} in the failed episodes."
+    along = " / ".join(f"{sum(xs) / len(xs):.2f}" for xs in fifths if xs)
+    return (
+        f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {mean(failed)} in the failed episodes"
+        + (f"; after it, by fifth of the hold: {along}." if along else ".")
+    )
 
 
 def _episodes_file(results: Path, sampler: str) -> Path:
