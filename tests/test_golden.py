@@ -20,6 +20,10 @@ import make_golden  # noqa: E402
 
 GOLDEN = load_file(str(ROOT / "tests" / "golden" / "checkpoints.safetensors"))
 NAMES = sorted({k.split("/")[0] for k in GOLDEN})
+# Float noise between CPUs: the same checkpoints give chunks up to 1.7e-5 apart on an x86 machine
+# without AVX-512 (measured 2026-12-17, square-bc-300demos at fixed:1) from the ones pinned on
+# another; a regression in the math, the format or the normaliser moves them by far more.
+ATOL = 1e-4
 
 
 def test_every_committed_checkpoint_is_pinned() -> None:
@@ -36,7 +40,7 @@ def test_checkpoint_reproduces_its_golden_chunks(name: str) -> None:
     for sampler in samplers:
         actions, nfe = make_golden.chunks(policy, obs, sampler)
         np.testing.assert_array_equal(nfe, GOLDEN[f"{name}/{sampler}/nfe"], err_msg=f"{name} {sampler}")
-        np.testing.assert_allclose(actions, GOLDEN[f"{name}/{sampler}/actions"], rtol=0, atol=1e-5, err_msg=f"{name} {sampler}")
+        np.testing.assert_allclose(actions, GOLDEN[f"{name}/{sampler}/actions"], rtol=0, atol=ATOL, err_msg=f"{name} {sampler}")
 
 
 def test_the_bundled_policies_serve_their_golden_chunks() -> None:
@@ -62,7 +66,7 @@ def test_the_bundled_policies_serve_their_golden_chunks() -> None:
                     for sampler, mode, steps in (*samplers, ("fixed:3", "fixed", 3)):
                         served = c.act(o, policy=name, mode=mode, steps=steps, seed=make_golden.SEED + i)
                         want = GOLDEN[f"{key}/{sampler}/actions"][i]
-                        np.testing.assert_allclose(served.actions, want, rtol=0, atol=1e-5, err_msg=f"{name} {sampler}")
+                        np.testing.assert_allclose(served.actions, want, rtol=0, atol=ATOL, err_msg=f"{name} {sampler}")
                         assert served.nfe == GOLDEN[f"{key}/{sampler}/nfe"][i]
     finally:
         s.stop()
