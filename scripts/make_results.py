@@ -334,7 +334,7 @@ def _nfe_where_line(results: Path, run: Path, label: str) -> str:
     """Where a D3P run spent its network evaluations over its evaluation episodes: the chunks before
     an episode's first success, those after it (the task holds while the episode runs to its
     horizon), and every chunk of the failed episodes."""
-    path = results / "episodes-d3p.jsonl"
+    path = _episodes_file(results, "d3p")
     m = _load(run / "manifest.json")
     if not path.exists() or not m:
         return ""
@@ -366,7 +366,8 @@ def _nfe_where_line(results: Path, run: Path, label: str) -> str:
 
 
 def _episodes_file(results: Path, sampler: str) -> Path:
-    """A cell's per-episode file: sampler "fixed:10" -> episodes-fixed10.jsonl, "d3p" -> episodes-d3p.jsonl."""
+    """A cell's per-episode file: sampler "fixed:10" -> episodes-fixed10.jsonl, "d3p" -> episodes-d3p.jsonl
+    (d3p_training.evaluate's naming, kept import-free like PHASES)."""
     return results / f"episodes-{sampler.replace(':', '')}.jsonl"
 
 
