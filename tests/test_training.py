@@ -135,6 +135,31 @@ def test_square_breakdown_reads_the_hold_from_an_episode_record() -> None:
     assert mod.hold_kept({**row, "return": float(horizon - row["first_success_step"])}) == 1.0
 
 
+def _script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "scripts" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("task", ["lift", "can", "square"])
+def test_hold_probe_parts_are_the_flat_observation(task: str) -> None:
+    """The probe resets one robosuite key at a time, so its parts must tile the flat observation in
+    d3p_sim's order; a change to the observation layout would make it reset the wrong features."""
+    env = TaskEnv(task)
+    try:
+        flat = env.reset(seed=3)
+        parts = _script("hold_probe").groups(task, env.obs_dict)
+        assert max(b for _, b in parts.values()) == flat.size
+        for key, (a, b) in parts.items():
+            np.testing.assert_array_equal(flat[a:b], np.asarray(env.obs_dict[key], dtype=flat.dtype), err_msg=key)
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("bad", [{"fault_rate": 1.5}, {"fault_rate": -0.1}, {"action_noise": -1.0}])
 def test_expert_config_rejects_out_of_range_values(bad: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
