@@ -5,9 +5,11 @@ keeping the observation of every chunk. The chunks from the first success on (th
 sampled again, each with its own fixed noise: as observed, and with one part of the observation
 (one robosuite key of d3p_sim's flat observation) set back to its value in the last chunk before
 the success. A group whose reset brings the hold's NFE back down is what the adaptor
-reads there. Episodes without a success are skipped.
+reads there. Episodes without a success are skipped. With the run's resume state, it also gives
+what the run's own critic and eq. 5 make of the same episodes, and with ``--branch`` whether a hold
+chunk played with one denoising step fewer or more would have earned more (see ``branch``).
 
-    .venv/bin/python scripts/hold_probe.py checkpoints/can-d3p-s0 --seeds 100000-100005 --out results/rl/can/d3p-s0/hold-probe.json
+    .venv/bin/python scripts/hold_probe.py checkpoints/can-d3p-s0 --seeds 100000-100005 --out results/rl/can/d3p-s0/hold-probe.json --branch
 """
 
 from __future__ import annotations
@@ -96,6 +98,22 @@ def probe(checkpoint: str, seed: int) -> dict | None:
     }
 
 
+def run_critic(checkpoint: str, obs_dim: int):
+    """(config, env critic, reward scale) of a run, from its resume state; None without one."""
+    from d3p_training.resume import load_state
+    from d3p_training.rl.config import RLConfig
+    from d3p_training.rl.critics import ObsCritic
+
+    state = load_state(Path(checkpoint))
+    if state is None:
+        return None
+    cfg = RLConfig.from_dict(state["config"])
+    critic = ObsCritic(obs_dim, cfg.critic_hidden)
+    critic.load_state_dict(state["critic"])
+    scale = 1.0 / np.sqrt(state["scaler"]["var"] + 1e-8) if cfg.reward_scale_running else 1.0
+    return cfg, critic.eval(), scale
+
+
 def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold) -> dict | None:
     """What the run's own critic and eq. 5 make of this episode, had it been a rollout: the env
     advantage Â (GAE over chunks with the run's γ, λ, reward scale and terminal horizon) and the
@@ -103,21 +121,16 @@ def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold
     state; None for a run committed without one."""
     import torch
 
-    from d3p_training.resume import load_state
-    from d3p_training.rl.config import RLConfig
-    from d3p_training.rl.critics import ObsCritic
     from d3p_training.rl.ppo import adaptor_reward, gae
 
-    state = load_state(Path(checkpoint))
-    if state is None:
+    run = run_critic(checkpoint, obs.shape[1])
+    if run is None:
         return None
-    cfg = RLConfig.from_dict(state["config"])
-    critic = ObsCritic(obs.shape[1], cfg.critic_hidden)
-    critic.load_state_dict(state["critic"])
+    cfg, critic, scale = run
     with torch.no_grad():
         on = policy.normalizer.normalize_obs(torch.as_tensor(obs, dtype=torch.float32))
         values = critic(on).numpy().astype(np.float64)
-    rewards = chunk_rewards / np.sqrt(state["scaler"]["var"] + 1e-8) if cfg.reward_scale_running else chunk_rewards
+    rewards = chunk_rewards * scale
     next_values = np.append(values[1:], 0.0)
     dones = np.zeros(len(values))
     dones[-1] = 1.0
@@ -133,6 +146,80 @@ def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold
     }
 
 
+def branch(checkpoint: str, seed: int) -> dict | None:
+    """Does a hold chunk denoised with one step fewer or more earn a different env advantage? At each
+    chunk from the first success on, the simulator state is saved and the chunk is played three
+    times from it, with the adaptor's chain held to its own NFE n, n - 1 and n + 1 (the same noise):
+    Â = r·scale + γ·V(o') − V(o) with the run's critic, and eq. 5's chain reward for it. Returns the
+    mean differences against n, or None (no resume state, or no success)."""
+    import mujoco
+    import torch
+
+    from d3p_policy import load_checkpoint
+    from d3p_sim import TaskEnv
+    from d3p_training.rl.ppo import adaptor_reward
+
+    policy = load_checkpoint(checkpoint)
+    run = run_critic(checkpoint, policy.spec.obs_dim)
+    if run is None:
+        return None
+    cfg, critic, scale = run
+
+    def value(o: np.ndarray) -> float:
+        with torch.no_grad():
+            return float(critic(policy.normalizer.normalize_obs(torch.as_tensor(o[None], dtype=torch.float32)))[0])
+
+    env = TaskEnv(policy.spec.task)
+    ta, horizon = policy.spec.act_steps, env.spec.horizon
+    m, d = env.raw.sim.model._model, env.raw.sim.data._data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step reads, warm start included
+    obs, g, solved, t = env.reset(seed=seed), torch.Generator().manual_seed(seed), False, 0
+    diffs: dict[int, list[tuple[float, float]]] = {-1: [], 1: []}  # n - 1 needs n > 1, n + 1 needs n < 10
+    hold = 0
+    while t < horizon:
+        actions, chain = policy.sample(obs[None], "d3p", generator=g)
+        own = int(chain.nfe[0])
+        if solved:
+            hold += 1
+            state = np.empty(mujoco.mj_stateSize(m, spec))
+            mujoco.mj_getState(m, d, state, spec)
+            got = {}
+            for n in (own - 1, own, own + 1):
+                if not 1 <= n <= policy.schedule.num_levels:
+                    continue
+                mujoco.mj_setState(m, d, state, spec)
+                mujoco.mj_forward(m, d)
+                a, _ = policy.sample(obs[None], "d3p", generator=torch.Generator().manual_seed(seed + t), min_nfe=n, max_nfe=n)
+                r = 0.0
+                for row in a[0, : min(ta, horizon - t)]:
+                    o2, rr, _ = env.step(row)
+                    r += rr
+                adv = r * scale + cfg.gamma_env * value(o2) - value(obs)
+                got[n] = (adv, float(adaptor_reward(np.array([adv]), np.ones(1), np.array([n]), cfg.alpha, cfg.beta, cfg.gamma_s)[0]))
+            mujoco.mj_setState(m, d, state, spec)
+            mujoco.mj_forward(m, d)
+            for k in diffs:
+                if own + k in got:
+                    diffs[k].append((got[own + k][0] - got[own][0], got[own + k][1] - got[own][1]))
+        for row in actions[0, : policy.spec.act_steps]:
+            obs, _, ok = env.step(row)
+            t += 1
+            solved = solved or ok
+            if t >= horizon:
+                break
+    env.close()
+    if not hold:
+        return None
+    out = {"seed": seed, "hold_chunks": hold}
+    for k, rows in diffs.items():
+        out[f"nfe{k:+d}"] = {
+            "env_adv": float(np.mean([x for x, _ in rows])) if rows else None,
+            "adaptor_reward": float(np.mean([y for _, y in rows])) if rows else None,
+            "chunks": len(rows),
+        }
+    return out
+
+
 def main() -> None:
     import torch
 
@@ -140,6 +227,7 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--seeds", default="100000-100005", help="first-last (inclusive)")
     p.add_argument("--out", type=Path)
+    p.add_argument("--branch", action="store_true", help="also replay each hold chunk with one step fewer and more (see branch())")
     a = p.parse_args()
     torch.set_num_threads(1)
     lo, hi = (int(s) for s in a.seeds.split("-"))
@@ -160,10 +248,21 @@ def main() -> None:
             what: {k: float(np.mean([r["signals"][what][k] for r in rows])) for k in rows[0]["signals"][what]}
             for what in rows[0]["signals"]
         }
+    branches = [b for b in (branch(a.checkpoint, s) for s in range(lo, hi + 1)) if b is not None] if a.branch else []
+    if branches:  # each difference weighted by the chunks it was measured on
+        summary["branch"] = {}
+        for k in ("nfe-1", "nfe+1"):
+            measured = [b[k] for b in branches if b[k]["chunks"]]
+            summary["branch"][k] = {
+                m: float(np.average([x[m] for x in measured], weights=[x["chunks"] for x in measured])) if measured else None
+                for m in ("env_adv", "adaptor_reward")
+            }
+            summary["branch"][k]["chunks"] = sum(x["chunks"] for x in measured)
+        summary["branch"]["hold_chunks"] = sum(b["hold_chunks"] for b in branches)
     print(json.dumps(summary, indent=1))
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps({"summary": summary, "episodes": rows}, indent=1) + "\n")
+        a.out.write_text(json.dumps({"summary": summary, "episodes": rows, "branches": branches}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

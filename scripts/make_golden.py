@@ -1,19 +1,23 @@
 """Write tests/golden/checkpoints.safetensors: the committed checkpoints' action chunks for fixed
 observations and seeds, which tests/test_golden.py pins.
 
-    .venv/bin/python scripts/make_golden.py
+    .venv/bin/python scripts/make_golden.py                  # every checkpoint
+    .venv/bin/python scripts/make_golden.py can-d3p-s1       # only these; the other pins are kept
 
-Rerun it only when a checkpoint is replaced on purpose (and say so in the commit): any other
-change to these numbers is a regression in the math, the checkpoint format or the normaliser.
+Rerun it only when a checkpoint is added or replaced on purpose (and say so in the commit): any
+other change to these numbers is a regression in the math, the checkpoint format or the
+normaliser. Name the new or replaced checkpoints: recomputing every pin on another CPU moves them
+all by float noise (up to 1.7e-5 between two x86 machines) and hides which one changed.
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.numpy import save_file
+from safetensors.numpy import load_file, save_file
 
 from d3p_policy import load_checkpoint
 
@@ -44,8 +48,17 @@ def checkpoints() -> list[Path]:
 
 
 def main() -> None:
+    p = argparse.ArgumentParser(description="Pin the committed checkpoints' golden action chunks.")
+    p.add_argument("names", nargs="*", help="checkpoint folders to (re)compute; the others keep their pins (default: all)")
+    names = p.parse_args().names
+    present = {d.name: d for d in checkpoints()}
+    unknown = sorted(set(names) - set(present))
+    if unknown:
+        raise SystemExit(f"no checkpoint with a manifest under checkpoints/ named {', '.join(unknown)}")
     tensors: dict[str, np.ndarray] = {}
-    for d in checkpoints():
+    if names:  # keep every other checkpoint's pins as they are; drop those of removed checkpoints
+        tensors = {k: v for k, v in load_file(str(OUT)).items() if k.split("/")[0] in present and k.split("/")[0] not in names}
+    for d in [present[n] for n in names] if names else list(present.values()):
         policy = load_checkpoint(d)
         obs = golden_observations(policy)
         tensors[f"{d.name}/obs"] = obs
