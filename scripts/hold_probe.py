@@ -1,13 +1,13 @@
 """What the adaptor reads when it spends more steps after an episode's first success.
 
 For each seed: one episode with the D3P sampler (as evaluated: eta = 0, the adaptor's mean stride),
-keeping the observation of every chunk. The chunks from the first success on (the "hold") are then
-sampled again, each with its own fixed noise: as observed, and with one part of the observation
-(one robosuite key of d3p_sim's flat observation) set back to its value in the last chunk before
-the success. A group whose reset brings the hold's NFE back down is what the adaptor
-reads there. Episodes without a success are skipped. With the run's resume state, it also gives
-what the run's own critic and eq. 5 make of the same episodes, and with ``--branch`` whether a hold
-chunk played with one denoising step fewer or more would have earned more (see ``branch``).
+keeping the observation of every chunk. The chunks that start at or after the first successful
+step (the "hold") are then sampled again, each with its own fixed noise: as observed, and with one
+part of the observation (one robosuite key of d3p_sim's flat observation) set back to its value in
+the last chunk before the success. A part whose reset brings the hold's NFE back down is what the
+adaptor reads there. Episodes without a success are skipped. With the run's resume state, it also
+gives what the run's own critic and eq. 5 make of the same episodes, and with ``--branch`` whether
+a hold chunk played with one denoising step fewer or more would have earned more (see ``branch``).
 
     .venv/bin/python scripts/hold_probe.py checkpoints/can-d3p-s0 --seeds 100000-100005 --out results/rl/can/d3p-s0/hold-probe.json --branch
 """
@@ -67,6 +67,8 @@ def probe(checkpoint: str, seed: int) -> dict | None:
     t = np.array([c["t"] for c in ep.chunks])
     obs = np.stack(seen)
     pre, hold = np.flatnonzero(t < ep.first_success_step), np.flatnonzero(t >= ep.first_success_step)
+    if not len(pre) or not len(hold):  # solved in the first chunk, or in the last: nothing to compare
+        return None
     ref = pre[-1]
 
     def nfe(rows: np.ndarray) -> float:

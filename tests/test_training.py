@@ -119,23 +119,8 @@ def test_square_grasp_yaw_choices() -> None:
         ExpertConfig(grasp_yaw="nearest")
 
 
-def test_square_breakdown_reads_the_hold_from_an_episode_record() -> None:
-    """The hold starts at the chunk holding the first successful step; its share of successful
-    steps is the return over the steps left to the horizon."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("square_yaw_breakdown", Path(__file__).parents[1] / "scripts" / "square_yaw_breakdown.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    horizon, ta = TASKS["square"].horizon, TASKS["square"].act_steps
-    row = {"nfe": [10] * 10 + [6, 4] * ((horizon // ta - 10) // 2), "first_success_step": 10 * ta + ta - 1, "return": 150.0}
-    assert mod.hold_nfe(row) == pytest.approx(5.0)  # chunk 10 on: 6, 4, 6, 4, ...
-    assert mod.hold_kept(row) == pytest.approx(150.0 / (horizon - row["first_success_step"]))
-    assert mod.hold_kept({**row, "return": float(horizon - row["first_success_step"])}) == 1.0
-
-
 def _script(name: str):
+    """scripts/NAME.py as a module (scripts/ is not a package)."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "scripts" / f"{name}.py")
@@ -143,6 +128,17 @@ def _script(name: str):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_square_breakdown_reads_the_hold_from_an_episode_record() -> None:
+    """The hold starts at the chunk holding the first successful step; its share of successful
+    steps is the return over the steps left to the horizon."""
+    mod = _script("square_yaw_breakdown")
+    horizon, ta = TASKS["square"].horizon, TASKS["square"].act_steps
+    row = {"nfe": [10] * 10 + [6, 4] * ((horizon // ta - 10) // 2), "first_success_step": 10 * ta + ta - 1, "return": 150.0}
+    assert mod.hold_nfe(row) == pytest.approx(5.0)  # chunk 10 on: 6, 4, 6, 4, ...
+    assert mod.hold_kept(row) == pytest.approx(150.0 / (horizon - row["first_success_step"]))
+    assert mod.hold_kept({**row, "return": float(horizon - row["first_success_step"])}) == 1.0
 
 
 @pytest.mark.parametrize("task", ["lift", "can", "square"])
