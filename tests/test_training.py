@@ -156,6 +156,18 @@ def test_hold_probe_parts_are_the_flat_observation(task: str) -> None:
         env.close()
 
 
+def test_phase_nfe_splits_each_episode_at_its_first_success() -> None:
+    """Two episodes of four chunks in two envs, one after the other in time: an episode's NFE before
+    its first successful chunk and from it on; one solved in its first chunk or never has no before."""
+    phases = _script("phase_nfe").phases
+    success = np.array([[0, 1], [1, 1], [0, 0], [1, 0], [0, 0], [0, 0], [0, 0], [0, 0]], dtype=bool)
+    nfe = np.array([[4, 10], [6, 2], [6, 2], [8, 2], [3, 3], [3, 3], [3, 3], [3, 3]])
+    out = phases(success, nfe, chunks=4)
+    assert out["success"] == [1.0, 1.0, 0.0, 0.0]  # (episode 0: env 0, env 1), (episode 1: env 0, env 1)
+    assert out["before"] == [4.0]  # env 0's first episode: chunk 0; env 1's was solved in chunk 0
+    assert out["hold"] == [pytest.approx(20 / 3)]  # chunks 1-3 (6, 6, 8), the success lost in chunk 2 included
+
+
 @pytest.mark.parametrize("bad", [{"fault_rate": 1.5}, {"fault_rate": -0.1}, {"action_noise": -1.0}])
 def test_expert_config_rejects_out_of_range_values(bad: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(bad))):
