@@ -71,7 +71,7 @@ def main() -> None:
     from d3p_policy import load_checkpoint
     from d3p_training.resume import load_state
     from d3p_training.rl.config import RLConfig
-    from d3p_training.rl.critics import AdaptorCritic, ObsCritic
+    from d3p_training.rl.critics import AdaptorCritic
     from d3p_training.rl.ppo import adaptor_reward
     from d3p_training.rl.rollout import collect, episode_chunk_steps
     from d3p_training.rl.vecenv import VecEnv
@@ -98,9 +98,9 @@ def main() -> None:
     spec = policy.spec
     critic = AdaptorCritic(spec.obs_dim, spec.horizon_steps, spec.action_dim, policy.schedule.num_levels, cfg.adaptor_critic_hidden)
     critic.load_state_dict(state["adaptor_critic"])  # only recorded by the rollout, never trained here
-    env_critic = ObsCritic(spec.obs_dim, cfg.critic_hidden)
-    env_critic.load_state_dict(state["critic"])
-    scale = 1.0 / np.sqrt(state["scaler"]["var"] + 1e-8) if cfg.reward_scale_running else 1.0
+    from hold_probe import run_critic  # scripts/ is on the path when this runs as a script
+
+    _, env_critic, scale = run_critic(a.checkpoint, spec.obs_dim)  # the env critic and its last reward scale
     log_std = adaptor.log_std.detach().clone()
     chunks = len(episode_chunk_steps(base.horizon, base.task, spec.act_steps))
     vec = VecEnv(base.task, base.n_envs, base.env_workers)
@@ -113,7 +113,7 @@ def main() -> None:
                 adaptor.log_std.copy_(log_std if drawn else torch.tensor(-30.0))
             gen = torch.Generator().manual_seed(cfg.seed)
             ro = collect(vec, policy, run_cfg, 0, True, critic.eval(), gen)
-            adv = env_advantage(ro, env_critic.eval(), scale, cfg)
+            adv = env_advantage(ro, env_critic, scale, cfg)
             succ = ro.episode_success.astype(float)
             gain = adaptor_reward(adv, succ, ro.nfe - 1, cfg.alpha, cfg.beta, cfg.gamma_s)
             gain -= adaptor_reward(adv, succ, ro.nfe, cfg.alpha, cfg.beta, cfg.gamma_s)
