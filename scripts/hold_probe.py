@@ -105,6 +105,7 @@ def run_critic(checkpoint: str, obs_dim: int):
     from d3p_training.resume import load_state
     from d3p_training.rl.config import RLConfig
     from d3p_training.rl.critics import ObsCritic
+    from d3p_training.rl.ppo import RunningRewardScaler
 
     state = load_state(Path(checkpoint))
     if state is None:
@@ -112,8 +113,9 @@ def run_critic(checkpoint: str, obs_dim: int):
     cfg = RLConfig.from_dict(state["config"])
     critic = ObsCritic(obs_dim, cfg.critic_hidden)
     critic.load_state_dict(state["critic"])
-    scale = 1.0 / np.sqrt(state["scaler"]["var"] + 1e-8) if cfg.reward_scale_running else 1.0
-    return cfg, critic.eval(), scale
+    scaler = RunningRewardScaler(cfg.n_envs, cfg.gamma_env)
+    scaler.load_state_dict(state["scaler"])
+    return cfg, critic.eval(), scaler.scale if cfg.reward_scale_running else 1.0
 
 
 def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold) -> dict | None:
@@ -123,7 +125,7 @@ def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold
     state; None for a run committed without one."""
     import torch
 
-    from d3p_training.rl.ppo import adaptor_reward, gae
+    from d3p_training.rl.ppo import adaptor_reward, rollout_gae
 
     run = run_critic(checkpoint, obs.shape[1])
     if run is None:
@@ -132,12 +134,11 @@ def training_signals(checkpoint: str, policy, obs, chunk_rewards, nfe, pre, hold
     with torch.no_grad():
         on = policy.normalizer.normalize_obs(torch.as_tensor(obs, dtype=torch.float32))
         values = critic(on).numpy().astype(np.float64)
-    rewards = chunk_rewards * scale
-    next_values = np.append(values[1:], 0.0)
-    dones = np.zeros(len(values))
-    dones[-1] = 1.0
-    terminals = np.zeros_like(dones) if cfg.bootstrap_at_horizon else dones
-    adv, _ = gae(rewards, values, next_values, dones, cfg.gamma_env, cfg.gae_lambda, terminals)
+    dones = np.zeros(len(values), bool)
+    dones[-1] = True  # one whole episode; its end is bootstrapped from V = 0
+    adv, _ = rollout_gae(
+        chunk_rewards * scale, values, np.zeros_like(values), dones, cfg.gamma_env, cfg.gae_lambda, cfg.bootstrap_at_horizon
+    )
     r_chain = adaptor_reward(adv, np.ones_like(adv), nfe, cfg.alpha, cfg.beta, cfg.gamma_s)  # a successful episode
     parts = {"before": pre, **{f"hold_{i + 1}/5": h for i, h in enumerate(np.array_split(hold, 5))}}
     return {

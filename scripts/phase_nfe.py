@@ -51,18 +51,11 @@ def phases(success: np.ndarray, values: np.ndarray, chunks: int) -> dict[str, li
 def env_advantage(ro, critic, scale: float, cfg) -> np.ndarray:
     """Â per (chunk step, env) as the trainer's update computes it (fixed reward scale: the run's
     last running one)."""
-    import torch
+    from d3p_training.rl.ppo import rollout_gae
+    from d3p_training.rl.trainer import rollout_values
 
-    from d3p_training.rl.ppo import gae
-
-    s_len, n_env = ro.rewards.shape
-    with torch.no_grad():
-        values = critic(ro.obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy().astype(np.float64)
-        last = critic(ro.next_obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy().astype(np.float64)
-    next_values = np.where(ro.dones, last, np.concatenate([values[1:], values[-1:]], axis=0))
-    terminals = np.zeros_like(ro.dones) if cfg.bootstrap_at_horizon else ro.dones
-    adv, _ = gae(ro.rewards * scale, values, next_values, ro.dones, cfg.gamma_env, cfg.gae_lambda, terminals)
-    return adv
+    values, last = rollout_values(critic, ro)
+    return rollout_gae(ro.rewards * scale, values, last, ro.dones, cfg.gamma_env, cfg.gae_lambda, cfg.bootstrap_at_horizon)[0]
 
 
 def main() -> None:

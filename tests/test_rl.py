@@ -29,6 +29,7 @@ from d3p_training.rl.ppo import (
     denoise_discount,
     dppo_policy_loss,
     gae,
+    rollout_gae,
 )
 from d3p_training.rl.rollout import Transitions, chain_log_prob, episode_chunk_steps, sample_chains
 from d3p_training.rl.trainer import LOG_FIELDS, TIMING_FIELDS, StageState, epochs_for, next_stage
@@ -76,6 +77,39 @@ def test_running_reward_scaler_divides_by_return_std() -> None:
     out = s(rewards, firsts)
     rets = np.array([1.0, 1.5, 1.75])  # discounted returns so far
     np.testing.assert_allclose(out, rewards / np.sqrt(rets.var() + 1e-8))
+
+
+def test_running_reward_scaler_scale_reads_without_updating() -> None:
+    s = RunningRewardScaler(num_envs=1, gamma=0.5)
+    assert s.scale == pytest.approx(1.0)  # before any rewards: var 1
+    s(np.array([[1.0], [3.0]]), np.array([[True], [False]]))
+    state = s.state_dict()
+    assert s.scale == pytest.approx(1.0 / math.sqrt(np.var([1.0, 3.5]) + 1e-8))
+    assert s.scale == s.scale and s.state_dict() == state
+
+
+def test_rollout_gae_takes_the_next_step_or_the_end_observation() -> None:
+    # Two envs, three chunk steps. Env 0's episode ends after step 1 (V of its end observation: 4)
+    # and a new one runs step 2 to the rollout's end (end observation: 6); env 1's one episode
+    # ends after step 2 (end observation: 8).
+    r = np.array([[1.0, 0.0], [0.0, 0.0], [2.0, 1.0]])
+    v = np.array([[0.5, 1.0], [0.2, 1.0], [0.1, 1.0]])
+    last = np.array([[9.0, 9.0], [4.0, 9.0], [6.0, 8.0]])  # only read where an episode ended
+    done = np.array([[False, False], [True, False], [True, True]])
+    g, lam = 0.9, 0.8
+    adv, ret = rollout_gae(r, v, last, done, g, lam, bootstrap_at_horizon=True)
+    a = np.zeros((3, 2))
+    a[2, 0] = 2.0 + g * 6.0 - 0.1
+    a[1, 0] = 0.0 + g * 4.0 - 0.2  # nothing flows back from the next episode
+    a[0, 0] = 1.0 + g * 0.2 - 0.5 + g * lam * a[1, 0]
+    a[2, 1] = 1.0 + g * 8.0 - 1.0
+    a[1, 1] = 0.0 + g * 1.0 - 1.0 + g * lam * a[2, 1]
+    a[0, 1] = 0.0 + g * 1.0 - 1.0 + g * lam * a[1, 1]
+    np.testing.assert_allclose(adv, a, rtol=1e-12)
+    np.testing.assert_allclose(ret, a + v)
+    terminal, _ = rollout_gae(r, v, last, done, g, lam, bootstrap_at_horizon=False)
+    np.testing.assert_allclose(terminal[2], [2.0 - 0.1, 1.0 - 1.0])  # an end is not bootstrapped
+    np.testing.assert_allclose(terminal[1, 0], -0.2)
 
 
 # --- PPO losses ------------------------------------------------------------------------------------

@@ -43,6 +43,26 @@ def gae(
     return adv, adv + values
 
 
+def rollout_gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    last_values: np.ndarray,
+    dones: np.ndarray,
+    gamma: float,
+    lam: float,
+    bootstrap_at_horizon: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GAE over a rollout's chunk steps (time first, then any env axes), as the trainer's update
+    runs it. The value after step t is step t + 1's, except where an episode ended after step t
+    (``dones``): there it is ``last_values[t]``, the critic's value of the observation the episode
+    ended in, bootstrapped only if ``bootstrap_at_horizon`` (the end was the time limit, not a
+    terminal state). Returns (advantages, returns)."""
+    values = np.asarray(values, dtype=np.float64)
+    next_values = np.where(dones, last_values, np.concatenate([values[1:], values[-1:]], axis=0))
+    terminals = np.zeros_like(dones) if bootstrap_at_horizon else dones
+    return gae(rewards, values, next_values, dones, gamma, lam, terminals)
+
+
 class RunningRewardScaler:
     """Divides rewards by the running standard deviation of the discounted return (DPPO's
     ``reward_scale_running``), so the critic sees returns of order one whatever the task."""
@@ -59,7 +79,12 @@ class RunningRewardScaler:
             self.ret = np.where(firsts[t], 0.0, self.ret) * self.gamma + rewards[t]
             rets[t] = self.ret
         self._update(rets.ravel())
-        return rewards / np.sqrt(self.var + self.eps)
+        return rewards * self.scale
+
+    @property
+    def scale(self) -> float:
+        """The factor rewards are multiplied by now (1 / the running std); reading it changes nothing."""
+        return 1.0 / math.sqrt(self.var + self.eps)
 
     def _update(self, x: np.ndarray) -> None:
         n, m, v = float(x.size), float(x.mean()), float(x.var())

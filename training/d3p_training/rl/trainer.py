@@ -51,6 +51,7 @@ from .ppo import (
     dppo_policy_loss,
     gae,
     normalize,
+    rollout_gae,
 )
 from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, episode_chunk_steps, transition_log_prob
@@ -499,14 +500,9 @@ class Trainer:
         cfg = self.cfg
         t = ro.transitions
         s_len, n_env = ro.rewards.shape
-        with torch.no_grad():
-            values = self.critic(ro.obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy()
-            last_values = self.critic(ro.next_obs.reshape(-1, ro.obs.shape[-1])).reshape(s_len, n_env).numpy()
+        values, last_values = rollout_values(self.critic, ro)
         rewards = self.scaler(ro.rewards, ro.firsts) if cfg.reward_scale_running else ro.rewards
-        next_values = np.concatenate([values[1:], values[-1:]], axis=0)
-        next_values = np.where(ro.dones, last_values, next_values)
-        terminals = np.zeros_like(ro.dones) if cfg.bootstrap_at_horizon else ro.dones
-        adv, ret = gae(rewards, values, next_values, ro.dones, cfg.gamma_env, cfg.gae_lambda, terminals)
+        adv, ret = rollout_gae(rewards, values, last_values, ro.dones, cfg.gamma_env, cfg.gae_lambda, cfg.bootstrap_at_horizon)
         # How much of the return the critic explained before this update (CleanRL's diagnostic).
         var_ret = float(np.var(ret))
         explained = float("nan") if var_ret == 0 else 1.0 - float(np.var(ret - values)) / var_ret
@@ -619,6 +615,14 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_([p for g in self.adaptor_opt.param_groups for p in g["params"]], cfg.adaptor_max_grad_norm)
             self.adaptor_opt.step()
             _append(acc, adaptor_v_loss=v_loss.item())
+
+
+@torch.no_grad()
+def rollout_values(critic: torch.nn.Module, ro: Rollout) -> tuple[np.ndarray, np.ndarray]:
+    """The env critic's V of each (chunk step, env) observation and of the observation after it."""
+    shape, dim = ro.rewards.shape, ro.obs.shape[-1]
+    values = critic(ro.obs.reshape(-1, dim)).reshape(shape).numpy()
+    return values, critic(ro.next_obs.reshape(-1, dim)).reshape(shape).numpy()
 
 
 def _append(acc: dict[str, list[float]], **values: float) -> None:
