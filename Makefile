@@ -32,7 +32,7 @@ test: lint typecheck unit  ## install, lint, type-check and test
 serve: $(STAMP)  ## the policy server with the bundled policy: gRPC :50051, HTTP :8000
 	$(BIN)/d3p-server
 
-proto: $(STAMP)  ## regenerate the committed gRPC stubs from proto/d3p/v1/policy.proto
+proto: $(STAMP)  ## regenerate the committed gRPC stubs from proto/d3p/v1/policy.proto and proto/d3p/kserve/v2/inference.proto
 	PYTHON=$(BIN)/python proto/generate.sh
 
 bench: $(STAMP)  ## forward time of the base network and adaptor on this machine

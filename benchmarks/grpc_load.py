@@ -8,7 +8,9 @@ connections of one stream each, so the load generator costs the server's cores l
 counts HTTP 200 for gRPC errors too, so answered requests are read from the server's own
 ``d3p_requests_total{status="ok"}``.
 
-Fixed-10 (``lift-bc``) and d3p (``lift``) are measured in the same run, next to the ceiling: a
+Fixed-10 (``lift-bc``) and d3p (``lift``) are measured in the same run, on ``d3p.v1``'s Act and on
+the Open Inference Protocol's ModelInfer (``kserve-…`` rows: the same observation as raw FP32
+inputs, the options as request parameters), next to the ceiling: a
 fixed-10 chain at batch 64 timed in-process (64 / its time = the most a server could answer), and
 the transport's floor: a grpc.aio echo of the same frame on the same event loop (uvloop). For each
 point the CPU seconds of the frontend and the engine process per answered request are read from
@@ -33,6 +35,7 @@ import httpx
 import numpy as np
 import torch
 
+from d3p.kserve.v2 import inference_pb2 as kpb
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 from d3p_loadtest.run import DEFAULT_OBS, load_observations
@@ -62,11 +65,27 @@ def ceiling_rps(batch: int = 64, repeats: int = 5) -> float:
     return batch / statistics.median(times)
 
 
-def frame(policy: str, mode: str, steps: int) -> bytes:
+ACT = "/d3p.v1.PolicyService/Act"
+MODEL_INFER = "/inference.GRPCInferenceService/ModelInfer"
+
+
+def frame(policy: str, mode: str, steps: int, protocol: str = "d3p.v1") -> bytes:
+    """One gRPC unary frame: a zero byte, a 4-byte big-endian length, the serialized request."""
     obs = load_observations(DEFAULT_OBS)[100]
-    req = pb.ActRequest(
-        observation=[codec.encode(k, obs[k]) for k in KEYS], options=pb.ActOptions(policy=policy, mode=codec.MODES[mode], steps=steps)
-    )
+    if protocol == "kserve":
+        params = {"mode": kpb.InferParameter(string_param=mode)}
+        if steps:
+            params["steps"] = kpb.InferParameter(int64_param=steps)
+        req = kpb.ModelInferRequest(
+            model_name=policy,
+            inputs=[kpb.ModelInferRequest.InferInputTensor(name=k, datatype="FP32", shape=list(obs[k].shape)) for k in KEYS],
+            raw_input_contents=[np.ascontiguousarray(obs[k], dtype="<f4").tobytes() for k in KEYS],
+            parameters=params,
+        )
+    else:
+        req = pb.ActRequest(
+            observation=[codec.encode(k, obs[k]) for k in KEYS], options=pb.ActOptions(policy=policy, mode=codec.MODES[mode], steps=steps)
+        )
     body = req.SerializeToString()
     return b"\0" + struct.pack(">I", len(body)) + body
 
@@ -78,12 +97,12 @@ def ok_count(http: str) -> float:
     )
 
 
-def run_h2load(grpc_port: int, http: str, data: Path, connections: int, duration: float) -> dict:
+def run_h2load(grpc_port: int, http: str, data: Path, connections: int, duration: float, method: str = ACT) -> dict:
     before = ok_count(http)
     with tempfile.NamedTemporaryFile(suffix=".tsv") as log:
         out = subprocess.run(
             ["h2load", "-c", str(connections), "-m", "1", "-D", str(int(duration)), "-d", str(data), "-H", "content-type: application/grpc",
-             "-H", "te: trailers", f"--log-file={log.name}", f"http://127.0.0.1:{grpc_port}/d3p.v1.PolicyService/Act"],
+             "-H", "te: trailers", f"--log-file={log.name}", f"http://127.0.0.1:{grpc_port}{method}"],
             capture_output=True, text=True, timeout=duration + 60,
         ).stdout  # fmt: skip
         # One row per request: start (µs since the epoch), HTTP status, µs until the end of the response.
@@ -169,7 +188,13 @@ def main() -> None:
     if shutil.which("h2load") is None:
         raise SystemExit("grpc_load: h2load not found; install Debian's nghttp2-client")
     tmp = Path(tempfile.mkdtemp())
-    frames = {"fixed-10": ("lift-bc", "fixed", 10), "d3p": ("lift", "d3p", 0)}
+    frames = {
+        "fixed-10": ("lift-bc", "fixed", 10, "d3p.v1"),
+        "d3p": ("lift", "d3p", 0, "d3p.v1"),
+        "kserve-fixed-10": ("lift-bc", "fixed", 10, "kserve"),
+        "kserve-d3p": ("lift", "d3p", 0, "kserve"),
+    }
+    methods = {name: MODEL_INFER if spec[3] == "kserve" else ACT for name, spec in frames.items()}
     for name, spec in frames.items():
         (tmp / f"{name}.bin").write_bytes(frame(*spec))
     samples: dict[str, list[dict]] = {}
@@ -181,15 +206,16 @@ def main() -> None:
         proc, engine_pid, frontend_pids = serve(args.server_arg, 50095, 8095)
         try:
             for name in frames:
-                run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, 1.0)  # warm-up
+                data = tmp / f"{name}.bin"
+                run_h2load(50095, "http://127.0.0.1:8095", data, args.connections, 1.0, methods[name])  # warm-up
                 cpu0 = sum(map(cpu_s, frontend_pids)), cpu_s(engine_pid)
-                r = run_h2load(50095, "http://127.0.0.1:8095", tmp / f"{name}.bin", args.connections, args.duration)
+                r = run_h2load(50095, "http://127.0.0.1:8095", data, args.connections, args.duration, methods[name])
                 cpu1 = sum(map(cpu_s, frontend_pids)), cpu_s(engine_pid)
                 r["frontend_cpu_ms_per_request"] = 1000 * (cpu1[0] - cpu0[0]) / max(r["ok"], 1)
                 r["engine_cpu_ms_per_request"] = 1000 * (cpu1[1] - cpu0[1]) / max(r["ok"], 1)
                 samples.setdefault(name, []).append(r)
                 print(
-                    f"run {run + 1}: {name:>8}: {r['rps']:7.0f} req/s  (latency mean {r['latency_mean_ms']} ms, p99 {r['latency_p99_ms']:.1f} ms; CPU per request: "
+                    f"run {run + 1}: {name:>15}: {r['rps']:7.0f} req/s  (latency mean {r['latency_mean_ms']} ms, p99 {r['latency_p99_ms']:.1f} ms; CPU per request: "
                     f"frontend {r['frontend_cpu_ms_per_request']:.3f} ms, engine {r['engine_cpu_ms_per_request']:.3f} ms)",
                     flush=True,
                 )
@@ -220,12 +246,15 @@ def main() -> None:
         }
         rows.append(row)
         print(
-            f"  {name:>8}: {rps:7.0f} req/s; {row['share_of_ceiling']:.0%} of the ceiling (median of per-run shares; runs {', '.join(f'{x:.0f}' for x in v)}; "
+            f"  {name:>15}: {rps:7.0f} req/s; {row['share_of_ceiling']:.0%} of the ceiling (median of per-run shares; runs {', '.join(f'{x:.0f}' for x in v)}; "
             f"p99 {row['latency_p99_ms_median']:.1f} ms; "
             f"CPU/request frontend {row['frontend_cpu_ms_per_request']:.3f} ms, engine {row['engine_cpu_ms_per_request']:.3f} ms)"
         )
     ratios = [d["rps"] / f["rps"] for d, f in zip(samples["d3p"], samples["fixed-10"])]
     print(f"  d3p / fixed-10 = {statistics.median(ratios):.2f}× (per run: {', '.join(f'{x:.2f}' for x in ratios)})")
+    kserve = {m: [k["rps"] / d["rps"] for k, d in zip(samples[f"kserve-{m}"], samples[m])] for m in ("fixed-10", "d3p")}
+    for m, v in kserve.items():
+        print(f"  kserve-{m} / {m} (d3p.v1) = {statistics.median(v):.2f}× (per run: {', '.join(f'{x:.2f}' for x in v)})")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"command": " ".join(["python", *sys.argv]), "connections": args.connections, "duration_s": args.duration, "runs": args.runs}
@@ -237,6 +266,7 @@ def main() -> None:
             "echo_runs": echoes,
             "rows": rows,
             "d3p_over_fixed_runs": ratios,
+            "kserve_over_d3p_v1_runs": kserve,
         }
         args.out.write_text(json.dumps(doc, indent=2) + "\n")
 

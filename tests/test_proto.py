@@ -13,15 +13,19 @@ from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
 PROTO = Path(__file__).resolve().parent.parent / "proto"
-STUBS = ("policy_pb2.py", "policy_pb2.pyi", "policy_pb2_grpc.py")
+STUBS = [
+    f"d3p/{d}/{name}{suffix}"
+    for d, name in (("v1", "policy"), ("kserve/v2", "inference"))
+    for suffix in ("_pb2.py", "_pb2.pyi", "_pb2_grpc.py")
+]
 
 
 def test_committed_stubs_match_the_proto(tmp_path: Path) -> None:
     subprocess.run(["bash", str(PROTO / "generate.sh"), str(tmp_path)], check=True, env={"PYTHON": sys.executable, "PATH": "/usr/bin:/bin"})
     for name in STUBS:
-        fresh = (tmp_path / "d3p" / "v1" / name).read_text()
-        committed = (PROTO / "d3p" / "v1" / name).read_text()
-        assert fresh == committed, f"proto/d3p/v1/{name} is stale: run `make proto`"
+        fresh = (tmp_path / name).read_text()
+        committed = (PROTO / name).read_text()
+        assert fresh == committed, f"proto/{name} is stale: run `make proto`"
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

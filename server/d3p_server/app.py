@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib.metadata
 import logging
 import signal
 import socket
@@ -32,6 +33,7 @@ from pydantic import ValidationError
 
 from d3p.v1 import policy_pb2
 
+from . import kserve_grpc, kserve_http
 from .auth import TokenInterceptor, token_middleware
 from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
@@ -42,6 +44,10 @@ from .service import PolicyService
 from .settings import ServerSettings, describe_validation_error
 
 log = logging.getLogger("d3p.server")
+try:
+    VERSION = importlib.metadata.version("d3p-server")
+except importlib.metadata.PackageNotFoundError:  # running from a source tree that was not installed
+    VERSION = "0+unknown"
 SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
 
 
@@ -156,10 +162,13 @@ async def start_server(settings: ServerSettings, engine_sock: socket.socket | No
 async def _start_transports(
     settings: ServerSettings, engine: EngineClient, service: PolicyService, metrics: FrontendMetrics, holder: dict
 ) -> Server:
-    def denied(transport: str):
-        return lambda: metrics.count(transport, "", "", "unauthenticated")
+    def denied(transport: str) -> None:
+        metrics.count(transport, "", "", "unauthenticated")
 
-    interceptors = [TokenInterceptor(settings.token, denied("grpc"))] if settings.token else []
+    def ready() -> bool:
+        return holder["server"].ready
+
+    interceptors = [TokenInterceptor(settings.token, denied)] if settings.token else []
     limit = settings.max_request_bytes * 4 + 1024  # our own check answers INVALID_ARGUMENT below this
     grpc_server = grpc.aio.server(
         interceptors=interceptors,
@@ -174,6 +183,7 @@ async def _start_transports(
         ],
     )
     add_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
+    kserve_grpc.add_to_server(kserve_grpc.InferenceServicer(service, settings.max_request_bytes, ready, VERSION), grpc_server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), grpc_server)
@@ -190,11 +200,12 @@ async def _start_transports(
         metrics.exposition,
         settings.max_request_bytes,
         settings.default_timeout_s,
-        ready=lambda: holder["server"].ready,
+        ready=ready,
         engine_metrics=engine.metrics_text,
     )
+    kserve_http.add_routes(app, service, settings.max_request_bytes, settings.default_timeout_s, ready, VERSION)
     if settings.token:
-        app.middleware("http")(token_middleware(settings.token, denied("http")))
+        app.middleware("http")(token_middleware(settings.token, denied))
     config = uvicorn.Config(
         app,
         host=settings.host,

@@ -1,4 +1,5 @@
-"""Bearer-token checks for both transports. Health checks and /healthz, /readyz stay open for probes."""
+"""Bearer-token checks for both transports and both protocols. Health checks (gRPC health, KServe's
+ServerLive/ServerReady, /healthz, /readyz, /v2/health/*) stay open for probes."""
 
 from __future__ import annotations
 
@@ -9,10 +10,28 @@ import grpc
 from fastapi import Request
 from fastapi.responses import JSONResponse
 
-OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
-OPEN_HTTP_PATHS = ("/healthz", "/readyz")
-ACT_GRPC_METHODS = ("/d3p.v1.PolicyService/Act", "/d3p.v1.PolicyService/StreamAct")
-ACT_HTTP_PATH = "/v1/act"
+OPEN_GRPC_PREFIXES = (
+    "/grpc.health.v1.Health/",
+    "/grpc.reflection.",
+    "/inference.GRPCInferenceService/ServerLive",
+    "/inference.GRPCInferenceService/ServerReady",
+)
+OPEN_HTTP_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
+# The calls counted in d3p_requests_total, by the transport label they are counted under.
+ACT_GRPC_METHODS = {
+    "/d3p.v1.PolicyService/Act": "grpc",
+    "/d3p.v1.PolicyService/StreamAct": "grpc",
+    "/inference.GRPCInferenceService/ModelInfer": "kserve_grpc",
+}
+
+
+def act_http_transport(path: str) -> str | None:
+    """The transport label of an HTTP request counted in d3p_requests_total (None: not counted)."""
+    if path == "/v1/act":
+        return "http"
+    if path.startswith("/v2/models/") and path.endswith("/infer"):
+        return "kserve_http"
+    return None
 
 
 def _matches(header: str | None, token: str) -> bool:
@@ -24,9 +43,9 @@ def _matches(header: str | None, token: str) -> bool:
 class TokenInterceptor(grpc.aio.ServerInterceptor):
     """Refuses calls without ``authorization: Bearer <token>`` metadata (UNAUTHENTICATED)."""
 
-    def __init__(self, token: str, on_denied_act: Callable[[], None] | None = None):
+    def __init__(self, token: str, on_denied_act: Callable[[str], None] | None = None):
         self.token = token
-        self.on_denied_act = on_denied_act  # counts refused Act calls in the request metrics
+        self.on_denied_act = on_denied_act  # counts refused Act calls in the request metrics, by transport
 
         async def deny(request, context):
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong bearer token")
@@ -46,18 +65,22 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         if _matches(md.get("authorization"), self.token):
             return await continuation(handler_call_details)
         if self.on_denied_act is not None and method in ACT_GRPC_METHODS:
-            self.on_denied_act()
+            self.on_denied_act(ACT_GRPC_METHODS[method])
         return self._deny_stream if method.endswith("/StreamAct") else self._deny_unary
 
 
-def token_middleware(token: str, on_denied_act: Callable[[], None] | None = None):
+def token_middleware(token: str, on_denied_act: Callable[[str], None] | None = None):
     async def check(request: Request, call_next):
         if request.url.path in OPEN_HTTP_PATHS or _matches(request.headers.get("authorization"), token):
             return await call_next(request)
-        if on_denied_act is not None and request.url.path == ACT_HTTP_PATH:
-            on_denied_act()
+        transport = act_http_transport(request.url.path)
+        if on_denied_act is not None and transport is not None:
+            on_denied_act(transport)
+        message = "missing or wrong bearer token"
+        # Each protocol's error body: KServe v2's is {"error": message}.
+        error = message if request.url.path.startswith("/v2") else {"code": "unauthenticated", "message": message}
         return JSONResponse(
-            {"error": {"code": "unauthenticated", "message": "missing or wrong bearer token"}},
+            {"error": error},
             status_code=401,
             headers={"WWW-Authenticate": "Bearer"},
         )

@@ -133,7 +133,7 @@ class PolicyInfo(_message.Message):
     checkpoint_digest: str
     description: str
     is_default: bool
-    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., action: _Optional[_Union[TensorSpec, _Mapping]] = ..., act_steps: _Optional[int] = ..., num_levels: _Optional[int] = ..., has_adaptor: _Optional[bool] = ..., adaptor_trained: _Optional[bool] = ..., default_mode: _Optional[_Union[Mode, str]] = ..., checkpoint_digest: _Optional[str] = ..., description: _Optional[str] = ..., is_default: _Optional[bool] = ...) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[TensorSpec, _Mapping]]] = ..., action: _Optional[_Union[TensorSpec, _Mapping]] = ..., act_steps: _Optional[int] = ..., num_levels: _Optional[int] = ..., has_adaptor: bool = ..., adaptor_trained: bool = ..., default_mode: _Optional[_Union[Mode, str]] = ..., checkpoint_digest: _Optional[str] = ..., description: _Optional[str] = ..., is_default: bool = ...) -> None: ...
 
 class GetPolicyInfoRequest(_message.Message):
     __slots__ = ("policy",)
