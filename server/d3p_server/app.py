@@ -20,6 +20,7 @@ import importlib.metadata
 import logging
 import signal
 import socket
+import ssl
 import sys
 from collections.abc import Coroutine, Iterator
 from dataclasses import dataclass, field
@@ -40,6 +41,8 @@ from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
 from .ipc import EngineClient
 from .metrics import FrontendMetrics
+from .openpi_ws import OpenPIEndpoint
+from .openpi_ws import metadata as openpi_metadata
 from .service import PolicyService
 from .settings import ServerSettings, describe_validation_error
 
@@ -71,6 +74,7 @@ class Server:
     health: health.aio.HealthServicer
     grpc_port: int = 0
     http_port: int = 0
+    openpi: OpenPIEndpoint | None = None  # with --openpi-port
     ready: bool = False
     exit_code: int = 0
     _http_task: asyncio.Task | None = None
@@ -95,6 +99,8 @@ class Server:
         # Past the drain timeout the engine still finishes what it holds before it stops.
         await self.engine.aclose()
         await asyncio.sleep(0.05)  # let answered calls flush to their sockets
+        if self.openpi is not None:
+            await self.openpi.close()  # closes its connections (1001, going away)
         self.http_server.should_exit = True
         # Calls gRPC has taken in but whose handler has not run yet are refused (UNAVAILABLE) once
         # it runs; on a loaded machine that can take longer than a second, and a call still open
@@ -226,18 +232,32 @@ async def _start_transports(
             await server._http_task  # raises the bind error
         await asyncio.sleep(0.01)
     server.http_port = http_server.servers[0].sockets[0].getsockname()[1]
+    if settings.openpi_port is not None:
+        server.openpi = OpenPIEndpoint(
+            service, openpi_metadata(service), settings.token, settings.max_request_bytes, settings.default_timeout_s
+        )
+        await server.openpi.start(settings.host, settings.openpi_port, _ssl_context(settings), reuse_port=settings.frontends > 1)
     await health_servicer.set("", health_pb2.HealthCheckResponse.SERVING)
     await health_servicer.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
     server.ready = True
     log.info(
-        "ready: gRPC on %s:%d, HTTP on %s:%d, policies %s",
+        "ready: gRPC on %s:%d, HTTP on %s:%d%s, policies %s",
         settings.host,
         grpc_port,
         settings.host,
         server.http_port,
+        f", openpi websocket on {settings.host}:{server.openpi.port}" if server.openpi else "",
         sorted(service.policies),
     )
     return server
+
+
+def _ssl_context(settings: ServerSettings) -> ssl.SSLContext | None:
+    if not (settings.tls_cert and settings.tls_key):
+        return None
+    context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    context.load_cert_chain(settings.tls_cert, settings.tls_key)
+    return context
 
 
 def _shared_listener(host: str, port: int) -> socket.socket:

@@ -34,7 +34,8 @@ def act_http_transport(path: str) -> str | None:
     return None
 
 
-def _matches(header: str | None, token: str) -> bool:
+def matches_token(header: str | None, token: str) -> bool:
+    """Whether an Authorization header value is ``Bearer <token>`` (compared in constant time)."""
     if not header or not header.startswith("Bearer "):
         return False
     return hmac.compare_digest(header[len("Bearer ") :].encode(), token.encode())
@@ -62,7 +63,7 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
         if method.startswith(OPEN_GRPC_PREFIXES):
             return await continuation(handler_call_details)
         md = dict(handler_call_details.invocation_metadata or ())
-        if _matches(md.get("authorization"), self.token):
+        if matches_token(md.get("authorization"), self.token):
             return await continuation(handler_call_details)
         if self.on_denied_act is not None and method in ACT_GRPC_METHODS:
             self.on_denied_act(ACT_GRPC_METHODS[method])
@@ -71,7 +72,7 @@ class TokenInterceptor(grpc.aio.ServerInterceptor):
 
 def token_middleware(token: str, on_denied_act: Callable[[str], None] | None = None):
     async def check(request: Request, call_next):
-        if request.url.path in OPEN_HTTP_PATHS or _matches(request.headers.get("authorization"), token):
+        if request.url.path in OPEN_HTTP_PATHS or matches_token(request.headers.get("authorization"), token):
             return await call_next(request)
         transport = act_http_transport(request.url.path)
         if on_denied_act is not None and transport is not None:

@@ -33,6 +33,9 @@ class ServerSettings(BaseSettings):
     host: str = Field("0.0.0.0", description="address both transports bind")
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0 = pick a free one)")
     http_port: int = Field(8000, ge=0, le=65535, description="HTTP port (0 = pick a free one)")
+    openpi_port: int | None = Field(
+        None, ge=0, le=65535, description="port of the openpi-compatible websocket endpoint (unset = off; 0 = pick a free one)"
+    )
     max_batch_size: int = Field(64, ge=1, description="rows per engine step (1 = no batching)")
     max_inflight: int = Field(256, ge=1, description="admitted requests beyond which new ones are rejected")
     max_request_bytes: int = Field(1 << 20, ge=1024, description="largest accepted request body")

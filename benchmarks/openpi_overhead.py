@@ -1,0 +1,211 @@
+"""One openpi client against the openpi websocket endpoint, beside an openpi-style server on the same
+checkpoint: what each server adds to the policy's own compute.
+
+    .venv/bin/python benchmarks/openpi_overhead.py --runs 3 --out results/serving/openpi_overhead.json
+
+Three servers, each in its own process, one torch thread, the same checkpoint (``lift-bc``, fixed
+10 steps, so every call costs the same compute), driven in turn by ``openpi_client``'s
+``WebsocketClientPolicy`` with one observation, one call at a time:
+
+- ``d3p``: ``d3p-server --openpi-port`` (the frontend decodes and validates, the engine process
+  batches and samples, answers cross a Unix socket);
+- ``openpi-style``: openpi's serving loop (``openpi.serving.websocket_policy_server``: msgpack
+  decode, the policy called in the event loop, msgpack encode, ``server_timing``), written here
+  from its published behaviour because the ``openpi`` package is not on PyPI; the policy call is
+  the same ``DiffusionPolicy.sample`` the engine runs;
+- ``echo``: a websocket server that returns a fixed answer of the same size: the transport's floor.
+
+Overhead = the median round trip minus the median in-process ``sample`` time measured in this
+process between the runs. Run it on an otherwise idle machine; rows report medians over ``--runs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+from d3p_loadtest.run import DEFAULT_OBS, load_observations
+from d3p_policy import load_checkpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+CHECKPOINT = ROOT / "checkpoints" / "lift-bc"
+SAMPLER = "fixed:10"
+
+OPENPI_STYLE = """
+import asyncio, sys, time, torch, numpy as np
+import websockets.asyncio.server as ws_server
+from openpi_client import msgpack_numpy
+from d3p_policy import load_checkpoint
+torch.set_num_threads(1)
+policy = load_checkpoint(sys.argv[2])
+keys = policy.spec.obs_keys
+gen = torch.Generator().manual_seed(0)
+
+def infer(obs):
+    flat = np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in keys])[None]
+    with torch.inference_mode():
+        actions, chain = policy.sample(flat, "fixed:10", generator=gen)
+    return {"actions": actions[0], "nfe": int(chain.nfe[0])}
+
+async def handler(ws):
+    packer = msgpack_numpy.Packer()
+    await ws.send(packer.pack({}))
+    prev = None
+    while True:
+        try:
+            start = time.monotonic()
+            obs = msgpack_numpy.unpackb(await ws.recv())
+            t = time.monotonic()
+            action = infer(obs)
+            action["server_timing"] = {"infer_ms": (time.monotonic() - t) * 1000}
+            if prev is not None:
+                action["server_timing"]["prev_total_ms"] = prev * 1000
+            await ws.send(packer.pack(action))
+            prev = time.monotonic() - start
+        except Exception:
+            return
+
+async def main():
+    async with ws_server.serve(handler, "127.0.0.1", int(sys.argv[1]), compression=None, max_size=None) as s:
+        print("ready", flush=True)
+        await s.serve_forever()
+
+asyncio.run(main())
+"""
+
+ECHO = """
+import asyncio, sys, numpy as np
+import websockets.asyncio.server as ws_server
+from openpi_client import msgpack_numpy
+answer = msgpack_numpy.packb({"actions": np.zeros((4, 7), np.float32), "nfe": 10})
+
+async def handler(ws):
+    await ws.send(msgpack_numpy.packb({}))
+    async for _ in ws:
+        await ws.send(answer)
+
+async def main():
+    async with ws_server.serve(handler, "127.0.0.1", int(sys.argv[1]), compression=None, max_size=None) as s:
+        print("ready", flush=True)
+        await s.serve_forever()
+
+asyncio.run(main())
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start(kind: str, port: int) -> subprocess.Popen:
+    if kind == "d3p":
+        cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0",
+               "--openpi-port", str(port), "--policy", f"lift-bc={CHECKPOINT}", "--log-level", "warning"]  # fmt: skip
+    else:
+        cmd = [sys.executable, "-c", OPENPI_STYLE if kind == "openpi-style" else ECHO, str(port), str(CHECKPOINT)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if "ready" not in line:
+        proc.kill()
+        raise RuntimeError(f"{kind} server did not start: {line!r}")
+    return proc
+
+
+def round_trips(port: int, obs: dict, calls: int, options: dict | None) -> list[float]:
+    client = WebsocketClientPolicy("127.0.0.1", port)
+    message = {**obs, **({"options": options} if options else {})}
+    for _ in range(20):  # warm-up
+        client.infer(message)
+    out = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        client.infer(message)
+        out.append((time.perf_counter() - t0) * 1000)
+    client._ws.close()
+    return out
+
+
+def compute_ms(obs: dict, calls: int) -> float:
+    """Median in-process ``sample`` time of one observation (one torch thread), as both servers run it."""
+    torch.set_num_threads(1)
+    policy = load_checkpoint(CHECKPOINT)
+    flat = np.concatenate([obs[k].ravel() for k in policy.spec.obs_keys])[None]
+    gen = torch.Generator().manual_seed(0)
+    times = []
+    with torch.inference_mode():
+        for i in range(calls + 20):
+            t0 = time.perf_counter()
+            policy.sample(flat, SAMPLER, generator=gen)
+            if i >= 20:
+                times.append((time.perf_counter() - t0) * 1000)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--calls", type=int, default=300, help="calls per server per run")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    obs = {k: np.asarray(v, np.float32) for k, v in load_observations(DEFAULT_OBS)[100].items()}
+    kinds = ("d3p", "openpi-style", "echo")
+    rtt: dict[str, list[dict]] = {k: [] for k in kinds}
+    computes = []
+    for run in range(args.runs):
+        computes.append(compute_ms(obs, args.calls))
+        for kind in kinds:
+            port = free_port()
+            proc = start(kind, port)
+            try:
+                times = round_trips(port, obs, args.calls, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
+            finally:
+                proc.terminate()
+                proc.wait(timeout=30)
+            row = {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
+            rtt[kind].append(row)
+            print(f"run {run + 1}: {kind:>12}: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms", flush=True)
+        print(f"run {run + 1}: in-process sample ({SAMPLER}): {computes[-1]:.3f} ms", flush=True)
+    compute = statistics.median(computes)
+    rows = []
+    for kind in kinds:
+        p50 = statistics.median(r["p50_ms"] for r in rtt[kind])
+        overheads = [r["p50_ms"] - c for r, c in zip(rtt[kind], computes)] if kind != "echo" else [r["p50_ms"] for r in rtt[kind]]
+        rows.append(
+            {
+                "server": kind,
+                "round_trip_p50_ms": p50,
+                "round_trip_p99_ms": statistics.median(r["p99_ms"] for r in rtt[kind]),
+                "overhead_ms": statistics.median(overheads),
+                "overhead_runs_ms": overheads,
+            }
+        )
+    print(f"in-process compute ({SAMPLER}, one thread): {compute:.3f} ms (median of {args.runs} runs)")
+    for r in rows:
+        what = "round trip (no compute)" if r["server"] == "echo" else "over the compute"
+        print(
+            f"  {r['server']:>12}: p50 {r['round_trip_p50_ms']:.3f} ms, p99 {r['round_trip_p99_ms']:.3f} ms; {what} {r['overhead_ms']:.3f} ms"
+        )
+    ours, theirs = rows[0]["overhead_runs_ms"], rows[1]["overhead_runs_ms"]
+    print(
+        f"  d3p overhead - openpi-style overhead: {statistics.median(a - b for a, b in zip(ours, theirs)):+.3f} ms (per run, then the median)"
+    )
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"command": " ".join(["python", *sys.argv]), "checkpoint": "checkpoints/lift-bc", "sampler": SAMPLER, "calls": args.calls}
+        args.out.write_text(json.dumps({"meta": meta, "compute_ms": compute, "compute_runs_ms": computes, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
