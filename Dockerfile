@@ -13,6 +13,9 @@ FROM ${BASE_IMAGE}
 
 ARG TORCH_SPEC="torch==2.13.0"
 ARG TORCH_INDEX=""
+LABEL org.opencontainers.image.title="d3p-server" \
+      org.opencontainers.image.description="Batched gRPC + HTTP server for D3P diffusion policies (d3p.v1, KServe v2, openpi websocket), with bundled Lift and Square policies" \
+      org.opencontainers.image.version="0.1.0"
 
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
@@ -22,6 +25,7 @@ RUN apt-get update \
 WORKDIR /app
 COPY docker/wheels/ /tmp/wheels/
 COPY docker/certs/ /tmp/certs/
+COPY requirements.lock /app/requirements.lock
 COPY proto/ /app/proto/
 COPY policy/ /app/policy/
 COPY client/ /app/client/
@@ -29,9 +33,9 @@ COPY server/ /app/server/
 RUN set -e; \
     if [ -s /tmp/certs/ca.crt ]; then export PIP_CERT=/tmp/certs/ca.crt; fi; \
     python3 -m venv /opt/venv; \
-    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels \
+    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels -c /app/requirements.lock \
         ${TORCH_INDEX:+--extra-index-url "$TORCH_INDEX"} "$TORCH_SPEC"; \
-    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels \
+    /opt/venv/bin/pip install --no-cache-dir --disable-pip-version-check --find-links /tmp/wheels -c /app/requirements.lock \
         /app/proto /app/policy /app/client /app/server "$TORCH_SPEC"; \
     rm -rf /tmp/wheels /tmp/certs
 
@@ -44,7 +48,8 @@ ENV D3P_POLICIES="lift=/app/checkpoints/lift-d3p,lift-bc=/app/checkpoints/lift-b
     PYTHONUNBUFFERED=1
 USER d3p
 EXPOSE 50051 8000
-HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
-  CMD ["/opt/venv/bin/python", "-c", "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
+COPY docker/healthcheck.py /app/healthcheck.py
+# /readyz on the port the server was given (D3P_HTTP_PORT), over TLS when it serves TLS.
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 CMD ["/opt/venv/bin/python", "/app/healthcheck.py"]
 STOPSIGNAL SIGTERM
 CMD ["/opt/venv/bin/d3p-server"]

@@ -74,12 +74,15 @@ smoke() {
   names+=("$name")
   log "running $IMAGE $* (gRPC :$GRPC_PORT, HTTP :$HTTP_PORT)"
   docker run -d --name "$name" --network host -e D3P_GRPC_PORT=$GRPC_PORT -e D3P_HTTP_PORT=$HTTP_PORT "$@" "$IMAGE" >/dev/null
+  # Docker's own HEALTHCHECK must find the server on the port it was given (not 8000).
+  local health=""
   for _ in $(seq 90); do
     [ "$(docker inspect -f '{{.State.Running}}' "$name")" = true ] || { log "container exited:"; docker logs "$name" 2>&1 | tail -20; exit 1; }
-    [ "$(docker inspect -f '{{.State.Health.Status}}' "$name" 2>/dev/null)" = healthy ] && break
-    curl -fs "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null 2>&1 && break
+    health=$(docker inspect -f '{{.State.Health.Status}}' "$name" 2>/dev/null || true)
+    [ "$health" = healthy ] && break
     sleep 1
   done
+  [ "$health" = healthy ] || { log "HEALTHCHECK never reported healthy (status: $health)"; docker logs "$name" 2>&1 | tail -20; exit 1; }
   "$PY" - "$GRPC_PORT" "$HTTP_PORT" <<'PYEOF'
 import sys
 import numpy as np
@@ -97,6 +100,20 @@ for url in (f"grpc://127.0.0.1:{grpc_port}", f"http://127.0.0.1:{http_port}"):
         s = c.act({o.name: np.zeros(o.shape, np.float32) for o in sq.observation}, policy="square", seed=0)
         assert sq.task == "square" and s.mode == "d3p" and 1 <= s.nfe <= 10 and s.actions.shape == (4, 7), (sq, s)
         print(f"[docker-smoke] {url}: policy {info.name}, nfe {r.nfe}, latency {r.latency_ms:.1f} ms, d3p nfe {d.nfe}")
+# The Open Inference Protocol on the same ports, through Triton's client.
+import tritonclient.grpc as tgrpc
+import tritonclient.http as thttp
+for mod, port in ((tgrpc, grpc_port), (thttp, http_port)):
+    c = mod.InferenceServerClient(f"127.0.0.1:{port}")
+    assert c.is_server_ready() and c.is_model_ready("lift")
+    inputs = []
+    for o in info.observation:
+        t = mod.InferInput(o.name, list(o.shape), "FP32")
+        t.set_data_from_numpy(np.zeros(o.shape, np.float32))
+        inputs.append(t)
+    k = c.infer("lift", inputs, parameters={"mode": "fixed", "steps": 3, "seed": 0})
+    assert k.as_numpy("actions").shape == (4, 7) and k.as_numpy("nfe").tolist() == [3]
+    print(f"[docker-smoke] KServe v2 over {mod.__name__.split('.')[-1]}: model lift, nfe {k.as_numpy('nfe')[0]}")
 PYEOF
   log "stopping (SIGTERM)"
   docker stop -t 20 "$name" >/dev/null
@@ -106,4 +123,4 @@ PYEOF
 }
 
 smoke
-log "ok: built, served (frontend + engine process), answered on both transports, drained on SIGTERM (exit 0)"
+log "ok: built, healthy, served (frontend + engine process), answered d3p.v1 and KServe v2 on both transports, drained on SIGTERM (exit 0)"
