@@ -577,3 +577,19 @@ def test_latency_objective_caps_d3p_nfe_and_says_so(tiny_checkpoint: Path) -> No
         assert 1 <= metric(s.http_url, "d3p_nfe_cap") < 10
     finally:
         s.stop()
+
+
+def test_metrics_carry_build_info_and_process_metrics_and_pass_promtool(server: ServerThread) -> None:
+    import shutil
+
+    text = httpx.get(server.http_url + "/metrics").text
+    samples = [s for f in text_string_to_metric_families(text) for s in f.samples]
+    build = [s.labels for s in samples if s.name == "d3p_build_info"]
+    assert build and build[0]["policy"] == "tiny" and len(build[0]["checkpoint_digest"]) == 64 and build[0]["version"]
+    names = {s.name for s in samples}
+    assert {"process_cpu_seconds_total", "d3p_engine_process_cpu_seconds_total", "python_info"} <= names  # both processes
+    promtool = shutil.which("promtool")
+    if promtool is None:  # CI installs it (Debian's prometheus package); a bare checkout may not have it
+        pytest.skip("promtool is not installed (Debian package prometheus)")
+    r = subprocess.run([promtool, "check", "metrics"], input=text, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -155,6 +155,7 @@ async def start_server(settings: ServerSettings, engine_sock: socket.socket | No
             n: PolicyFacts.from_manifest(n, m, settings.obs_bound, engine.descriptions.get(n, "")) for n, m in engine.manifests.items()
         }
         service = PolicyService(engine, settings.default_policy or next(iter(policies)), policies)
+        metrics.set_build(VERSION, {n: f.digest for n, f in policies.items()})
     except BaseException:
         engine.kill()
         raise

@@ -9,13 +9,28 @@ followed by the engine's, and no family appears twice:
   frontend's ``/metrics`` reports the sum over all of them.
 - ``EngineMetrics`` (the engine process): latency, queue time, NFE, batch rows, step time, in-flight
   rows, non-finite chunks and the latency objective's NFE cap; a frontend asks for them over IPC.
+
+Both carry prometheus_client's process collector (CPU, memory, file descriptors), the frontend's
+as ``process_*`` and the engine's as ``d3p_engine_process_*``, so one scrape shows both processes;
+the frontend adds the platform collector (``python_info``) and ``d3p_build_info`` (the server's
+version and, per loaded policy, its checkpoint digest).
 """
 
 from __future__ import annotations
 
 import os
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, multiprocess
+from prometheus_client import (
+    PLATFORM_COLLECTOR,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+    multiprocess,
+)
 
 LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 NFE_BUCKETS = tuple(float(n) for n in range(1, 11)) + (15.0, 20.0)
@@ -45,6 +60,15 @@ class FrontendMetrics(_Families):
     def __init__(self, registry: CollectorRegistry | None = None):
         super().__init__(registry)
         r = self.registry
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
+        self.build_info = Gauge(
+            "d3p_build_info",
+            "1 per loaded policy: the server's version and the policy's checkpoint digest.",
+            ["version", "policy", "checkpoint_digest"],
+            registry=r,
+            multiprocess_mode="max",  # every frontend sets the same 1: one series, not one per process
+        )
         # Counted once per Act request by the transport that answered it, errors included; the
         # labels are bounded: loaded policy names or "", "d3p"/"fixed"/"", errors.OUTCOMES.
         self.requests = Counter(
@@ -58,6 +82,11 @@ class FrontendMetrics(_Families):
     def count(self, transport: str, policy: str, mode: str, status: str) -> None:
         self.child(self.requests, transport, policy, mode, status).inc()
 
+    def set_build(self, version: str, digests: dict[str, str]) -> None:
+        """``d3p_build_info``: one series per loaded policy (``digests``: policy name → weights SHA-256)."""
+        for policy, digest in digests.items():
+            self.build_info.labels(version, policy, digest).set(1)
+
     def exposition(self) -> bytes:
         """This process's counts or, in multiprocess mode, the sum over every frontend process."""
         path = os.environ.get(MULTIPROC_ENV)
@@ -65,6 +94,8 @@ class FrontendMetrics(_Families):
             return super().exposition()
         registry = CollectorRegistry()
         multiprocess.MultiProcessCollector(registry, path=path)
+        ProcessCollector(registry=registry)  # this frontend's process
+        registry.register(PLATFORM_COLLECTOR)
         return generate_latest(registry)
 
 
@@ -72,6 +103,7 @@ class EngineMetrics(_Families):
     def __init__(self, registry: CollectorRegistry | None = None):
         super().__init__(registry)
         r = self.registry
+        ProcessCollector(namespace="d3p_engine", registry=r)
         self.latency = Histogram(
             "d3p_request_latency_seconds", "Arrival to answer, per request.", ["policy", "mode"], buckets=LATENCY_BUCKETS, registry=r
         )
