@@ -593,3 +593,21 @@ def test_metrics_carry_build_info_and_process_metrics_and_pass_promtool(server: 
         pytest.skip("promtool is not installed (Debian package prometheus)")
     r = subprocess.run([promtool, "check", "metrics"], input=text, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_round_robin_and_keepalive_channels_answer(server: ServerThread) -> None:
+    """load_balancing resolves the host with gRPC's dns:/// resolver (a headless Service's pods);
+    keepalive pings every keepalive_s; the server accepts pings that often."""
+    obs = random_obs(np.random.default_rng(17))
+    with PolicyClient(server.grpc_url, load_balancing="round_robin", keepalive_s=5) as c:
+        assert c.act(obs, mode="fixed", steps=2).nfe == 2
+
+    async def run_async() -> int:
+        async with AsyncPolicyClient(server.grpc_url, load_balancing="pick_first", keepalive_s=None) as c:
+            return (await c.act(obs, mode="fixed", steps=3)).nfe
+
+    assert asyncio.run(run_async()) == 3
+    with pytest.raises(ValueError, match="keepalive_s must be at least 5 seconds"):
+        PolicyClient(server.grpc_url, keepalive_s=1)
+    with pytest.raises(ValueError, match="load_balancing must be"):
+        PolicyClient(server.grpc_url, load_balancing="random")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import queue
 import threading
 import time
@@ -260,8 +261,15 @@ class _ClientCore:
         root_certificates: bytes | str | None,
         retry: RetryPolicy | None,
         check_inputs: bool,
+        load_balancing: str | None = None,
+        keepalive_s: float | None = 30.0,
     ):
         self.kind, self.target, scheme_tls = _parse_url(url)
+        if load_balancing not in (None, "pick_first", "round_robin"):
+            raise ValueError(f"load_balancing must be None, 'pick_first' or 'round_robin', got {load_balancing!r}")
+        if keepalive_s is not None and not keepalive_s >= 5:
+            raise ValueError(f"keepalive_s must be at least 5 seconds (the server refuses faster pings) or None, got {keepalive_s!r}")
+        self.load_balancing, self.keepalive_s = load_balancing, keepalive_s
         self.tls = scheme_tls if tls is None else tls
         self.timeout = timeout
         self.token = token
@@ -276,6 +284,25 @@ class _ClientCore:
 
     def _grpc_credentials(self) -> grpc.ChannelCredentials | None:
         return grpc.ssl_channel_credentials(root_certificates=self._roots) if self.tls else None
+
+    def _grpc_channel_args(self) -> tuple[str, list[tuple[str, Any]]]:
+        """The channel's target and options. With ``load_balancing`` the host is resolved by gRPC's
+        DNS resolver (``dns:///``), every address it returns gets a connection and, with
+        ``round_robin``, requests rotate over them (a headless Kubernetes Service lists every pod).
+        ``keepalive_s``: HTTP/2 pings on an idle connection, so a peer that vanished is noticed."""
+        options: list[tuple[str, Any]] = []
+        target = self.target
+        if self.load_balancing is not None:
+            target = f"dns:///{self.target}"
+            options.append(("grpc.service_config", json.dumps({"loadBalancingConfig": [{self.load_balancing: {}}]})))
+        if self.keepalive_s is not None:
+            options += [
+                ("grpc.keepalive_time_ms", int(self.keepalive_s * 1000)),
+                ("grpc.keepalive_timeout_ms", 10_000),
+                ("grpc.keepalive_permit_without_calls", 1),
+                ("grpc.http2.max_pings_without_data", 0),
+            ]
+        return target, options
 
     def _http_options(self) -> dict[str, Any]:
         """``base_url``, ``verify`` and ``headers`` for an httpx client (https when ``tls``)."""
@@ -325,11 +352,14 @@ class PolicyClient(_ClientCore):
         root_certificates: bytes | str | None = None,
         retry: RetryPolicy | None = None,
         check_inputs: bool = True,
+        load_balancing: str | None = None,
+        keepalive_s: float | None = 30.0,
     ):
-        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs)
+        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs, load_balancing, keepalive_s)
         if self.kind == "grpc":
             creds = self._grpc_credentials()
-            self._channel = grpc.secure_channel(self.target, creds) if creds else grpc.insecure_channel(self.target)
+            target, options = self._grpc_channel_args()
+            self._channel = grpc.secure_channel(target, creds, options) if creds else grpc.insecure_channel(target, options)
             self._stub = pb_grpc.PolicyServiceStub(self._channel)
         else:
             self._http = httpx.Client(**self._http_options())
@@ -528,11 +558,14 @@ class AsyncPolicyClient(_ClientCore):
         root_certificates: bytes | str | None = None,
         retry: RetryPolicy | None = None,
         check_inputs: bool = True,
+        load_balancing: str | None = None,
+        keepalive_s: float | None = 30.0,
     ):
-        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs)
+        super().__init__(url, timeout, token, tls, root_certificates, retry, check_inputs, load_balancing, keepalive_s)
         if self.kind == "grpc":
             creds = self._grpc_credentials()
-            self._channel = grpc.aio.secure_channel(self.target, creds) if creds else grpc.aio.insecure_channel(self.target)
+            target, options = self._grpc_channel_args()
+            self._channel = grpc.aio.secure_channel(target, creds, options) if creds else grpc.aio.insecure_channel(target, options)
             self._stub = pb_grpc.PolicyServiceStub(self._channel)
         else:
             self._http = httpx.AsyncClient(**self._http_options())

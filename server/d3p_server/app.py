@@ -187,6 +187,10 @@ async def _start_transports(
             # 3000), answering CANCELLED before admission control can say RESOURCE_EXHAUSTED.
             ("grpc.server.max_pending_requests", 100_000),
             ("grpc.server.max_pending_requests_hard_limit", 100_000),
+            # Clients' keepalive pings (PolicyClient's keepalive_s, ≥ 5 s), idle connections included;
+            # gRPC's default refuses pings more often than every 5 minutes and drops the connection.
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
         ],
     )
     add_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
