@@ -395,7 +395,8 @@ def test_client_retries_until_a_late_server_is_up(tiny_checkpoint: Path) -> None
     t = threading.Thread(target=start_on_port)
     t.start()
     try:
-        with PolicyClient(f"grpc://127.0.0.1:{port}", timeout=1.0, retry=RetryPolicy(attempts=30, backoff_s=0.1, max_backoff_s=0.3)) as c:
+        # The timeout covers every try and wait: long enough for the server to load and warm up.
+        with PolicyClient(f"grpc://127.0.0.1:{port}", timeout=30.0, retry=RetryPolicy(attempts=100, backoff_s=0.1, max_backoff_s=0.3)) as c:
             info = c.info()
             assert info.name == "tiny"
             assert c.act(random_obs(np.random.default_rng(12))).nfe > 0
@@ -611,3 +612,19 @@ def test_round_robin_and_keepalive_channels_answer(server: ServerThread) -> None
         PolicyClient(server.grpc_url, keepalive_s=1)
     with pytest.raises(ValueError, match="load_balancing must be"):
         PolicyClient(server.grpc_url, load_balancing="random")
+
+
+@pytest.mark.parametrize("scheme", ["grpc", "http"])
+def test_one_deadline_covers_every_retry(scheme: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Retries stop at the call's timeout: the waits between tries never add up past it (ten tries
+    with this policy would wait 0.05 + 0.1 + 0.2 + 0.4 + 0.8 + 1 + 1 + 1 + 1 s)."""
+    import d3p_client.client as client_module
+
+    waits: list[float] = []
+    real_sleep = time.sleep
+    monkeypatch.setattr(client_module.time, "sleep", lambda s: (waits.append(s), real_sleep(s)))
+    url = f"{scheme}://127.0.0.1:{_free_port()}"  # nobody listens there: every try is UNAVAILABLE
+    with PolicyClient(url, timeout=0.3, retry=RetryPolicy(attempts=10, backoff_s=0.05, max_backoff_s=1.0)) as c:
+        with pytest.raises(Unavailable):
+            c.info()
+    assert waits and sum(waits) < 0.3 and len(waits) < 9, waits

@@ -53,6 +53,9 @@ _MODES, _MODE_NAMES, _DTYPES = codec.MODES, codec.MODE_NAMES, codec.DTYPE_NAMES 
 
 @dataclass(frozen=True)
 class RetryPolicy:
+    """Tries on UNAVAILABLE (server unreachable or draining), all within the call's one timeout:
+    a call returns or fails within ``timeout``, however many tries that leaves room for."""
+
     attempts: int = 4  # total tries on UNAVAILABLE, including the first
     backoff_s: float = 0.05  # first wait; doubles each retry
     max_backoff_s: float = 1.0
@@ -376,14 +379,18 @@ class PolicyClient(_ClientCore):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _with_retries(self, fn):
+    def _with_retries(self, fn, timeout: float):
+        """``fn(remaining_s)``, tried again on Unavailable, within one deadline: ``timeout`` covers
+        every try and the waits between them, so a call never takes longer than it was given."""
+        deadline = time.monotonic() + timeout
         for attempt in range(1, self.retry.attempts + 1):
             try:
-                return fn(), attempt
+                return fn(deadline - time.monotonic()), attempt
             except Unavailable:
-                if attempt == self.retry.attempts:
+                wait = self._backoff_s(attempt)
+                if attempt == self.retry.attempts or time.monotonic() + wait >= deadline:
                     raise
-                time.sleep(self._backoff_s(attempt))
+                time.sleep(wait)
         raise AssertionError("unreachable")
 
     def _http_call(self, method: str, path: str, **kw) -> httpx.Response:
@@ -404,22 +411,23 @@ class PolicyClient(_ClientCore):
             return self._info[policy]
         if self.kind == "grpc":
 
-            def call():
+            def call(remaining: float):
                 try:
                     return info_from_pb(
-                        self._stub.GetPolicyInfo(pb.GetPolicyInfoRequest(policy=policy), timeout=self.timeout, metadata=self._metadata)
+                        self._stub.GetPolicyInfo(pb.GetPolicyInfoRequest(policy=policy), timeout=remaining, metadata=self._metadata)
                     )
                 except grpc.RpcError as e:
                     raise _grpc_error(e) from None
 
         else:
 
-            def call():
+            def call(remaining: float):
                 if policy:
-                    return info_from_json(self._http_call("GET", f"/v1/policies/{policy}").json())
-                return next(info_from_json(p) for p in self._http_call("GET", "/v1/policies").json()["policies"] if p["is_default"])
+                    return info_from_json(self._http_call("GET", f"/v1/policies/{policy}", timeout=remaining).json())
+                policies = self._http_call("GET", "/v1/policies", timeout=remaining).json()["policies"]
+                return next(info_from_json(p) for p in policies if p["is_default"])
 
-        info, _ = self._with_retries(call)
+        info, _ = self._with_retries(call, self.timeout)
         return self._remember(policy, info)
 
     def list_policies(self) -> list[PolicyInfo]:
@@ -453,20 +461,20 @@ class PolicyClient(_ClientCore):
         t = self.timeout if timeout is None else timeout
         if self.kind == "grpc":
 
-            def call():
+            def call(remaining: float):
                 try:
-                    return self._stub.Act(req, timeout=t, metadata=self._metadata)
+                    return self._stub.Act(req, timeout=remaining, metadata=self._metadata)
                 except grpc.RpcError as e:
                     raise _grpc_error(e) from None
 
         else:
-            body, headers = http_act_payload(req, t)
 
-            def call():
-                return parse_act_response(self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t).content)
+            def call(remaining: float):
+                body, headers = http_act_payload(req, remaining)
+                return parse_act_response(self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=remaining).content)
 
         t0 = time.perf_counter()
-        msg, attempts = self._with_retries(call)
+        msg, attempts = self._with_retries(call, t)
         return result_from_pb(msg, (time.perf_counter() - t0) * 1e3, attempts)
 
     def stream(self, timeout: float | None = None) -> StreamSession:
@@ -582,14 +590,17 @@ class AsyncPolicyClient(_ClientCore):
     async def __aexit__(self, *exc) -> None:
         await self.close()
 
-    async def _with_retries(self, fn):
+    async def _with_retries(self, fn, timeout: float):
+        """As ``PolicyClient._with_retries``: one deadline over every try and wait."""
+        deadline = time.monotonic() + timeout
         for attempt in range(1, self.retry.attempts + 1):
             try:
-                return await fn(), attempt
+                return await fn(deadline - time.monotonic()), attempt
             except Unavailable:
-                if attempt == self.retry.attempts:
+                wait = self._backoff_s(attempt)
+                if attempt == self.retry.attempts or time.monotonic() + wait >= deadline:
                     raise
-                await asyncio.sleep(self._backoff_s(attempt))
+                await asyncio.sleep(wait)
         raise AssertionError("unreachable")
 
     async def _http_call(self, method: str, path: str, **kw) -> httpx.Response:
@@ -608,24 +619,22 @@ class AsyncPolicyClient(_ClientCore):
             return self._info[policy]
         if self.kind == "grpc":
 
-            async def call():
+            async def call(remaining: float):
                 try:
-                    m = await self._stub.GetPolicyInfo(
-                        pb.GetPolicyInfoRequest(policy=policy), timeout=self.timeout, metadata=self._metadata
-                    )
+                    m = await self._stub.GetPolicyInfo(pb.GetPolicyInfoRequest(policy=policy), timeout=remaining, metadata=self._metadata)
                 except grpc.RpcError as e:
                     raise _grpc_error(e) from None
                 return info_from_pb(m)
 
         else:
 
-            async def call():
+            async def call(remaining: float):
                 if policy:
-                    return info_from_json((await self._http_call("GET", f"/v1/policies/{policy}")).json())
-                r = await self._http_call("GET", "/v1/policies")
+                    return info_from_json((await self._http_call("GET", f"/v1/policies/{policy}", timeout=remaining)).json())
+                r = await self._http_call("GET", "/v1/policies", timeout=remaining)
                 return next(info_from_json(p) for p in r.json()["policies"] if p["is_default"])
 
-        info, _ = await self._with_retries(call)
+        info, _ = await self._with_retries(call, self.timeout)
         return self._remember(policy, info)
 
     async def list_policies(self) -> list[PolicyInfo]:
@@ -659,20 +668,22 @@ class AsyncPolicyClient(_ClientCore):
         t = self.timeout if timeout is None else timeout
         if self.kind == "grpc":
 
-            async def call():
+            async def call(remaining: float):
                 try:
-                    return await self._stub.Act(req, timeout=t, metadata=self._metadata)
+                    return await self._stub.Act(req, timeout=remaining, metadata=self._metadata)
                 except grpc.RpcError as e:
                     raise _grpc_error(e) from None
 
         else:
-            body, headers = http_act_payload(req, t)
 
-            async def call():
-                return parse_act_response((await self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=t)).content)
+            async def call(remaining: float):
+                body, headers = http_act_payload(req, remaining)
+                return parse_act_response(
+                    (await self._http_call("POST", "/v1/act", content=body, headers=headers, timeout=remaining)).content
+                )
 
         t0 = time.perf_counter()
-        msg, attempts = await self._with_retries(call)
+        msg, attempts = await self._with_retries(call, t)
         return result_from_pb(msg, (time.perf_counter() - t0) * 1e3, attempts)
 
     def stream(self, timeout: float | None = None) -> AsyncStreamSession:
