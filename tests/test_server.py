@@ -267,6 +267,28 @@ def test_streaming_session(server: ServerThread) -> None:
         session.act(random_obs(rng), stpes=3)  # type: ignore[call-arg]  # a typo is an error, not a silent default
 
 
+def test_a_failed_stream_message_does_not_end_the_stream(server: ServerThread) -> None:
+    """StreamAct answers a message it cannot serve with its error and keeps the stream open."""
+    rng = np.random.default_rng(18)
+    bad = {**random_obs(rng), "object": np.full(10, 1e9, np.float32)}  # outside the policy's range
+    with PolicyClient(server.grpc_url, check_inputs=False) as c, c.stream() as session:
+        with pytest.raises(InvalidInput, match=r"observation\['object'\]: element 0") as e:
+            session.act(bad, request_id="bad-1")
+        assert e.value.field == "observation['object']"
+        with pytest.raises(PolicyNotFound, match="no policy named 'nope'"):
+            session.act(random_obs(rng), policy="nope")
+        assert session.act(random_obs(rng), mode="fixed", steps=2).nfe == 2  # the same stream goes on
+
+    async def run_async() -> int:
+        async with AsyncPolicyClient(server.grpc_url, check_inputs=False) as c:
+            async with c.stream() as session:
+                with pytest.raises(InvalidInput):
+                    await session.act(bad)
+                return (await session.act(random_obs(rng), mode="fixed", steps=3)).nfe
+
+    assert asyncio.run(run_async()) == 3
+
+
 def test_async_client_has_the_sync_clients_calls(server: ServerThread) -> None:
     """One core under both clients: list_policies, stream, and the float32 conversion with
     check_inputs=False, with the same answers as the blocking client."""

@@ -216,6 +216,21 @@ def _grpc_error(e: grpc.RpcError) -> ClientError:
     return ServerError(f"{code.name}: {details}")
 
 
+def _stream_error(e: pb.Error) -> ClientError:
+    """A StreamAct message's error as the exception Act would have raised for it."""
+    if e.code == "invalid_argument":
+        return InvalidInput(e.message, e.field or None)
+    if e.code == "not_found":
+        return PolicyNotFound(e.message)
+    if e.code == "resource_exhausted":
+        return Overloaded(e.message, e.retry_after_ms / 1000 if e.retry_after_ms else None)
+    if e.code == "deadline_exceeded":
+        return DeadlineExceeded(e.message)
+    if e.code == "unavailable":
+        return Unavailable(e.message)
+    return ServerError(f"{e.code.upper()}: {e.message}")
+
+
 def _http_error(r: httpx.Response) -> ClientError:
     try:
         err = r.json()["error"]
@@ -537,6 +552,8 @@ class StreamSession:
         if isinstance(m, ClientError):
             self._closed = True
             raise m
+        if m.HasField("error"):
+            raise _stream_error(m.error)  # this message failed; the stream goes on
         return result_from_pb(m, (time.perf_counter() - t0) * 1e3, 1)
 
     def close(self) -> None:
@@ -736,6 +753,8 @@ class AsyncStreamSession:
         if m is grpc.aio.EOF:
             self._closed = True
             raise Unavailable("stream closed by the server")
+        if m.HasField("error"):
+            raise _stream_error(m.error)  # this message failed; the stream goes on
         return result_from_pb(m, (time.perf_counter() - t0) * 1e3, 1)
 
     async def close(self) -> None:

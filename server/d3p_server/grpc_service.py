@@ -17,7 +17,7 @@ from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
 from .convert import info_to_pb, options_from_pb, parse, request_from_pb, response_to_pb
-from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
+from .errors import OUTCOMES, Internal, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
 from .logutil import RateLimitedLog
 from .service import Options, PolicyService
 
@@ -36,6 +36,17 @@ class PolicyServicer:
         self.limited = RateLimitedLog(log)
 
     async def _act(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
+        """One Act call: the answer, or the call ended with the error's status."""
+        try:
+            return await self._answer(data, context)
+        except ServerError as error:
+            if isinstance(error, Overloaded):
+                context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
+            await abort(context, error)
+            raise AssertionError("unreachable") from None  # context.abort raises
+
+    async def _answer(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
+        """One request's answer, counted; raises its ServerError (a bug is a counted Internal)."""
         opts: Options | None = None
         error: BaseException | None = None
         try:
@@ -55,21 +66,21 @@ class PolicyServicer:
         finally:
             policy, mode = self.service.labels(opts)
             self.metrics.count("grpc", policy, mode, outcome_of(error))
-        if isinstance(error, asyncio.CancelledError):
+        if isinstance(error, ServerError | asyncio.CancelledError):
             raise error
-        assert error is not None
-        if isinstance(error, Overloaded):
-            context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
-        await abort(context, error)
-        raise AssertionError("unreachable")  # context.abort raises
+        raise Internal("internal error") from error
 
     async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
         return await self._act(request, context)
 
     async def StreamAct(self, request_iterator, context):  # noqa: N802
-        # Responses in request order: one in flight per stream, as a control loop runs.
+        # Responses in request order: one in flight per stream, as a control loop runs. A message
+        # that fails is answered with ActResponse.error, and the stream goes on.
         async for request in request_iterator:
-            yield await self._act(request, context)
+            try:
+                yield await self._answer(request, context)
+            except ServerError as e:
+                yield pb.ActResponse(request_id=_request_id(request), error=error_to_pb(e))
 
     async def GetPolicyInfo(self, request: bytes, context):  # noqa: N802
         try:
@@ -104,3 +115,16 @@ def add_to_server(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
         "ListPolicies": grpc.unary_unary_rpc_method_handler(servicer.ListPolicies, response_serializer=_serialize),
     }
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
+
+
+def error_to_pb(e: ServerError) -> pb.Error:
+    retry_ms = int(e.retry_after_s * 1000) if isinstance(e, Overloaded) else 0
+    return pb.Error(code=e.status, message=codec.clip(public_message(e), MAX_MESSAGE), field=e.field or "", retry_after_ms=retry_ms)
+
+
+def _request_id(data: bytes) -> str:
+    """The request id of a stream message, to echo with its error ("" if it does not parse)."""
+    try:
+        return pb.ActRequest.FromString(data).options.request_id
+    except Exception:  # undecodable: nothing to echo
+        return ""

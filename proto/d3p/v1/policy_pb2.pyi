@@ -74,7 +74,7 @@ class Timing(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., compute_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("actions", "nfe", "levels", "timing", "policy", "checkpoint_digest", "request_id", "act_steps", "mode", "nfe_cap")
+    __slots__ = ("actions", "nfe", "levels", "timing", "policy", "checkpoint_digest", "request_id", "act_steps", "mode", "nfe_cap", "error")
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     NFE_FIELD_NUMBER: _ClassVar[int]
     LEVELS_FIELD_NUMBER: _ClassVar[int]
@@ -85,6 +85,7 @@ class ActResponse(_message.Message):
     ACT_STEPS_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     NFE_CAP_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
     actions: Tensor
     nfe: int
     levels: _containers.RepeatedScalarFieldContainer[int]
@@ -95,7 +96,20 @@ class ActResponse(_message.Message):
     act_steps: int
     mode: Mode
     nfe_cap: int
-    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., levels: _Optional[_Iterable[int]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., policy: _Optional[str] = ..., checkpoint_digest: _Optional[str] = ..., request_id: _Optional[str] = ..., act_steps: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., nfe_cap: _Optional[int] = ...) -> None: ...
+    error: Error
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., levels: _Optional[_Iterable[int]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., policy: _Optional[str] = ..., checkpoint_digest: _Optional[str] = ..., request_id: _Optional[str] = ..., act_steps: _Optional[int] = ..., mode: _Optional[_Union[Mode, str]] = ..., nfe_cap: _Optional[int] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class Error(_message.Message):
+    __slots__ = ("code", "message", "field", "retry_after_ms")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    FIELD_FIELD_NUMBER: _ClassVar[int]
+    RETRY_AFTER_MS_FIELD_NUMBER: _ClassVar[int]
+    code: str
+    message: str
+    field: str
+    retry_after_ms: int
+    def __init__(self, code: _Optional[str] = ..., message: _Optional[str] = ..., field: _Optional[str] = ..., retry_after_ms: _Optional[int] = ...) -> None: ...
 
 class TensorSpec(_message.Message):
     __slots__ = ("name", "shape", "dtype")

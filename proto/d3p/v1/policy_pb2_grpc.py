@@ -66,7 +66,8 @@ class PolicyServiceServicer(object):
         raise NotImplementedError('Method not implemented!')
 
     def StreamAct(self, request_iterator, context):
-        """One long-lived stream per control loop; responses come back in request order.
+        """One long-lived stream per control loop; responses come back in request order. A message that
+        fails is answered with ActResponse.error and the stream goes on.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
