@@ -10,12 +10,14 @@
 # building (scripts/docker_smoke.sh does); it is a public certificate list, used only by pip.
 ARG BASE_IMAGE=debian:bookworm-slim
 FROM ${BASE_IMAGE}
+ARG BASE_IMAGE
 
 ARG TORCH_SPEC="torch==2.13.0"
 ARG TORCH_INDEX=""
 LABEL org.opencontainers.image.title="d3p-server" \
       org.opencontainers.image.description="Batched gRPC + HTTP server for D3P diffusion policies (d3p.v1, KServe v2, openpi websocket), with bundled Lift and Square policies" \
-      org.opencontainers.image.version="0.1.0"
+      org.opencontainers.image.version="0.1.0" \
+      org.opencontainers.image.base.name="${BASE_IMAGE}"
 
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
