@@ -178,11 +178,11 @@ def test_undecodable_stream_and_info_requests_are_invalid_argument(server: Serve
     with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
         stream = ch.stream_stream("/d3p.v1.PolicyService/StreamAct", request_serializer=None, response_deserializer=None)
         good = _act_pb(_good_tensors(np.random.default_rng(9)), mode=pb.MODE_FIXED, steps=2)
-        with pytest.raises(grpc.RpcError) as e:
-            answers = list(stream(iter([good, b"\xff\xff\xff"]), timeout=5))
-        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-        answers = list(stream(iter([good, good]), timeout=5))
-        assert [pb.ActResponse.FromString(a).nfe for a in answers] == [2, 2]
+        # An undecodable message is answered with its error and the stream goes on.
+        answers = [pb.ActResponse.FromString(a) for a in stream(iter([good, b"\xff\xff\xff", good]), timeout=5)]
+        assert [a.nfe for a in answers] == [2, 0, 2]
+        assert answers[1].error.code == "invalid_argument" and "not a serialized d3p.v1.ActRequest" in answers[1].error.message
+        assert not answers[0].HasField("error") and not answers[2].HasField("error")
         for method in ("GetPolicyInfo", "ListPolicies"):
             call = ch.unary_unary(f"/d3p.v1.PolicyService/{method}", request_serializer=None, response_deserializer=None)
             with pytest.raises(grpc.RpcError) as e:

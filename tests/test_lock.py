@@ -5,6 +5,7 @@ version, and no third-party package is installed that the lock does not list."""
 from __future__ import annotations
 
 import re
+import sysconfig
 from importlib import metadata
 from pathlib import Path
 
@@ -32,7 +33,10 @@ def locked() -> dict[str, str]:
 def test_every_installed_package_has_its_locked_version() -> None:
     pins = locked()
     wrong, unlocked = [], []
-    for dist in metadata.distributions():
+    # What pip installed into this environment: not whatever else is on sys.path (Ray, once
+    # imported, puts its bundled copies of psutil and colorama there).
+    site = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    for dist in metadata.distributions(path=site):
         name = _norm(dist.metadata["Name"])
         if name.startswith("d3p-") or name in UNLOCKED:
             continue
