@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Bring up deploy/compose's server and Prometheus with docker-compose, check that Prometheus
+# Bring up deploy/compose's server and Prometheus with docker-compose (Debian's), check that Prometheus
 # scrapes a d3p metric from the server, tear it down. Offline: Prometheus runs from an image built
 # here from Debian's prometheus package on the same base image as the server (no registry pull),
 # and the server image is the one scripts/docker_smoke.sh built (IMAGE, default d3p-server).
