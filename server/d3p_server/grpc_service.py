@@ -40,8 +40,6 @@ class PolicyServicer:
         try:
             return await self._answer(data, context)
         except ServerError as error:
-            if isinstance(error, Overloaded):
-                context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
             await abort(context, error)
             raise AssertionError("unreachable") from None  # context.abort raises
 
@@ -97,22 +95,25 @@ class PolicyServicer:
 
 
 async def abort(context: grpc.aio.ServicerContext, error: BaseException) -> None:
-    """End the call with the error's gRPC code (from ``errors.OUTCOMES``) and a bounded message."""
+    """End the call with the error's gRPC code (from ``errors.OUTCOMES``) and a bounded message;
+    an Overloaded one also says when to retry (``retry-after-ms`` trailing metadata)."""
+    if isinstance(error, Overloaded):
+        context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
     code = grpc.StatusCode[OUTCOMES[outcome_of(error)].grpc]
     await context.abort(code, codec.clip(public_message(error), MAX_MESSAGE))
 
 
-def _serialize(message: Message) -> bytes:
+def serialize(message: Message) -> bytes:
     return message.SerializeToString()
 
 
 def add_to_server(servicer: PolicyServicer, server: grpc.aio.Server) -> None:
     """Register the four methods with raw-bytes requests (the servicer parses them itself)."""
     handlers = {
-        "Act": grpc.unary_unary_rpc_method_handler(servicer.Act, response_serializer=_serialize),
-        "StreamAct": grpc.stream_stream_rpc_method_handler(servicer.StreamAct, response_serializer=_serialize),
-        "GetPolicyInfo": grpc.unary_unary_rpc_method_handler(servicer.GetPolicyInfo, response_serializer=_serialize),
-        "ListPolicies": grpc.unary_unary_rpc_method_handler(servicer.ListPolicies, response_serializer=_serialize),
+        "Act": grpc.unary_unary_rpc_method_handler(servicer.Act, response_serializer=serialize),
+        "StreamAct": grpc.stream_stream_rpc_method_handler(servicer.StreamAct, response_serializer=serialize),
+        "GetPolicyInfo": grpc.unary_unary_rpc_method_handler(servicer.GetPolicyInfo, response_serializer=serialize),
+        "ListPolicies": grpc.unary_unary_rpc_method_handler(servicer.ListPolicies, response_serializer=serialize),
     }
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
 

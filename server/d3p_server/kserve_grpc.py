@@ -19,8 +19,8 @@ from d3p.kserve.v2 import inference_pb2 as kpb
 
 from . import kserve
 from .convert import parse
-from .errors import InvalidArgument, NotFound, Overloaded, ServerError, outcome_of
-from .grpc_service import abort
+from .errors import InvalidArgument, NotFound, ServerError, outcome_of
+from .grpc_service import abort, serialize
 from .logutil import RateLimitedLog
 from .service import Options, PolicyService
 
@@ -147,17 +147,11 @@ class InferenceServicer:
         if isinstance(error, asyncio.CancelledError):
             raise error
         assert error is not None
-        if isinstance(error, Overloaded):
-            context.set_trailing_metadata((("retry-after-ms", str(int(error.retry_after_s * 1000))),))
         await abort(context, error)
         raise AssertionError("unreachable")  # context.abort raises
 
 
-def _serialize(message: Message) -> bytes:
-    return message.SerializeToString()
-
-
 def add_to_server(servicer: InferenceServicer, server: grpc.aio.Server) -> None:
     names = ("ServerLive", "ServerReady", "ModelReady", "ServerMetadata", "ModelMetadata", "ModelInfer")
-    handlers = {n: grpc.unary_unary_rpc_method_handler(getattr(servicer, n), response_serializer=_serialize) for n in names}
+    handlers = {n: grpc.unary_unary_rpc_method_handler(getattr(servicer, n), response_serializer=serialize) for n in names}
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE, handlers),))
