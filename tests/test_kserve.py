@@ -193,3 +193,48 @@ def test_token_guards_infer_but_not_health(tiny_checkpoint: Path) -> None:
         assert denied == {"kserve_grpc": 1.0, "kserve_http": 1.0}
     finally:
         s.stop()
+
+
+def test_reflection_describes_the_wire(server: ServerThread) -> None:
+    """A reflecting client (as grpcurl is) lists every service and, from the descriptors alone, builds
+    a ModelInfer request under the protocol's ``inference`` names that the server answers."""
+    import grpc
+    from google.protobuf import message_factory
+    from google.protobuf.descriptor_pool import DescriptorPool
+    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+    rng = np.random.default_rng(3)
+    with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as channel:
+        db = ProtoReflectionDescriptorDatabase(channel)
+        assert set(db.get_services()) == {
+            "d3p.v1.PolicyService",
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1alpha.ServerReflection",
+            "inference.GRPCInferenceService",
+        }
+        pool = DescriptorPool(db)
+        assert [m.name for m in pool.FindServiceByName("d3p.v1.PolicyService").methods][:1] == ["Act"]
+        infer = pool.FindServiceByName("inference.GRPCInferenceService").methods_by_name["ModelInfer"]
+        assert infer.input_type.full_name == "inference.ModelInferRequest"
+        request_cls = message_factory.GetMessageClass(infer.input_type)
+        response_cls = message_factory.GetMessageClass(infer.output_type)
+        obs = random_obs(rng)
+        request = request_cls(model_name="tiny")
+        request.parameters["mode"].string_param = "fixed"
+        request.parameters["steps"].int64_param = 4
+        request.parameters["seed"].int64_param = 5
+        for k in KEYS:
+            request.inputs.add(name=k, datatype="FP32", shape=SHAPES[k])
+            request.raw_input_contents.append(obs[k].astype("<f4").tobytes())
+        call = channel.unary_unary(
+            "/inference.GRPCInferenceService/ModelInfer",
+            request_serializer=request_cls.SerializeToString,
+            response_deserializer=response_cls.FromString,
+        )
+        response = call(request, timeout=30)
+    outputs = {o.name: (list(o.shape), raw) for o, raw in zip(response.outputs, response.raw_output_contents, strict=True)}
+    assert outputs["nfe"][0] == [1] and np.frombuffer(outputs["nfe"][1], "<i4").tolist() == [4]
+    with PolicyClient(server.grpc_url) as c:
+        want = c.act(obs, mode="fixed", steps=4, seed=5)
+    assert outputs["actions"][0] == list(want.actions.shape)
+    np.testing.assert_array_equal(np.frombuffer(outputs["actions"][1], "<f4").reshape(want.actions.shape), want.actions)

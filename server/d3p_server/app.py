@@ -29,12 +29,11 @@ from typing import Any
 import grpc
 import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 from pydantic import ValidationError
 
 from d3p.v1 import policy_pb2
 
-from . import kserve_grpc, kserve_http
+from . import kserve_grpc, kserve_http, reflection
 from .auth import TokenInterceptor, token_middleware
 from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
@@ -197,7 +196,7 @@ async def _start_transports(
     kserve_grpc.add_to_server(kserve_grpc.InferenceServicer(service, settings.max_request_bytes, ready, VERSION), grpc_server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
-    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), grpc_server)
+    reflection.enable(grpc_server, {SERVICE_NAME: policy_pb2.DESCRIPTOR, health.SERVICE_NAME: health_pb2.DESCRIPTOR}, kserve_grpc.SERVICE)
     address = f"{settings.host}:{settings.grpc_port}"
     if settings.tls_cert and settings.tls_key:
         creds = grpc.ssl_server_credentials([(settings.tls_key.read_bytes(), settings.tls_cert.read_bytes())])
