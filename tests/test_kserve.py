@@ -238,3 +238,40 @@ def test_reflection_describes_the_wire(server: ServerThread) -> None:
         want = c.act(obs, mode="fixed", steps=4, seed=5)
     assert outputs["actions"][0] == list(want.actions.shape)
     np.testing.assert_array_equal(np.frombuffer(outputs["actions"][1], "<f4").reshape(want.actions.shape), want.actions)
+
+
+def test_tritonclient_over_tls(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    """Triton's clients, given the server's certificate, infer over TLS on both transports; an
+    HTTP client that does not trust the certificate is refused."""
+    import ssl
+    import subprocess
+
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
+         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], tls_cert=cert, tls_key=key)
+    obs = random_obs(np.random.default_rng(12))
+    try:
+        with PolicyClient(f"grpcs://localhost:{s.server.grpc_port}", root_certificates=cert.read_bytes()) as d3p:
+            want = d3p.act(obs, mode="fixed", steps=2, seed=1)
+        clients = {
+            "grpc": tgrpc.InferenceServerClient(f"localhost:{s.server.grpc_port}", ssl=True, root_certificates=str(cert)),
+            "http": thttp.InferenceServerClient(
+                f"localhost:{s.server.http_port}",
+                ssl=True,
+                ssl_context_factory=lambda: ssl.create_default_context(cafile=str(cert)),
+            ),
+        }
+        for transport, c in clients.items():
+            assert c.is_server_ready()
+            r = c.infer("tiny", _inputs(transport, obs), parameters={"mode": "fixed", "steps": 2, "seed": 1})
+            np.testing.assert_array_equal(r.as_numpy("actions"), want.actions)
+            assert int(r.as_numpy("nfe")[0]) == 2
+        untrusting = thttp.InferenceServerClient(f"localhost:{s.server.http_port}", ssl=True, connection_timeout=5)
+        with pytest.raises(ssl.SSLError, match="CERTIFICATE_VERIFY_FAILED"):
+            untrusting.is_server_live()
+    finally:
+        s.stop()
