@@ -480,3 +480,58 @@ def test_the_fast_observation_path_takes_only_exact_float32_tensors(tiny_checkpo
     }
     for what, ts in cases.items():
         assert facts.float32_observation(ts) is None, what
+
+
+def test_a_frontend_bug_is_a_counted_internal_error_on_every_transport(tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A bug in the request path (here: ``PolicyService.act`` raising) is answered on each of the five
+    transports as that transport answers an internal error, without the exception's text, logged
+    with its traceback, and counted once per request under its transport and the request's labels;
+    the server goes on answering."""
+    import tritonclient.grpc as tgrpc
+    import tritonclient.http as thttp
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from tritonclient.utils import InferenceServerException
+
+    s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], openpi_port=0)
+    obs = random_obs(np.random.default_rng(20))
+    service = s.server.service
+    real_act = service.act
+
+    async def broken_act(req, timeout_s=None):
+        raise RuntimeError("secret detail")
+
+    try:
+        service.act = broken_act  # type: ignore[method-assign]
+        with caplog.at_level(logging.ERROR):
+            with pytest.raises(grpc.RpcError) as e:
+                _raw_act(s.server.grpc_port, _act_pb([codec.encode(k, v) for k, v in obs.items()], mode=pb.MODE_FIXED, steps=2))
+            assert e.value.code() == grpc.StatusCode.INTERNAL and e.value.details() == "internal error"
+            body = {"observation": {k: v.tolist() for k, v in obs.items()}, "options": {"mode": "fixed", "steps": 2}}
+            r = httpx.post(s.http_url + "/v1/act", json=body)
+            assert r.status_code == 500 and r.json()["error"]["message"] == "internal error"
+            inputs = {}
+            for name, mod in (("grpc", tgrpc), ("http", thttp)):
+                inputs[name] = [mod.InferInput(k, list(obs[k].shape), "FP32") for k in KEYS]
+                for t, k in zip(inputs[name], KEYS, strict=True):
+                    t.set_data_from_numpy(obs[k])
+            triton_grpc = tgrpc.InferenceServerClient(f"127.0.0.1:{s.server.grpc_port}")
+            triton_http = thttp.InferenceServerClient(f"127.0.0.1:{s.server.http_port}")
+            for client, name in ((triton_grpc, "grpc"), (triton_http, "http")):
+                with pytest.raises(InferenceServerException, match="internal error") as te:
+                    client.infer("tiny", inputs[name], parameters={"mode": "fixed", "steps": 2})
+                assert "secret" not in str(te.value)
+            assert s.server.openpi is not None
+            openpi = WebsocketClientPolicy("127.0.0.1", s.server.openpi.port)
+            with pytest.raises(RuntimeError, match="internal error") as oe:
+                openpi.infer({**obs, "options": {"mode": "fixed", "steps": 2}})
+            assert "secret" not in str(oe.value)
+        failed = [r for r in caplog.records if r.levelno >= logging.ERROR and r.exc_info and "secret detail" in str(r.exc_info[1])]
+        assert sorted(r.name for r in failed) == ["d3p.grpc", "d3p.http", "d3p.kserve_grpc", "d3p.kserve_http", "d3p.openpi"]
+        for transport in ("grpc", "http", "kserve_grpc", "kserve_http", "openpi"):
+            assert metric(s.http_url, "d3p_requests_total", transport=transport, policy="tiny", mode="fixed", status="internal") == 1
+        service.act = real_act  # type: ignore[method-assign]
+        assert openpi.infer({**obs, "options": {"mode": "fixed", "steps": 2}})["nfe"] == 2  # the same connection goes on
+        assert metric(s.http_url, "d3p_requests_total", transport="openpi", status="ok") == 1
+    finally:
+        service.act = real_act  # type: ignore[method-assign]
+        s.stop()

@@ -7,7 +7,6 @@ line, not gRPC's UNKNOWN with a traceback per call.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 
 import grpc
@@ -17,9 +16,9 @@ from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
 from .convert import info_to_pb, options_from_pb, parse, request_from_pb, response_to_pb
-from .errors import OUTCOMES, Internal, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
+from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
 from .logutil import RateLimitedLog
-from .service import Options, PolicyService
+from .service import PolicyService
 
 log = logging.getLogger("d3p.grpc")
 SERVICE = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -45,28 +44,15 @@ class PolicyServicer:
 
     async def _answer(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
         """One request's answer, counted; raises its ServerError (a bug is a counted Internal)."""
-        opts: Options | None = None
-        error: BaseException | None = None
-        try:
+        with self.service.answering("grpc", "Act") as answer:
             if len(data) > self.max_request_bytes:
                 raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
             self.service.shed()
             request = parse(pb.ActRequest, data, "grpc", self.metrics, self.limited)
-            opts = options_from_pb(request.options)
-            req = request_from_pb(self.service, request, opts)
+            answer.options = options_from_pb(request.options)
+            req = request_from_pb(self.service, request, answer.options)
             result = await self.service.act(req, timeout_s=context.time_remaining())
             return response_to_pb(result)
-        except (ServerError, asyncio.CancelledError) as e:
-            error = e
-        except Exception as e:  # a bug must still be a clean INTERNAL, counted
-            log.exception("Act failed")
-            error = e
-        finally:
-            policy, mode = self.service.labels(opts)
-            self.metrics.count("grpc", policy, mode, outcome_of(error))
-        if isinstance(error, ServerError | asyncio.CancelledError):
-            raise error
-        raise Internal("internal error") from error
 
     async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
         return await self._act(request, context)

@@ -14,7 +14,6 @@ documents for it; every answer to /v1/act is counted in ``d3p_requests_total``.
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 from collections.abc import Awaitable, Callable
@@ -35,7 +34,7 @@ from .convert import options_from_pb, parse, request_from_pb, response_to_pb
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
 from .logutil import RateLimitedLog
 from .messages import ChunkResult
-from .service import Options, PolicyService
+from .service import Answer, Options, PolicyService
 
 PROTOBUF = "application/x-protobuf"
 JSON = "application/json"
@@ -192,24 +191,13 @@ def create_app(
         response_class=Response,
     )
     async def act(request: Request) -> Response:
-        error: BaseException | None = None
         try:
-            return await _act(request)
-        except asyncio.CancelledError as e:  # the client went away
-            error = e
-            raise
-        except ServerError as e:
-            error = e
+            with service.answering("http", "/v1/act") as answer:
+                return await _act(request, answer)
+        except ServerError as e:  # a bug arrives as Internal: a clean, counted 500
             return _error_for(e)
-        except Exception as e:  # a bug must still be a clean, counted 500
-            log.exception("/v1/act failed")
-            error = e
-            return _error_for(e)
-        finally:
-            policy, mode = service.labels(getattr(request.state, "options", None))
-            counters.count("http", policy, mode, outcome_of(error))
 
-    async def _act(request: Request) -> Response:
+    async def _act(request: Request, answer: Answer) -> Response:
         service.shed()  # before the body is read or parsed
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
@@ -224,7 +212,7 @@ def create_app(
         timeout_ms: float | None = None
         if ctype == PROTOBUF:
             msg = parse(pb.ActRequest, body, "http", counters, limited)
-            opts = request.state.options = options_from_pb(msg.options)
+            opts = answer.options = options_from_pb(msg.options)
             req = request_from_pb(service, msg, opts)
         else:
             try:
@@ -234,7 +222,7 @@ def create_app(
                 field = ".".join(str(p) for p in err["loc"]) or "request"
                 raise InvalidArgument(clip(field), err["msg"]) from None
             o = model.options
-            opts = request.state.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
+            opts = answer.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
             req = service.validate(_json_observation(model.observation), opts)
             timeout_ms = o.timeout_ms
         header_timeout = request.headers.get("x-d3p-timeout-ms")

@@ -7,7 +7,6 @@ INVALID_ARGUMENT. The messages are ``d3p.kserve.v2``'s, field for field the prot
 
 from __future__ import annotations
 
-import asyncio
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -19,10 +18,10 @@ from d3p.kserve.v2 import inference_pb2 as kpb
 
 from . import kserve
 from .convert import parse
-from .errors import InvalidArgument, NotFound, ServerError, outcome_of
+from .errors import InvalidArgument, NotFound, ServerError
 from .grpc_service import abort, serialize
 from .logutil import RateLimitedLog
-from .service import Options, PolicyService
+from .service import PolicyService
 
 log = logging.getLogger("d3p.kserve")
 SERVICE = "inference.GRPCInferenceService"  # the protocol's name, whatever package our messages have
@@ -110,9 +109,14 @@ class InferenceServicer:
         )
 
     async def ModelInfer(self, data: bytes, context):  # noqa: N802
-        opts: Options | None = None
-        error: BaseException | None = None
         try:
+            return await self._infer(data, context)
+        except ServerError as error:
+            await abort(context, error)
+            raise AssertionError("unreachable") from None  # context.abort raises
+
+    async def _infer(self, data: bytes, context: grpc.aio.ServicerContext) -> kpb.ModelInferResponse:
+        with self.service.answering(TRANSPORT, "ModelInfer") as answer:
             if len(data) > self.max_request_bytes:
                 raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
             self.service.shed()
@@ -121,6 +125,7 @@ class InferenceServicer:
             params = {k: _parameter(v) for k, v in request.parameters.items()}
             opts, timeout_s = kserve.options(params, request.id)
             opts.policy = f.name
+            answer.options = opts
             req, batched = kserve.engine_request(self.service, f, _inputs(request), opts)
             requested = [o.name for o in request.outputs]
             kserve.check_outputs(requested)  # before the work, not after it
@@ -136,19 +141,6 @@ class InferenceServicer:
                 response.outputs.add(name=o.name, datatype=o.datatype, shape=o.shape)
                 response.raw_output_contents.append(o.array.tobytes())
             return response
-        except (ServerError, asyncio.CancelledError) as e:
-            error = e
-        except Exception as e:  # a bug must still be a clean INTERNAL, counted
-            log.exception("ModelInfer failed")
-            error = e
-        finally:
-            policy, mode = self.service.labels(opts)
-            self.metrics.count(TRANSPORT, policy, mode, outcome_of(error))
-        if isinstance(error, asyncio.CancelledError):
-            raise error
-        assert error is not None
-        await abort(context, error)
-        raise AssertionError("unreachable")  # context.abort raises
 
 
 def add_to_server(servicer: InferenceServicer, server: grpc.aio.Server) -> None:

@@ -16,7 +16,6 @@ request, and 401, 404, 429, 503, 504 and 500 as on ``/v1/act``.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import logging
 from collections.abc import Callable
@@ -31,7 +30,7 @@ from d3p.v1.codec import clip
 
 from . import kserve
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
-from .service import Options, PolicyService
+from .service import PolicyService
 
 log = logging.getLogger("d3p.kserve")
 TRANSPORT = "kserve_http"
@@ -162,7 +161,6 @@ def _wants_binary(obj: dict[str, Any], params: dict[str, Any]) -> tuple[list[str
 def add_routes(
     app: FastAPI, service: PolicyService, max_request_bytes: int, default_timeout_s: float | None, ready: Callable[[], bool], version: str
 ) -> None:
-    counters = service.engine.metrics
     tags: list[str | Enum] = ["Open Inference Protocol (KServe v2)"]
 
     @app.get("/v2", summary="Server metadata", tags=tags)
@@ -218,44 +216,33 @@ def add_routes(
         openapi_extra={"requestBody": INFER_BODY, **VERSIONED},
     )
     async def infer(name: str, request: Request) -> Response:
-        opts: Options | None = None
-        error: BaseException | None = None
         try:
-            service.shed(name)
-            declared = request.headers.get("content-length")
-            if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
-                raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
-            body = await request.body()
-            if len(body) > max_request_bytes:
-                raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
-            f = kserve.model(service, name, request.path_params.get("version", ""))
-            obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
-            params = obj.get("parameters") or {}
-            if not isinstance(params, dict):
-                raise InvalidArgument("parameters", "must be an object")
-            request_id = obj.get("id", "")
-            if not isinstance(request_id, str):
-                raise InvalidArgument("id", "must be a string")
-            requested, as_binary = _wants_binary(obj, params)
-            opts, timeout_s = kserve.options(params, request_id)
-            opts.policy = f.name
-            req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
-            kserve.check_outputs(requested)
-            result = await service.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
-            return _answer(f.name, request_id, result, batched, requested, as_binary)
-        except asyncio.CancelledError as e:  # the client went away
-            error = e
-            raise
-        except ServerError as e:
-            error = e
+            with service.answering(TRANSPORT, "infer") as answer:
+                service.shed(name)
+                declared = request.headers.get("content-length")
+                if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
+                    raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
+                body = await request.body()
+                if len(body) > max_request_bytes:
+                    raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
+                f = kserve.model(service, name, request.path_params.get("version", ""))
+                obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
+                params = obj.get("parameters") or {}
+                if not isinstance(params, dict):
+                    raise InvalidArgument("parameters", "must be an object")
+                request_id = obj.get("id", "")
+                if not isinstance(request_id, str):
+                    raise InvalidArgument("id", "must be a string")
+                requested, as_binary = _wants_binary(obj, params)
+                opts, timeout_s = kserve.options(params, request_id)
+                opts.policy = f.name
+                answer.options = opts
+                req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
+                kserve.check_outputs(requested)
+                result = await service.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
+                return _answer(f.name, request_id, result, batched, requested, as_binary)
+        except ServerError as e:  # a bug arrives as Internal: a clean, counted 500
             return error_response(e)
-        except Exception as e:  # a bug must still be a clean, counted 500
-            log.exception("%s infer failed", request.url.path)
-            error = e
-            return error_response(e)
-        finally:
-            policy, mode = service.labels(opts)
-            counters.count(TRANSPORT, policy, mode, outcome_of(error))
 
 
 def _answer(name: str, request_id: str, result, batched: bool, requested: list[str], as_binary: bool) -> Response:

@@ -26,7 +26,6 @@ answers on the same port for probes.
 
 from __future__ import annotations
 
-import asyncio
 import http
 import logging
 import math
@@ -43,7 +42,7 @@ from websockets.http11 import Request, Response
 from d3p.v1.codec import MAX_DIM, MAX_RANK, clip
 
 from .auth import matches_token
-from .errors import InvalidArgument, ServerError, outcome_of, public_message
+from .errors import InvalidArgument, ServerError, public_message
 from .service import Options, PolicyService
 
 log = logging.getLogger("d3p.openpi")
@@ -227,9 +226,7 @@ class OpenPIEndpoint:
             return False
 
     async def _answer(self, data: bytes | str) -> dict[str, Any]:
-        opts: Options | None = None
-        error: BaseException | None = None
-        try:
+        with self.service.answering(TRANSPORT, "openpi infer") as answer:
             self.service.shed()
             if isinstance(data, str):
                 raise InvalidArgument("message", "must be a binary msgpack frame, got text")
@@ -240,8 +237,8 @@ class OpenPIEndpoint:
             except (ValueError, msgpack.UnpackException, TypeError) as e:
                 self.metrics.undecodable.labels(transport=TRANSPORT).inc()
                 raise InvalidArgument("message", f"not a msgpack observation: {clip(str(e), 100)}") from None
-            obs, opts, timeout_s = observation(self.service, message)
-            req = self.service.validate(obs, opts)
+            obs, answer.options, timeout_s = observation(self.service, message)
+            req = self.service.validate(obs, answer.options)
             result = await self.service.act(req, timeout_s=timeout_s if timeout_s is not None else self.default_timeout_s)
             return {
                 "actions": np.ascontiguousarray(result.actions, dtype=np.float32),
@@ -253,16 +250,6 @@ class OpenPIEndpoint:
                 "request_id": result.request_id,
                 "policy_timing": {"queue_ms": result.queue_ms, "compute_ms": result.compute_ms, "total_ms": result.total_ms},
             }
-        except (ServerError, asyncio.CancelledError) as e:
-            error = e
-            raise
-        except Exception as e:  # a bug must still be a clean, counted error frame
-            log.exception("openpi infer failed")
-            error = e
-            raise ServerError("internal error") from e
-        finally:
-            policy, mode = self.service.labels(opts)
-            self.metrics.count(TRANSPORT, policy, mode, outcome_of(error))
 
     async def close(self) -> None:
         if self.server is not None:

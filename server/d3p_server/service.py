@@ -7,7 +7,10 @@ one engine and are batched together, and they report the same errors.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -15,7 +18,7 @@ import numpy as np
 
 from d3p.v1.codec import clip
 
-from .errors import DeadlineExceeded, InvalidArgument, NotFound, Overloaded, Unavailable
+from .errors import DeadlineExceeded, Internal, InvalidArgument, NotFound, Overloaded, ServerError, Unavailable, outcome_of
 from .facts import PolicyFacts
 from .messages import ChunkResult, EngineRequest
 from .scheduler import QueueFull
@@ -46,6 +49,13 @@ class Options:
     min_nfe: int = 0
     seed: int | None = None
     request_id: str = ""
+
+
+@dataclass
+class Answer:
+    """One request while a transport answers it; its options, once parsed, name its metric labels."""
+
+    options: Options | None = None
 
 
 class PolicyService:
@@ -162,6 +172,30 @@ class PolicyService:
         if self.engine.full():
             self.engine.metrics.rejected.labels(policy=name, reason="queue_full").inc()
             raise Overloaded(f"server at its limit of {self.engine.max_inflight} requests in flight")
+
+    @contextmanager
+    def answering(self, transport: str, what: str) -> Iterator[Answer]:
+        """Count one answer of ``transport`` in ``d3p_requests_total``, however it ends.
+
+        The status is ``ok``, the ServerError's own, ``cancelled``, or ``internal`` for a bug (any
+        other exception), which is logged with its traceback to ``d3p.<transport>`` and re-raised as
+        ``Internal``: every transport then answers a bug as it answers any ServerError, without its
+        details. The labels come from ``Answer.options``, set by the transport once it has them.
+        """
+        answer = Answer()
+        error: BaseException | None = None
+        try:
+            yield answer
+        except (ServerError, asyncio.CancelledError) as e:
+            error = e
+            raise
+        except Exception as e:
+            logging.getLogger(f"d3p.{transport}").exception("%s failed", what)
+            error = e
+            raise Internal("internal error") from e
+        finally:
+            policy, mode = self.labels(answer.options)
+            self.engine.metrics.count(transport, policy, mode, outcome_of(error))
 
     # --- the call -------------------------------------------------------------------------------
     async def act(self, req: EngineRequest, timeout_s: float | None = None) -> ChunkResult:
