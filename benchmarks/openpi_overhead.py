@@ -123,18 +123,23 @@ def start(kind: str, port: int) -> subprocess.Popen:
     return proc
 
 
-def round_trips(port: int, obs: dict, calls: int, options: dict | None) -> list[float]:
+def round_trips(port: int, obs: dict, calls: int, options: dict | None) -> tuple[list[float], dict[str, list[float]]]:
+    """Round-trip times (ms) of ``calls`` calls, and the server's own timings of each answer that has
+    them (d3p's ``policy_timing``: queue_ms, compute_ms and total_ms, and ``server_timing.infer_ms``)."""
     client = WebsocketClientPolicy("127.0.0.1", port)
     message = {**obs, **({"options": options} if options else {})}
     for _ in range(20):  # warm-up
         client.infer(message)
-    out = []
+    out: list[float] = []
+    timings: dict[str, list[float]] = {}
     for _ in range(calls):
         t0 = time.perf_counter()
-        client.infer(message)
+        answer = client.infer(message)
         out.append((time.perf_counter() - t0) * 1000)
+        for k, v in {**answer.get("policy_timing", {}), **answer.get("server_timing", {})}.items():
+            timings.setdefault(k, []).append(float(v))
     client._ws.close()
-    return out
+    return out, timings
 
 
 def compute_ms(obs: dict, calls: int) -> float:
@@ -169,13 +174,20 @@ def main() -> None:
             port = free_port()
             proc = start(kind, port)
             try:
-                times = round_trips(port, obs, args.calls, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
+                times, timings = round_trips(port, obs, args.calls, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
             finally:
                 proc.terminate()
                 proc.wait(timeout=30)
             row = {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
+            row.update({f"server_{k}_p50": float(np.percentile(v, 50)) for k, v in timings.items() if k != "prev_total_ms"})
             rtt[kind].append(row)
-            print(f"run {run + 1}: {kind:>12}: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms", flush=True)
+            server = ", ".join(
+                f"{k.removeprefix('server_').removesuffix('_p50')} {v:.3f}" for k, v in row.items() if k.startswith("server_")
+            )
+            print(
+                f"run {run + 1}: {kind:>12}: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms; server p50 (ms): {server or '-'}",
+                flush=True,
+            )
         print(f"run {run + 1}: in-process sample ({SAMPLER}): {computes[-1]:.3f} ms", flush=True)
     compute = statistics.median(computes)
     rows = []
@@ -189,6 +201,8 @@ def main() -> None:
                 "round_trip_p99_ms": statistics.median(r["p99_ms"] for r in rtt[kind]),
                 "overhead_ms": statistics.median(overheads),
                 "overhead_runs_ms": overheads,
+                # the server's own timings, median over runs of each run's p50: where the overhead goes
+                **{k: statistics.median(r[k] for r in rtt[kind]) for k in rtt[kind][0] if k.startswith("server_")},
             }
         )
     print(f"in-process compute ({SAMPLER}, one thread): {compute:.3f} ms (median of {args.runs} runs)")
@@ -197,6 +211,23 @@ def main() -> None:
         print(
             f"  {r['server']:>12}: p50 {r['round_trip_p50_ms']:.3f} ms, p99 {r['round_trip_p99_ms']:.3f} ms; {what} {r['overhead_ms']:.3f} ms"
         )
+    d3p, style = rows[0], rows[1]
+    if "server_compute_ms_p50" in d3p:
+        # Where d3p's round trip goes (medians, so the parts only roughly add up): the engine's steps
+        # against the same sample in-process; submit to the first step (the hop to the engine); the
+        # answer's hop back and the frontend's decode, validation and encode; the websocket itself.
+        parts = {
+            "engine steps - in-process sample": d3p["server_compute_ms_p50"] - compute,
+            "submit -> first step (hop to the engine)": d3p["server_queue_ms_p50"],
+            "frontend (decode, validate, hop back, encode)": d3p["server_infer_ms_p50"] - d3p["server_total_ms_p50"],
+            "websocket round trip beyond infer_ms": d3p["round_trip_p50_ms"] - d3p["server_infer_ms_p50"],
+        }
+        if "server_infer_ms_p50" in style:
+            parts["openpi-style: websocket round trip beyond infer_ms"] = style["round_trip_p50_ms"] - style["server_infer_ms_p50"]
+            parts["openpi-style: infer_ms - in-process sample"] = style["server_infer_ms_p50"] - compute
+        print("  d3p's overhead by part:")
+        for what, ms in parts.items():
+            print(f"    {what}: {ms:+.3f} ms")
     ours, theirs = rows[0]["overhead_runs_ms"], rows[1]["overhead_runs_ms"]
     print(
         f"  d3p overhead - openpi-style overhead: {statistics.median(a - b for a, b in zip(ours, theirs)):+.3f} ms (per run, then the median)"
