@@ -27,6 +27,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -142,6 +143,32 @@ def round_trips(port: int, obs: dict, calls: int, options: dict | None) -> tuple
     return out, timings
 
 
+def concurrent_round_trips(port: int, obs: dict, clients: int, calls: int, options: dict | None) -> list[float]:
+    """Round-trip times of ``clients`` clients calling at once, each on its own connection and thread,
+    ``calls`` calls each: a control loop per robot, served by one server."""
+    barrier = threading.Barrier(clients)
+    out: list[list[float]] = [[] for _ in range(clients)]
+
+    def one(i: int) -> None:
+        client = WebsocketClientPolicy("127.0.0.1", port)
+        message = {**obs, **({"options": options} if options else {})}
+        for _ in range(10):
+            client.infer(message)
+        barrier.wait()
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            client.infer(message)
+            out[i].append((time.perf_counter() - t0) * 1000)
+        client._ws.close()
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return [x for times in out for x in times]
+
+
 def compute_ms(obs: dict, calls: int) -> float:
     """Median in-process ``sample`` time of one observation (one torch thread), as both servers run it."""
     torch.set_num_threads(1)
@@ -163,10 +190,14 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--calls", type=int, default=300, help="calls per server per run")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument(
+        "--clients", type=int, nargs="*", default=[4], help="also run this many clients at once against d3p and openpi-style (none: skip)"
+    )
     args = ap.parse_args()
     obs = {k: np.asarray(v, np.float32) for k, v in load_observations(DEFAULT_OBS)[100].items()}
     kinds = ("d3p", "openpi-style", "echo")
     rtt: dict[str, list[dict]] = {k: [] for k in kinds}
+    many: dict[tuple[str, int], list[dict]] = {}
     computes = []
     for run in range(args.runs):
         computes.append(compute_ms(obs, args.calls))
@@ -188,6 +219,18 @@ def main() -> None:
                 f"run {run + 1}: {kind:>12}: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms; server p50 (ms): {server or '-'}",
                 flush=True,
             )
+        for n in args.clients:
+            for kind in ("d3p", "openpi-style"):
+                port = free_port()
+                proc = start(kind, port)
+                try:
+                    times = concurrent_round_trips(port, obs, n, args.calls // n, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
+                finally:
+                    proc.terminate()
+                    proc.wait(timeout=30)
+                row = {"clients": n, "p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
+                many.setdefault((kind, n), []).append(row)
+                print(f"run {run + 1}: {kind:>12}, {n} clients at once: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms")
         print(f"run {run + 1}: in-process sample ({SAMPLER}): {computes[-1]:.3f} ms", flush=True)
     compute = statistics.median(computes)
     rows = []
@@ -228,6 +271,19 @@ def main() -> None:
         print("  d3p's overhead by part:")
         for what, ms in parts.items():
             print(f"    {what}: {ms:+.3f} ms")
+    concurrency = [
+        {
+            "server": kind,
+            "clients": n,
+            "round_trip_p50_ms": statistics.median(r["p50_ms"] for r in runs),
+            "round_trip_p99_ms": statistics.median(r["p99_ms"] for r in runs),
+        }
+        for (kind, n), runs in many.items()
+    ]
+    for r in concurrency:
+        print(
+            f"  {r['server']:>12}, {r['clients']} clients at once: p50 {r['round_trip_p50_ms']:.3f} ms, p99 {r['round_trip_p99_ms']:.3f} ms"
+        )
     ours, theirs = rows[0]["overhead_runs_ms"], rows[1]["overhead_runs_ms"]
     print(
         f"  d3p overhead - openpi-style overhead: {statistics.median(a - b for a, b in zip(ours, theirs)):+.3f} ms (per run, then the median)"
@@ -235,7 +291,12 @@ def main() -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"command": " ".join(["python", *sys.argv]), "checkpoint": "checkpoints/lift-bc", "sampler": SAMPLER, "calls": args.calls}
-        args.out.write_text(json.dumps({"meta": meta, "compute_ms": compute, "compute_runs_ms": computes, "rows": rows}, indent=2) + "\n")
+        args.out.write_text(
+            json.dumps(
+                {"meta": meta, "compute_ms": compute, "compute_runs_ms": computes, "rows": rows, "concurrent": concurrency}, indent=2
+            )
+            + "\n"
+        )
 
 
 if __name__ == "__main__":
