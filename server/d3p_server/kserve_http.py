@@ -30,7 +30,7 @@ from d3p.v1.codec import clip
 
 from . import kserve
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
-from .service import PolicyService
+from .service import Answer, PolicyService
 
 log = logging.getLogger("d3p.kserve")
 TRANSPORT = "kserve_http"
@@ -218,31 +218,34 @@ def add_routes(
     async def infer(name: str, request: Request) -> Response:
         try:
             with service.answering(TRANSPORT, "infer") as answer:
-                service.shed(name)
-                declared = request.headers.get("content-length")
-                if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
-                    raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
-                body = await request.body()
-                if len(body) > max_request_bytes:
-                    raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
-                f = kserve.model(service, name, request.path_params.get("version", ""))
-                obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
-                params = obj.get("parameters") or {}
-                if not isinstance(params, dict):
-                    raise InvalidArgument("parameters", "must be an object")
-                request_id = obj.get("id", "")
-                if not isinstance(request_id, str):
-                    raise InvalidArgument("id", "must be a string")
-                requested, as_binary = _wants_binary(obj, params)
-                opts, timeout_s = kserve.options(params, request_id)
-                opts.policy = f.name
-                answer.options = opts
-                req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
-                kserve.check_outputs(requested)
-                result = await service.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
-                return _answer(f.name, request_id, result, batched, requested, as_binary)
+                return await _infer(name, request, answer)
         except ServerError as e:  # a bug arrives as Internal: a clean, counted 500
             return error_response(e)
+
+    async def _infer(name: str, request: Request, answer: Answer) -> Response:
+        service.shed(name)
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
+            raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
+        body = await request.body()
+        if len(body) > max_request_bytes:
+            raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
+        f = kserve.model(service, name, request.path_params.get("version", ""))
+        obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
+        params = obj.get("parameters") or {}
+        if not isinstance(params, dict):
+            raise InvalidArgument("parameters", "must be an object")
+        request_id = obj.get("id", "")
+        if not isinstance(request_id, str):
+            raise InvalidArgument("id", "must be a string")
+        requested, as_binary = _wants_binary(obj, params)
+        opts, timeout_s = kserve.options(params, request_id)
+        opts.policy = f.name
+        answer.options = opts
+        req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
+        kserve.check_outputs(requested)
+        result = await service.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
+        return _answer(f.name, request_id, result, batched, requested, as_binary)
 
 
 def _answer(name: str, request_id: str, result, batched: bool, requested: list[str], as_binary: bool) -> Response:
