@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -65,6 +66,17 @@ def metric(url: str, name: str, **labels) -> float:
             if smp.name == name and all(smp.labels.get(k) == v for k, v in labels.items()):
                 total += smp.value
     return total
+
+
+def self_signed_cert(directory: Path) -> tuple[Path, Path]:
+    """(key, certificate) PEM files for ``localhost`` and 127.0.0.1, valid for a day."""
+    key, cert = directory / "key.pem", directory / "cert.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
+         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return key, cert
 
 
 def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import tritonclient.grpc as tgrpc
 import tritonclient.http as thttp
-from conftest import KEYS, SHAPES, ServerThread, metric, random_obs
+from conftest import KEYS, SHAPES, ServerThread, metric, random_obs, self_signed_cert
 from prometheus_client.parser import text_string_to_metric_families
 from tritonclient.utils import InferenceServerException
 
@@ -244,14 +244,8 @@ def test_tritonclient_over_tls(tiny_checkpoint: Path, tmp_path: Path) -> None:
     """Triton's clients, given the server's certificate, infer over TLS on both transports; an
     HTTP client that does not trust the certificate is refused."""
     import ssl
-    import subprocess
 
-    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
-    subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
-         "-subj", "/CN=localhost", "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    key, cert = self_signed_cert(tmp_path)
     s = ServerThread(policies=[f"tiny={tiny_checkpoint}"], tls_cert=cert, tls_key=key)
     obs = random_obs(np.random.default_rng(12))
     try:
