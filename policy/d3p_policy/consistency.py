@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .diffusion import ddim_transition
+from .losses import q_sample
 from .networks import DiffusionMLP, NetworkConfig, SinusoidalEmbedding
 
 
@@ -117,17 +118,11 @@ def teacher_step(teacher: DiffusionMLP, levels: Levels, obs: torch.Tensor, x: to
     return mean
 
 
-def noised(x0: torch.Tensor, levels: Levels, i: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-    """x0 diffused to level i: √ᾱ_i x0 + √(1 − ᾱ_i) ε."""
-    ab = levels.alpha_bars.to(x0.device)[i].reshape(-1, *([1] * (x0.dim() - 1)))
-    return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-
-
 def dsm_loss(
     model: ConsistencyMLP, levels: Levels, obs: torch.Tensor, x0: torch.Tensor, i: torch.Tensor, noise: torch.Tensor, c: float
 ) -> torch.Tensor:
     """Mean over rows of d(x0, g(o, x_i, i, 0)); i (B,) in 1..N."""
-    x_i = noised(x0, levels, i, noise)
+    x_i = q_sample(x0, i, noise, levels.alpha_bars)  # x0 diffused to level i
     return pseudo_huber(jump(model, levels, obs, x_i, i, torch.zeros_like(i), clip=False), x0, c).mean()
 
 
@@ -148,7 +143,7 @@ def ctm_loss(
     ``target`` is the stop-gradient student g⁻ (a copy of ``model``, or its moving average).
     """
     zero = torch.zeros_like(i)
-    x_i = noised(x0, levels, i, noise)
+    x_i = q_sample(x0, i, noise, levels.alpha_bars)  # x0 diffused to level i
     x_prev = teacher_step(teacher, levels, obs, x_i, i)
     pred = jump(model, levels, obs, jump(model, levels, obs, x_i, i, s, clip=False), s, zero, clip=False)
     with torch.no_grad():
