@@ -22,6 +22,7 @@ process between the runs. Run it on an otherwise idle machine; rows report media
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import statistics
@@ -29,6 +30,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +43,7 @@ from d3p_policy import load_checkpoint
 ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "checkpoints" / "lift-bc"
 SAMPLER = "fixed:10"
+OPTIONS = {"d3p": {"mode": "fixed", "steps": 10}}  # what each server is asked for: SAMPLER on d3p
 
 OPENPI_STYLE = """
 import asyncio, sys, time, torch, numpy as np
@@ -124,41 +127,38 @@ def start(kind: str, port: int) -> subprocess.Popen:
     return proc
 
 
-def round_trips(port: int, obs: dict, calls: int, options: dict | None) -> tuple[list[float], dict[str, list[float]]]:
-    """Round-trip times (ms) of ``calls`` calls, and the server's own timings of each answer that has
-    them (d3p's ``policy_timing``: queue_ms, compute_ms and total_ms, and ``server_timing.infer_ms``)."""
-    client = WebsocketClientPolicy("127.0.0.1", port)
-    message = {**obs, **({"options": options} if options else {})}
-    for _ in range(20):  # warm-up
-        client.infer(message)
-    out: list[float] = []
-    timings: dict[str, list[float]] = {}
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        answer = client.infer(message)
-        out.append((time.perf_counter() - t0) * 1000)
-        for k, v in {**answer.get("policy_timing", {}), **answer.get("server_timing", {})}.items():
-            timings.setdefault(k, []).append(float(v))
-    client._ws.close()
-    return out, timings
+@contextlib.contextmanager
+def serving(kind: str) -> Iterator[int]:
+    """One server of ``kind`` on a free port, for the length of the block."""
+    port = free_port()
+    proc = start(kind, port)
+    try:
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
-def concurrent_round_trips(port: int, obs: dict, clients: int, calls: int, options: dict | None) -> list[float]:
-    """Round-trip times of ``clients`` clients calling at once, each on its own connection and thread,
-    ``calls`` calls each: a control loop per robot, served by one server."""
+def round_trips(port: int, obs: dict, calls: int, options: dict | None, clients: int = 1) -> tuple[list[float], dict[str, list[float]]]:
+    """Round-trip times (ms) of ``clients`` clients calling at once, each on its own connection and
+    thread (a control loop per robot), ``calls`` calls each; and the server's own timings of each
+    answer that has them (d3p's ``policy_timing``: queue_ms, compute_ms, total_ms; ``server_timing.infer_ms``)."""
     barrier = threading.Barrier(clients)
     out: list[list[float]] = [[] for _ in range(clients)]
+    timings: dict[str, list[float]] = {}
+    message = {**obs, **({"options": options} if options else {})}
 
     def one(i: int) -> None:
         client = WebsocketClientPolicy("127.0.0.1", port)
-        message = {**obs, **({"options": options} if options else {})}
-        for _ in range(10):
+        for _ in range(20):  # warm-up
             client.infer(message)
         barrier.wait()
         for _ in range(calls):
             t0 = time.perf_counter()
-            client.infer(message)
+            answer = client.infer(message)
             out[i].append((time.perf_counter() - t0) * 1000)
+            for k, v in {**answer.get("policy_timing", {}), **answer.get("server_timing", {})}.items():
+                timings.setdefault(k, []).append(float(v))
         client._ws.close()
 
     threads = [threading.Thread(target=one, args=(i,)) for i in range(clients)]
@@ -166,7 +166,7 @@ def concurrent_round_trips(port: int, obs: dict, clients: int, calls: int, optio
         t.start()
     for t in threads:
         t.join()
-    return [x for times in out for x in times]
+    return [x for times in out for x in times], timings
 
 
 def compute_ms(obs: dict, calls: int) -> float:
@@ -202,13 +202,8 @@ def main() -> None:
     for run in range(args.runs):
         computes.append(compute_ms(obs, args.calls))
         for kind in kinds:
-            port = free_port()
-            proc = start(kind, port)
-            try:
-                times, timings = round_trips(port, obs, args.calls, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
-            finally:
-                proc.terminate()
-                proc.wait(timeout=30)
+            with serving(kind) as port:
+                times, timings = round_trips(port, obs, args.calls, OPTIONS.get(kind))
             row = {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
             row.update({f"server_{k}_p50": float(np.percentile(v, 50)) for k, v in timings.items() if k != "prev_total_ms"})
             rtt[kind].append(row)
@@ -221,13 +216,8 @@ def main() -> None:
             )
         for n in args.clients:
             for kind in ("d3p", "openpi-style"):
-                port = free_port()
-                proc = start(kind, port)
-                try:
-                    times = concurrent_round_trips(port, obs, n, args.calls // n, {"mode": "fixed", "steps": 10} if kind == "d3p" else None)
-                finally:
-                    proc.terminate()
-                    proc.wait(timeout=30)
+                with serving(kind) as port:
+                    times, _ = round_trips(port, obs, args.calls // n, OPTIONS.get(kind), clients=n)
                 row = {"clients": n, "p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99))}
                 many.setdefault((kind, n), []).append(row)
                 print(f"run {run + 1}: {kind:>12}, {n} clients at once: round trip p50 {row['p50_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms")

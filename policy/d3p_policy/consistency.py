@@ -28,7 +28,7 @@ from torch import nn
 
 from .diffusion import ddim_transition
 from .losses import q_sample
-from .networks import DiffusionMLP, NetworkConfig, SinusoidalEmbedding
+from .networks import DiffusionMLP, NetworkConfig, time_embedding
 
 
 def pseudo_huber(x: torch.Tensor, y: torch.Tensor, c: float) -> torch.Tensor:
@@ -53,9 +53,7 @@ class ConsistencyMLP(nn.Module):
         self.num_levels = num_levels
         self.base = DiffusionMLP(config)
         c = config
-        self.target_mlp = nn.Sequential(
-            SinusoidalEmbedding(c.time_dim), nn.Linear(c.time_dim, 2 * c.time_dim), nn.Mish(), nn.Linear(2 * c.time_dim, c.time_dim)
-        )
+        self.target_mlp = time_embedding(c.time_dim)
         self.target_in = nn.Linear(c.time_dim, c.hidden_dim, bias=False)
         nn.init.zeros_(self.target_in.weight)  # the s input starts switched off: g = the teacher
 

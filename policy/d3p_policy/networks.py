@@ -48,6 +48,11 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
+def time_embedding(dim: int) -> nn.Sequential:
+    """A level or timestep → (B, dim): the sinusoidal embedding through a two-layer Mish MLP."""
+    return nn.Sequential(SinusoidalEmbedding(dim), nn.Linear(dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim))
+
+
 class ResidualBlock(nn.Module):
     """x + W2·mish(W1·mish(x)), the pre-activation two-layer block of DPPO's ResidualMLP."""
 
@@ -71,9 +76,7 @@ class DiffusionMLP(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.time_mlp = nn.Sequential(
-            SinusoidalEmbedding(c.time_dim), nn.Linear(c.time_dim, 2 * c.time_dim), nn.Mish(), nn.Linear(2 * c.time_dim, c.time_dim)
-        )
+        self.time_mlp = time_embedding(c.time_dim)
         in_dim = c.horizon_steps * c.action_dim + c.time_dim + c.obs_dim
         self.inp = nn.Linear(in_dim, c.hidden_dim)
         self.blocks = nn.Sequential(*[ResidualBlock(c.hidden_dim) for _ in range(c.num_blocks)])
