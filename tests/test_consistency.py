@@ -1,18 +1,21 @@
 """Consistency-policy distillation's math (d3p_policy.consistency): the pseudo-Huber distance against
-hand values, a student that starts as its teacher, finite gradients at level 0, and a short
-distillation that lowers both losses."""
+hand values, a student that starts as its teacher, finite gradients at level 0, a short
+distillation that lowers both losses; a student checkpoint sampled in process (cp:K only) and served
+(the same chunks, mode 'cp')."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import make_policy
+from conftest import ServerThread, make_policy, random_obs
 
+from d3p_client import InvalidInput, PolicyClient
+from d3p_policy import DiffusionPolicy, check_sampler, load_checkpoint, read_manifest, save_checkpoint
 from d3p_policy.consistency import (
-    ConsistencyMLP,
     Levels,
     cp_levels,
     cp_sample,
@@ -23,6 +26,7 @@ from d3p_policy.consistency import (
     jump,
     pseudo_huber,
     sample_levels,
+    student_from_teacher,
 )
 from d3p_policy.diffusion import ddim_transition
 from d3p_policy.sampling import FixedSteps, sample_chain
@@ -43,7 +47,7 @@ def test_pseudo_huber_hand_values() -> None:
 @pytest.fixture()
 def teacher_and_student():
     policy = make_policy(adaptor=False, seed=4)
-    student = ConsistencyMLP.from_teacher(policy.model, policy.schedule.num_levels)
+    student = student_from_teacher(policy.model)
     return policy, student, Levels.of(policy.schedule)
 
 
@@ -123,3 +127,80 @@ def test_a_short_distillation_lowers_both_losses(teacher_and_student) -> None:
     assert after[1] < before[1], (before, after)
     one_step = cp_sample(student, levels, obs[:5], torch.randn(5, 4, 7), 1)
     assert one_step.shape == (5, 4, 7) and torch.isfinite(one_step).all()
+
+
+def student_policy(seed: int = 4) -> DiffusionPolicy:
+    """A consistency student of a random teacher whose target-level input is switched on, so a jump
+    to a different level gives a different chunk (the untrained student would equal the teacher)."""
+    teacher = make_policy(adaptor=False, seed=seed)
+    student = student_from_teacher(teacher.model)
+    with torch.no_grad():
+        assert student.target_in is not None
+        student.target_in.weight.normal_(0.0, 0.5)
+    policy = DiffusionPolicy(teacher.spec, student.config, teacher.normalizer, teacher.schedule)
+    policy.model.load_state_dict(student.state_dict())
+    return policy.eval()
+
+
+def test_a_student_checkpoint_round_trips_and_samples_only_cp(tmp_path: Path) -> None:
+    path = save_checkpoint(student_policy(), tmp_path / "cp")
+    manifest = read_manifest(path)
+    assert manifest["network"]["consistency"] is True
+    policy = load_checkpoint(path)
+    obs = np.random.default_rng(0).uniform(-1, 1, (3, 19)).astype(np.float32)
+    for k in (1, 3, 10):
+        actions, chain = policy.sample(obs, f"cp:{k}", generator=torch.Generator().manual_seed(0))
+        assert actions.shape == (3, 4, 7) and chain.nfe.tolist() == [k] * 3
+        assert chain.levels[0] == cp_levels(10, k)
+    # the target level is an input: one jump 10 -> 0 is not the first of three jumps (10 -> 7)
+    with torch.no_grad():
+        levels = Levels.of(policy.schedule)
+        x, o = torch.randn(3, 4, 7), policy.normalizer.normalize_obs(torch.as_tensor(obs))
+        top = torch.full((3,), 10)
+        to0 = policy.model(x, levels.timesteps[top], o, torch.zeros(3, dtype=torch.int64))
+        to7 = policy.model(x, levels.timesteps[top], o, torch.full((3,), 7))
+        assert not torch.allclose(to0, to7)
+        with pytest.raises(ValueError, match="target level"):
+            policy.model(x, levels.timesteps[top], o)
+    for bad, why in (
+        ("fixed:5", "consistency student; sample it with 'cp:K'"),
+        ("d3p", "consistency student"),
+        ("cp:0", "1..10"),
+        ("cp:11", "1..10"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            check_sampler(bad, manifest)
+    with pytest.raises(ValueError, match="consistency student"):
+        policy.sample(obs, "fixed:5")
+    base = save_checkpoint(make_policy(adaptor=False), tmp_path / "base")
+    with pytest.raises(ValueError, match="needs a consistency student"):
+        check_sampler("cp:1", read_manifest(base))
+    with pytest.raises(ValueError, match="needs a consistency student"):
+        load_checkpoint(base).sample(obs, "cp:1")
+
+
+@pytest.mark.parametrize("transport", ["grpc", "http"])
+def test_a_served_student_equals_in_process(tmp_path: Path, tiny_checkpoint: Path, transport: str) -> None:
+    path = save_checkpoint(student_policy(), tmp_path / "cp", provenance={"note": "test student"})
+    policy = load_checkpoint(path)
+    server = ServerThread(policies=[f"cp={path}", f"tiny={tiny_checkpoint}"], max_batch_size=8)
+    try:
+        rng = np.random.default_rng(1)
+        with PolicyClient(server.grpc_url if transport == "grpc" else server.http_url) as client:
+            info = client.info("cp")
+            assert info.default_mode == "cp" and not info.has_adaptor
+            for seed, steps in ((0, 1), (1, 3), (2, 0)):  # steps 0: the mode's default, one jump
+                obs = random_obs(rng)
+                served = client.act(obs, policy="cp", mode="cp", steps=steps, seed=seed)
+                flat = np.concatenate([obs[k].ravel() for k in policy.spec.obs_keys])[None]
+                local, chain = policy.sample(flat, f"cp:{steps or 1}", generator=torch.Generator().manual_seed(seed))
+                np.testing.assert_allclose(served.actions, local[0], rtol=0, atol=1e-5)
+                assert served.nfe == (steps or 1) and list(served.levels) == chain.levels[0] and served.mode == "cp"
+            assert client.act(random_obs(rng), policy="cp").nfe == 1  # the policy's default mode is cp
+            with pytest.raises(InvalidInput, match="consistency student; use mode 'cp'"):
+                client.act(random_obs(rng), policy="cp", mode="fixed", steps=3)
+            with pytest.raises(InvalidInput, match="not a consistency student"):
+                client.act(random_obs(rng), policy="tiny", mode="cp", steps=1)
+            assert client.act(random_obs(rng), policy="tiny", mode="fixed", steps=2).nfe == 2  # the other policy is unaffected
+    finally:
+        server.stop()

@@ -22,6 +22,7 @@ from d3p_training.bc import BCConfig, train_bc
 from d3p_training.cli import main as cli_main
 from d3p_training.collect import rollout_expert
 from d3p_training.data import DatasetError, read_dataset, write_dataset
+from d3p_training.distill import DistillConfig, distill, lr_at
 from d3p_training.evaluate import EvalConfig, evaluate
 from d3p_training.experts import ExpertConfig, SquareExpert
 
@@ -264,6 +265,43 @@ def test_tiny_bc_decreases_loss_writes_checkpoint_and_resumes(lift_dataset: Path
     iters = log_column(out / "log.csv", "iteration")
     assert iters == sorted(iters) and iters[-1] == 400 and len(iters) == len(set(iters))
     assert read_manifest(out)["provenance"]["iterations"] == 400
+
+
+def test_distillation_lowers_its_loss_ships_a_cp_checkpoint_and_resumes(lift_dataset: Path, tmp_path: Path) -> None:
+    teacher = tmp_path / "bc"
+    train_bc(BCConfig(dataset=lift_dataset, out=teacher, task="lift", iterations=150, batch_size=64, hidden_dim=64, lr=1e-3, ema_start=50))
+    out = tmp_path / "cp"
+    cfg = DistillConfig(
+        teacher=teacher, dataset=lift_dataset, out=out, iterations=120, batch_size=64, lr=1e-3, warmup=5, log_every=10,
+        checkpoint_every=60, ema_decay=0.9, command=["test"],
+    )  # fmt: skip
+    distill(cfg)
+    losses = log_column(out / "log.csv", "loss", float)
+    assert losses[-1] < 0.8 * losses[0], losses
+    manifest = read_manifest(out)
+    assert manifest["network"]["consistency"] is True and manifest["provenance"]["iterations"] == 120
+    assert manifest["provenance"]["teacher"]["sha256"] == read_manifest(teacher)["weights"]["sha256"]
+    policy = load_checkpoint(out)
+    actions, chain = policy.sample(np.zeros((2, 19), np.float32), "cp:1")
+    assert actions.shape == (2, 4, 7) and chain.nfe.tolist() == [1, 1] and chain.levels[0] == [10, 0]
+    cfg.iterations = 150  # resume: continues from the saved state
+    distill(cfg)
+    iters = log_column(out / "log.csv", "iteration")
+    assert iters == sorted(iters) and iters[-1] == 150 and len(iters) == len(set(iters))
+    result = evaluate(EvalConfig(checkpoint=out, out=tmp_path / "eval", samplers=["cp:1", "cp:3"], episodes=1, workers=1, horizon=8))
+    assert result["samplers"]["cp:1"]["nfe_mean"] == 1 and result["samplers"]["cp:3"]["nfe_mean"] == 3
+    with pytest.raises(ValueError, match="consistency student"):
+        distill(DistillConfig(teacher=out, dataset=lift_dataset, out=tmp_path / "cp2", iterations=1))
+
+
+def test_distillation_schedule_warms_up_then_anneals_and_restarts() -> None:
+    cfg = DistillConfig(teacher=Path("t"), dataset=Path("d"), out=Path("o"), iterations=1000, lr=1e-4, lr_min=1e-5, warmup=100, cycle=500)
+    assert lr_at(cfg, 0) == pytest.approx(1e-5) and lr_at(cfg, 50) == pytest.approx(5.5e-5) and lr_at(cfg, 100) == pytest.approx(1e-4)
+    assert lr_at(cfg, 300) == pytest.approx(5.5e-5)  # half way down the cosine
+    assert lr_at(cfg, 499) == pytest.approx(1e-5, rel=1e-3) and lr_at(cfg, 500) == pytest.approx(1e-5)  # restart: warm-up again
+    assert lr_at(cfg, 600) == pytest.approx(1e-4)
+    with pytest.raises(ValueError, match="lr_min"):
+        DistillConfig(teacher=Path("t"), dataset=Path("d"), out=Path("o"), lr=1e-5, lr_min=1e-4)
 
 
 def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None:

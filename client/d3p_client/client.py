@@ -154,7 +154,7 @@ def _tensor(name: str, a: np.ndarray, shape: list[int] | None) -> pb.Tensor:
 
 def _options(policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int, seed: int | None, request_id: str) -> pb.ActOptions:
     if mode not in _MODES:
-        raise InvalidInput(f"options.mode: must be 'd3p', 'fixed' or '', got {mode!r}", "options.mode")
+        raise InvalidInput(f"options.mode: must be 'd3p', 'fixed', 'cp' or '', got {mode!r}", "options.mode")
     opts = pb.ActOptions(policy=policy, mode=_MODES[mode], steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, request_id=request_id)
     if seed is not None:
         opts.seed = seed

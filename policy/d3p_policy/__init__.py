@@ -13,7 +13,7 @@ from .checkpoint import (
 from .device import resolve_device
 from .diffusion import ddim_step, ddim_transition, gaussian_log_prob
 from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig, count_parameters, next_level
-from .policy import DiffusionPolicy, Normalizer, PolicySpec, parse_sampler
+from .policy import DiffusionPolicy, Normalizer, PolicySpec, check_sampler, parse_sampler
 from .sampling import AdaptorStrides, ChainResult, FixedSteps, bound_next_level, sample_chain
 from .schedule import NoiseSchedule
 
@@ -35,6 +35,7 @@ __all__ = [
     "Normalizer",
     "PolicySpec",
     "bound_next_level",
+    "check_sampler",
     "count_parameters",
     "ddim_step",
     "ddim_transition",

@@ -1,11 +1,16 @@
 """Consistency-policy distillation (Prasad et al., 2024), on this project's noise levels.
 
 The student g_θ(o, X^i, i, s) maps a chunk at level i to level s < i in one evaluation. It is the
-base network with one more input, an embedding of the target level s, and it keeps the teacher's
-output: a noise prediction ε̂, turned into the jump by the deterministic DDIM transition i → s
-(``jump``). Its first layer's columns for the s embedding start at zero, so the student starts as
-the teacher's DDIM step from any level to any lower one, and distillation only has to make those
-long jumps land where the teacher's chain of short steps lands.
+base network with one more input, an embedding of the target level s (``DiffusionMLP`` with
+``NetworkConfig.consistency``), and it keeps the teacher's output: a noise prediction ε̂, turned
+into the jump by the deterministic DDIM transition i → s (``jump``). The s embedding enters switched
+off, so the student starts as the teacher's DDIM step from any level to any lower one, and
+distillation only has to make those long jumps land where the teacher's chain of short steps lands.
+
+Since a jump is the DDIM transition with the student's ε̂, sampling K jumps along the fixed K-step
+grid is exactly what ``FixedSteps`` and ``denoise_once`` compute when the network reads the target
+level: a student checkpoint is served and evaluated by the same batched code as any other policy,
+under the sampler name ``cp:K``.
 
 Losses (the paper's eq. for CP, both under the pseudo-Huber distance d):
 
@@ -20,15 +25,14 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
-from torch import nn
 
 from .diffusion import ddim_transition
 from .losses import q_sample
-from .networks import DiffusionMLP, NetworkConfig, time_embedding
+from .networks import DiffusionMLP
 
 
 def pseudo_huber(x: torch.Tensor, y: torch.Tensor, c: float) -> torch.Tensor:
@@ -41,35 +45,14 @@ def default_huber_c(dim: int) -> float:
     return 0.00054 * math.sqrt(dim)
 
 
-class ConsistencyMLP(nn.Module):
-    """g_θ: the base network's architecture with a second level embedding for the target level s.
-
-    forward(x (B, Tp, Da), t (B,) DDPM timestep of x's level, s (B,) target level, obs) → ε̂ (B, Tp, Da).
-    """
-
-    def __init__(self, config: NetworkConfig, num_levels: int):
-        super().__init__()
-        self.config = config
-        self.num_levels = num_levels
-        self.base = DiffusionMLP(config)
-        c = config
-        self.target_mlp = time_embedding(c.time_dim)
-        self.target_in = nn.Linear(c.time_dim, c.hidden_dim, bias=False)
-        nn.init.zeros_(self.target_in.weight)  # the s input starts switched off: g = the teacher
-
-    @classmethod
-    def from_teacher(cls, teacher: DiffusionMLP, num_levels: int) -> ConsistencyMLP:
-        student = cls(teacher.config, num_levels)
-        student.base.load_state_dict(teacher.state_dict())
-        return student
-
-    def forward(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        base = self.base
-        b = x.shape[0]
-        h = base.inp(torch.cat([x.reshape(b, -1), base.time_mlp(t), obs], dim=-1))
-        h = h + self.target_in(self.target_mlp(s))
-        h = base.blocks(h)
-        return base.out(h).reshape(b, self.config.horizon_steps, self.config.action_dim)
+def student_from_teacher(teacher: DiffusionMLP) -> DiffusionMLP:
+    """g_θ: the teacher's network and weights, plus the target-level input (switched off), so the
+    student starts as the teacher's DDIM jump from any level to any lower one."""
+    student = DiffusionMLP(replace(teacher.config, consistency=True))
+    missing, unexpected = student.load_state_dict(teacher.state_dict(), strict=False)
+    if unexpected or any(not k.startswith(("target_mlp.", "target_in.")) for k in missing):
+        raise ValueError(f"the teacher's weights do not fit its config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    return student
 
 
 @dataclass(frozen=True)
@@ -85,7 +68,7 @@ class Levels:
 
 
 def jump(
-    model: ConsistencyMLP, levels: Levels, obs: torch.Tensor, x: torch.Tensor, i: torch.Tensor, s: torch.Tensor, clip: bool = True
+    model: DiffusionMLP, levels: Levels, obs: torch.Tensor, x: torch.Tensor, i: torch.Tensor, s: torch.Tensor, clip: bool = True
 ) -> torch.Tensor:
     """g(o, x, i, s): every row from its level i to its level s ≤ i in one evaluation (s = i: x itself).
 
@@ -97,7 +80,7 @@ def jump(
     # A row that stays where it is gets a stand-in jump 1 → 0 (finite, then discarded): at level 0 the
     # DDIM transition divides by 1 − ᾱ = 0, and a NaN there would reach the gradients through where.
     i_, s_ = torch.where(same, torch.ones_like(i), i), torch.where(same, torch.zeros_like(s), s)
-    eps = model(x, levels.timesteps.to(x.device)[i_], s_, obs)
+    eps = model(x, levels.timesteps.to(x.device)[i_], obs, s_)
     if clip:
         out, _, _ = ddim_transition(x, eps, ab[i_], ab[s_], torch.zeros_like(ab[i_]))
     else:  # the same deterministic DDIM jump, unclamped
@@ -117,7 +100,7 @@ def teacher_step(teacher: DiffusionMLP, levels: Levels, obs: torch.Tensor, x: to
 
 
 def dsm_loss(
-    model: ConsistencyMLP, levels: Levels, obs: torch.Tensor, x0: torch.Tensor, i: torch.Tensor, noise: torch.Tensor, c: float
+    model: DiffusionMLP, levels: Levels, obs: torch.Tensor, x0: torch.Tensor, i: torch.Tensor, noise: torch.Tensor, c: float
 ) -> torch.Tensor:
     """Mean over rows of d(x0, g(o, x_i, i, 0)); i (B,) in 1..N."""
     x_i = q_sample(x0, i, noise, levels.alpha_bars)  # x0 diffused to level i
@@ -125,8 +108,8 @@ def dsm_loss(
 
 
 def ctm_loss(
-    model: ConsistencyMLP,
-    target: ConsistencyMLP,
+    model: DiffusionMLP,
+    target: DiffusionMLP,
     teacher: DiffusionMLP,
     levels: Levels,
     obs: torch.Tensor,
@@ -149,7 +132,7 @@ def ctm_loss(
     return pseudo_huber(pred, want, c).mean()
 
 
-def frozen_copy(model: ConsistencyMLP) -> ConsistencyMLP:
+def frozen_copy(model: DiffusionMLP) -> DiffusionMLP:
     """A copy of ``model`` with no gradients: the target network g⁻."""
     target = copy.deepcopy(model)
     target.requires_grad_(False)
@@ -171,7 +154,7 @@ def cp_levels(num_levels: int, steps: int) -> list[int]:
     return [int(v) for v in np.round(np.linspace(num_levels, 0, steps + 1))]
 
 
-def cp_sample(model: ConsistencyMLP, levels: Levels, obs: torch.Tensor, x_top: torch.Tensor, steps: int) -> torch.Tensor:
+def cp_sample(model: DiffusionMLP, levels: Levels, obs: torch.Tensor, x_top: torch.Tensor, steps: int) -> torch.Tensor:
     """A chunk in ``steps`` jumps from pure noise ``x_top`` at the top level (NFE = steps)."""
     path = cp_levels(levels.alpha_bars.shape[0] - 1, steps)
     x = x_top

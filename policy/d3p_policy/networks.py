@@ -24,6 +24,9 @@ class NetworkConfig:
     hidden_dim: int = 512
     num_blocks: int = 1  # residual blocks of two layers each (DPPO's [512, 512, 512] MLP has one)
     time_dim: int = 16
+    # A consistency student (d3p_policy.consistency): the network also takes the level its output
+    # jumps to, through a second level embedding added to the first layer's output.
+    consistency: bool = False
 
     def __post_init__(self) -> None:
         for name in ("obs_dim", "action_dim", "horizon_steps", "hidden_dim", "num_blocks", "time_dim"):
@@ -69,7 +72,9 @@ class ResidualBlock(nn.Module):
 class DiffusionMLP(nn.Module):
     """ε_θ(X^t, t, o): predicts the noise in a chunk.
 
-    forward(x (B, Tp, Da), t (B,) int DDPM timesteps, obs (B, obs_dim)) → eps (B, Tp, Da).
+    forward(x (B, Tp, Da), t (B,) int DDPM timesteps, obs (B, obs_dim), target (B,) int levels) →
+    eps (B, Tp, Da). ``target``, the level the caller steps to, is read only by a consistency
+    student (``NetworkConfig.consistency``), which needs it; the base network ignores it.
     """
 
     def __init__(self, config: NetworkConfig):
@@ -81,11 +86,22 @@ class DiffusionMLP(nn.Module):
         self.inp = nn.Linear(in_dim, c.hidden_dim)
         self.blocks = nn.Sequential(*[ResidualBlock(c.hidden_dim) for _ in range(c.num_blocks)])
         self.out = nn.Sequential(nn.Mish(), nn.Linear(c.hidden_dim, c.horizon_steps * c.action_dim))
+        self.target_mlp: nn.Module | None = None
+        self.target_in: nn.Linear | None = None
+        if c.consistency:
+            self.target_mlp = time_embedding(c.time_dim)
+            self.target_in = nn.Linear(c.time_dim, c.hidden_dim, bias=False)
+            nn.init.zeros_(self.target_in.weight)  # switched off at first: the student starts as its teacher
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
         b = x.shape[0]
-        h = torch.cat([x.reshape(b, -1), self.time_mlp(t), obs], dim=-1)
-        h = self.blocks(self.inp(h))
+        h = self.inp(torch.cat([x.reshape(b, -1), self.time_mlp(t), obs], dim=-1))
+        if self.target_in is not None:
+            if target is None:
+                raise ValueError("a consistency network needs the target level of its jump (forward's target)")
+            assert self.target_mlp is not None
+            h = h + self.target_in(self.target_mlp(target))
+        h = self.blocks(h)
         return self.out(h).reshape(b, self.config.horizon_steps, self.config.action_dim)
 
 

@@ -128,13 +128,39 @@ class PolicySpec:
 
 
 def parse_sampler(text: str) -> tuple[str, int]:
-    """'fixed:K' → ('fixed', K); 'd3p' → ('d3p', 0). Raises ValueError naming the bad part."""
+    """'fixed:K' → ('fixed', K); 'cp:K' → ('cp', K); 'd3p' → ('d3p', 0). Raises ValueError naming
+    the bad part."""
     if text == "d3p":
         return "d3p", 0
     mode, _, steps = text.partition(":")
-    if mode != "fixed" or not steps.isdigit():
-        raise ValueError(f"sampler must be 'fixed:K' (K an integer) or 'd3p', got {text!r}")
-    return "fixed", int(steps)
+    if mode not in ("fixed", "cp") or not steps.isdigit():
+        raise ValueError(f"sampler must be 'fixed:K', 'cp:K' (K an integer) or 'd3p', got {text!r}")
+    return mode, int(steps)
+
+
+def sampler_misfit(mode: str, has_adaptor: bool, consistency: bool) -> str:
+    """Why a policy cannot run a sampler mode ("" if it can): 'd3p' needs an adaptor, 'cp' a
+    consistency student, and a student runs only 'cp' (its network reads the level it jumps to)."""
+    if consistency and mode != "cp":
+        return f"this policy is a consistency student; sample it with 'cp:K', not {mode!r}"
+    if mode == "cp" and not consistency:
+        return "sampler 'cp' needs a consistency student (d3p-train distill); this policy is not one"
+    if mode == "d3p" and not has_adaptor:
+        return "sampler 'd3p' needs a checkpoint with an adaptor; this one has none"
+    return ""
+
+
+def check_sampler(text: str, manifest: dict) -> tuple[str, int]:
+    """Parse a sampler string and refuse one the checkpoint with this manifest cannot run (steps out
+    of 1..N, or ``sampler_misfit``), with a ValueError that says why."""
+    mode, steps = parse_sampler(text)
+    num_levels = int(manifest.get("schedule", {}).get("num_levels", 10))
+    if mode != "d3p" and not 1 <= steps <= num_levels:
+        raise ValueError(f"sampler {text!r}: K must be in 1..{num_levels}")
+    why = sampler_misfit(mode, bool(manifest.get("adaptor")), bool(manifest.get("network", {}).get("consistency")))
+    if why:
+        raise ValueError(f"sampler {text!r}: {why}")
+    return mode, steps
 
 
 class DiffusionPolicy(nn.Module):
@@ -160,13 +186,16 @@ class DiffusionPolicy(nn.Module):
         return next(self.parameters()).device
 
     def stride_rule(self, sampler: str, generator: torch.Generator | None = None) -> StrideRule:
-        """The rule for a sampler string ('fixed:K' or 'd3p')."""
+        """The rule for a sampler string ('fixed:K', 'cp:K' or 'd3p')."""
         mode, steps = parse_sampler(sampler)
-        if mode == "fixed":
-            return FixedSteps(self.schedule, steps)
-        if self.adaptor is None:
-            raise ValueError("sampler 'd3p' needs a checkpoint with an adaptor; this one has none")
-        return AdaptorStrides(self.adaptor, deterministic=True, generator=generator)
+        why = sampler_misfit(mode, self.adaptor is not None, self.model.config.consistency)
+        if why:
+            raise ValueError(why)
+        if mode == "d3p":
+            assert self.adaptor is not None
+            return AdaptorStrides(self.adaptor, deterministic=True, generator=generator)
+        # cp:K is the fixed K-step grid walked by a network that reads its target level
+        return FixedSteps(self.schedule, steps)
 
     @torch.inference_mode()
     def sample(

@@ -98,7 +98,7 @@ def denoise_once(
 ) -> torch.Tensor:
     """One base-network evaluation and one DDIM step for rows at mixed levels. Returns x_j."""
     level_t, level_ab = schedule_tables
-    eps = model(x, level_t.to(level.device)[level], obs)
+    eps = model(x, level_t.to(level.device)[level], obs, level_to)
     return ddim_step(x, eps, level, level_to, level_ab, eta=eta, generator=generator).x_next
 
 
@@ -185,7 +185,7 @@ def transition_distribution(
     what RL rollouts sample from and what the policy update re-evaluates (with gradients)."""
     level_t, level_ab = schedule_tables
     ab = level_ab.to(x.device)
-    eps = model(x, level_t.to(level.device)[level], obs)
+    eps = model(x, level_t.to(level.device)[level], obs, level_to)
     eta_t = torch.full((x.shape[0],), float(eta), dtype=x.dtype, device=x.device)
     mean, std, _ = ddim_transition(x, eps, ab[level], ab[level_to], eta_t, std_min)
     return mean, std

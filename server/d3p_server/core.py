@@ -17,8 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from d3p_policy.policy import sampler_misfit
+
 from .errors import Cancelled, DeadlineExceeded, Internal, InvalidArgument, Overloaded, ServerError
-from .facts import PolicyFacts
+from .facts import MODES, PolicyFacts
 from .logutil import RateLimitedLog
 from .messages import ChunkResult, EngineRequest
 from .metrics import EngineMetrics
@@ -99,11 +101,10 @@ class EngineCore:
         runner = self.runners.get(req.policy)
         if runner is None:
             return f"no policy {req.policy!r}"
-        if len(req.obs) != 4 * runner.obs_dim or req.mode not in ("d3p", "fixed") or not 1 <= req.steps <= runner.num_levels:
+        if len(req.obs) != 4 * runner.obs_dim or req.mode not in MODES or not 1 <= req.steps <= runner.num_levels:
             return f"observation of {len(req.obs)} bytes, mode {req.mode!r}, steps {req.steps} do not fit {req.policy}"
-        if req.mode == "d3p" and not runner.has_adaptor:
-            return f"policy {req.policy} has no adaptor"
-        return ""
+        why = sampler_misfit(req.mode, runner.has_adaptor, runner.consistency)
+        return f"policy {req.policy}: {why}" if why else ""
 
     def _row(self, key: str, req: EngineRequest, arrival: float, obs: np.ndarray) -> Row:
         return Row(

@@ -17,6 +17,7 @@ from d3p.v1 import policy_pb2 as pb
 from .errors import InvalidArgument
 
 FLOAT32 = pb.DTYPE_FLOAT32
+MODES = ("d3p", "fixed", "cp")  # the engine's sampler modes ("" on the wire = the policy's default)
 
 
 class ObservationBound:
@@ -102,6 +103,7 @@ class PolicyFacts:
     num_levels: int
     has_adaptor: bool
     adaptor_trained: bool
+    consistency: bool  # a consistency student: its network reads the level it jumps to; mode 'cp' only
     digest: str
     description: str
     bound: ObservationBound
@@ -132,6 +134,7 @@ class PolicyFacts:
             num_levels=int(manifest["schedule"]["num_levels"]),
             has_adaptor=bool(adaptor),
             adaptor_trained=bool(adaptor.get("trained", False)),
+            consistency=bool(manifest["network"].get("consistency", False)),
             digest=manifest["weights"]["sha256"],
             description=description or prov.get("note") or f"{manifest['task']} policy, {prov.get('stage', 'unknown stage')}",
             bound=ObservationBound(manifest["normalization"], slices, obs_bound),
@@ -158,7 +161,22 @@ class PolicyFacts:
 
     @property
     def default_mode(self) -> str:
-        return "d3p" if self.has_adaptor else "fixed"
+        return "d3p" if self.has_adaptor else "cp" if self.consistency else "fixed"
+
+    def mode_misfit(self, mode: str) -> str:
+        """Why this policy cannot run ``mode`` ("" if it can); the same rule as
+        ``d3p_policy.policy.sampler_misfit``, which the frontend cannot import (it loads no torch)."""
+        if self.consistency and mode != "cp":
+            return f"policy {self.name!r} is a consistency student; use mode 'cp'"
+        if mode == "cp" and not self.consistency:
+            return f"policy {self.name!r} is not a consistency student; use mode 'fixed' or 'd3p'"
+        if mode == "d3p" and not self.has_adaptor:
+            return f"policy {self.name!r} has no adaptor; use mode 'fixed'"
+        return ""
+
+    def default_steps(self, mode: str) -> int:
+        """K when a request leaves steps at 0: every level for 'fixed', one jump for 'cp'."""
+        return 1 if mode == "cp" else self.num_levels
 
     def info(self) -> dict:
         return {
@@ -170,6 +188,7 @@ class PolicyFacts:
             "num_levels": self.num_levels,
             "has_adaptor": self.has_adaptor,
             "adaptor_trained": self.adaptor_trained,
+            "consistency": self.consistency,
             "default_mode": self.default_mode,
             "checkpoint_digest": self.digest,
             "description": self.description,

@@ -43,8 +43,10 @@ log = logging.getLogger("d3p.http")
 
 class ActOptionsModel(BaseModel):
     policy: str = Field("", description="policy name; empty = the server's default")
-    mode: Literal["", "d3p", "fixed"] = Field("", description="'d3p' (adaptor), 'fixed' (K steps) or '' (the policy's default)")
-    steps: int = Field(0, ge=0, description="K for mode 'fixed'; 0 = all levels")
+    mode: Literal["", "d3p", "fixed", "cp"] = Field(
+        "", description="'d3p' (adaptor), 'fixed' (K steps), 'cp' (K jumps of a consistency student) or '' (the policy's default)"
+    )
+    steps: int = Field(0, ge=0, description="K for mode 'fixed' or 'cp'; 0 = all levels ('fixed'), one jump ('cp')")
     max_nfe: int = Field(0, ge=0, description="upper bound on NFE; 0 = none")
     min_nfe: int = Field(0, ge=0, description="lower bound on NFE; 0 = none")
     seed: int | None = Field(None, ge=0, le=2**63 - 1, description="seed of the initial noise; null = random")
@@ -74,7 +76,7 @@ class ActResponseModel(BaseModel):
     checkpoint_digest: str = Field(..., description="SHA-256 of the served weights")
     request_id: str
     act_steps: int = Field(..., description="Ta: rows of the chunk to execute")
-    mode: Literal["d3p", "fixed"]
+    mode: Literal["d3p", "fixed", "cp"]
     nfe_cap: int = Field(0, ge=0, description="the NFE cap the latency objective applied to this chain (0 = none)")
 
 

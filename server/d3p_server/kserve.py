@@ -102,7 +102,7 @@ def options(params: Mapping[str, Any], request_id: str) -> tuple[Options, float 
             raise InvalidArgument(f"parameters[{clip(key)!r}]", f"unknown parameter; this server takes {list(PARAMETERS)}")
     mode = params.get("mode", "")
     if not isinstance(mode, str):
-        raise InvalidArgument("parameters['mode']", f"must be a string ('d3p' or 'fixed'), got {type(mode).__name__}")
+        raise InvalidArgument("parameters['mode']", f"must be a string ('d3p', 'fixed' or 'cp'), got {type(mode).__name__}")
     ints: dict[str, int | None] = {}
     for key in INT_PARAMETERS:
         v = params.get(key)

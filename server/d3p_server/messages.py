@@ -14,7 +14,7 @@ class EngineRequest:
 
     policy: str
     obs: bytes  # (obs_dim,) float32 little-endian, keys concatenated in the policy's order
-    mode: str  # "d3p" | "fixed"
+    mode: str  # "d3p" | "fixed" | "cp"
     steps: int
     min_nfe: int = 0
     max_nfe: int = 0

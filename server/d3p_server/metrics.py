@@ -70,7 +70,7 @@ class FrontendMetrics(_Families):
             multiprocess_mode="max",  # every frontend sets the same 1: one series, not one per process
         )
         # Counted once per Act request by the transport that answered it, errors included; the
-        # labels are bounded: loaded policy names or "", "d3p"/"fixed"/"", errors.OUTCOMES.
+        # labels are bounded: loaded policy names or "", "d3p"/"fixed"/"cp"/"", errors.OUTCOMES.
         self.requests = Counter(
             "d3p_requests_total", "Act requests answered, by transport and outcome.", ["transport", "policy", "mode", "status"], registry=r
         )

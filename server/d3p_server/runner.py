@@ -83,6 +83,10 @@ class PolicyRunner:
         return self.policy.adaptor is not None
 
     @property
+    def consistency(self) -> bool:
+        return self.policy.model.config.consistency
+
+    @property
     def act_steps(self) -> int:
         return self.policy.spec.act_steps
 
@@ -213,7 +217,7 @@ class PolicyRunner:
                 if self._adaptor is None:
                     raise RuntimeError(f"policy {self.name} has no adaptor")
                 rule = self._adaptor
-            else:
+            else:  # 'fixed', or 'cp': a consistency student's jumps along the same grid
                 rule = self._fixed[r.steps]
             modes.setdefault(rule, []).append(i)
         groups: list[tuple[Any, torch.Tensor | None]] = [

@@ -36,8 +36,8 @@ class Row:
 
     key: str  # the engine's unique key for the row (not the client's request_id)
     policy: str
-    mode: str  # "d3p" | "fixed"
-    steps: int  # K for fixed mode
+    mode: str  # "d3p" | "fixed" | "cp"
+    steps: int  # K for fixed and cp modes
     top_level: int  # N of the policy
     min_nfe: int = 0
     max_nfe: int = 0

@@ -19,7 +19,7 @@ import numpy as np
 from d3p.v1.codec import clip
 
 from .errors import DeadlineExceeded, Internal, InvalidArgument, NotFound, Overloaded, ServerError, Unavailable, outcome_of
-from .facts import PolicyFacts
+from .facts import MODES, PolicyFacts
 from .messages import ChunkResult, EngineRequest
 from .scheduler import QueueFull
 
@@ -43,7 +43,7 @@ class EngineLike(Protocol):
 @dataclass
 class Options:
     policy: str = ""
-    mode: str = ""  # "", "d3p", "fixed"
+    mode: str = ""  # "", "d3p", "fixed", "cp"
     steps: int = 0
     max_nfe: int = 0
     min_nfe: int = 0
@@ -91,7 +91,7 @@ class PolicyService:
         if facts is None:
             return "", ""
         mode = opts.mode or facts.default_mode
-        return facts.name, mode if mode in ("d3p", "fixed") else ""
+        return facts.name, mode if mode in MODES else ""
 
     def info(self, name: str = "") -> dict:
         f = self.facts(name)
@@ -106,13 +106,13 @@ class PolicyService:
         raises InvalidArgument for an option out of range. Values are the engine's to screen."""
         n = f.num_levels
         mode = opts.mode or f.default_mode
-        if mode not in ("d3p", "fixed"):
-            raise InvalidArgument("options.mode", f"must be 'd3p' or 'fixed', got {clip(mode)!r}")
-        if mode == "d3p" and not f.has_adaptor:
-            raise InvalidArgument("options.mode", f"policy {f.name!r} has no adaptor; use mode 'fixed'")
-        steps = opts.steps or n
-        if mode == "fixed" and not 1 <= steps <= n:
-            raise InvalidArgument("options.steps", f"must be in 1..{n} for mode 'fixed', got {steps}")
+        if mode not in MODES:
+            raise InvalidArgument("options.mode", f"must be 'd3p', 'fixed' or 'cp', got {clip(mode)!r}")
+        if why := f.mode_misfit(mode):
+            raise InvalidArgument("options.mode", why)
+        steps = opts.steps or f.default_steps(mode)
+        if mode != "d3p" and not 1 <= steps <= n:
+            raise InvalidArgument("options.steps", f"must be in 1..{n} for mode {mode!r}, got {steps}")
         for name, v in (("options.max_nfe", opts.max_nfe), ("options.min_nfe", opts.min_nfe)):
             if not 0 <= v <= n:
                 raise InvalidArgument(name, f"must be in 0..{n} (0 = no bound), got {v}")
@@ -126,7 +126,7 @@ class PolicyService:
             policy=f.name,
             obs=obs,
             mode=mode,
-            steps=steps if mode == "fixed" else n,
+            steps=steps if mode != "d3p" else n,
             min_nfe=opts.min_nfe,
             max_nfe=opts.max_nfe,
             seed=opts.seed,

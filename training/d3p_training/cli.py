@@ -107,6 +107,35 @@ def _add_bc(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
 
 
+def _add_distill(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "distill",
+        help="consistency-policy distillation of a diffusion policy (the CP baseline; resumable)",
+        description="Trains a student that jumps between noise levels in one evaluation (DSM + CTM under the pseudo-Huber "
+        "distance), starting from the teacher's weights; sample the result with --sampler cp:K. Defaults are the paper's "
+        "table but for the length (the paper: 1500 epochs).",
+    )
+    p.add_argument("--teacher", type=Path, required=True, help="the diffusion policy to distil (the paper: the DPPO-fine-tuned one)")
+    p.add_argument("--dataset", type=Path, required=True, help="robomimic-layout HDF5 demonstrations of the teacher's task")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory; rerun with the same --out to resume")
+    p.add_argument("--iterations", type=int, default=3000, help="gradient steps (default 3000)")
+    p.add_argument("--batch-size", type=int, default=512, help="batch size (default 512)")
+    p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate of each cosine cycle (default 1e-4)")
+    p.add_argument("--lr-min", type=float, default=1e-5, help="minimum learning rate (default 1e-5)")
+    p.add_argument("--warmup", type=int, default=100, help="warm-up iterations of each cycle (default 100)")
+    p.add_argument("--cycle", type=int, default=0, help="iterations per cosine cycle; 0 = one cycle over the run (default)")
+    p.add_argument("--weight-decay", type=float, default=1e-6, help="AdamW weight decay (default 1e-6)")
+    p.add_argument("--w-dsm", type=float, default=1.0, help="weight of the DSM loss (default 1)")
+    p.add_argument("--w-ctm", type=float, default=1.0, help="weight of the CTM loss (default 1)")
+    p.add_argument("--huber-c", type=float, default=0.0, help="pseudo-Huber constant; 0 = 0.00054 * sqrt(chunk size) (default)")
+    p.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the shipped weights (default 0.999)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="iterations between checkpoints (default 500)")
+    p.add_argument("--log-every", type=int, default=50, help="iterations between log.csv rows (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
+
+
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="roll a checkpoint out in parallel environments")
     p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory")
@@ -115,7 +144,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         "--sampler",
         action="append",
         default=None,
-        help="'fixed:K' (K in 1..10) or 'd3p'; repeat for several (default fixed:10)",
+        help="'fixed:K' (K in 1..10), 'd3p' (a checkpoint with an adaptor) or 'cp:K' (a consistency student); "
+        "repeat for several (default fixed:10)",
     )
     p.add_argument("--episodes", type=int, default=50, help="episodes per sampler (default 50)")
     p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
@@ -240,20 +270,14 @@ def _type_name(hint: Any) -> str:
 
 def check_evaluate_args(checkpoint: Path, samplers: list[str]) -> None:
     """Refuse a missing checkpoint or a sampler it cannot run before any worker starts."""
-    from d3p_policy import read_manifest
-    from d3p_policy.policy import parse_sampler
+    from d3p_policy import check_sampler, read_manifest
 
     manifest = read_manifest(checkpoint)
-    num_levels = int(manifest.get("schedule", {}).get("num_levels", 10))
     for text in samplers:
         try:
-            mode, steps = parse_sampler(text)
+            check_sampler(text, manifest)
         except ValueError as e:
-            raise UsageError(str(e)) from None
-        if mode == "fixed" and not 1 <= steps <= num_levels:
-            raise UsageError(f"sampler {text!r}: K must be in 1..{num_levels} for {checkpoint}")
-        if mode == "d3p" and not manifest.get("adaptor"):
-            raise UsageError(f"sampler 'd3p' needs a checkpoint with an adaptor; {checkpoint} has none (use fixed:K)")
+            raise UsageError(f"{e} ({checkpoint})") from None
 
 
 def _require_file(path: Path, what: str) -> None:
@@ -291,6 +315,7 @@ def _run(argv: list[str]) -> int:
     _add_check_expert(sub)
     _add_attach_adaptor(sub)
     _add_bc(sub)
+    _add_distill(sub)
     _add_evaluate(sub)
     _add_rl(sub)
     _add_trace(sub)
@@ -385,6 +410,40 @@ def _run(argv: list[str]) -> int:
             command=command,
         )
         print(json.dumps(train_bc(cfg), indent=2))
+    elif args.command == "distill":
+        from d3p_policy import read_manifest
+
+        from .distill import DistillConfig, distill
+
+        _require_file(args.dataset, "dataset")
+        if read_manifest(args.teacher).get("network", {}).get("consistency"):
+            raise UsageError(f"--teacher {args.teacher} is a consistency student; distil a diffusion policy (BC or DPPO)")
+        try:
+            dcfg = DistillConfig(
+                teacher=args.teacher,
+                dataset=args.dataset,
+                out=args.out,
+                iterations=args.iterations,
+                batch_size=args.batch_size,
+                lr=args.lr,
+                lr_min=args.lr_min,
+                warmup=args.warmup,
+                cycle=args.cycle,
+                weight_decay=args.weight_decay,
+                w_dsm=args.w_dsm,
+                w_ctm=args.w_ctm,
+                huber_c=args.huber_c,
+                ema_decay=args.ema_decay,
+                checkpoint_every=args.checkpoint_every,
+                log_every=args.log_every,
+                seed=args.seed,
+                threads=args.threads,
+                device=resolve_device(args.device),
+                command=command,
+            )
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        print(json.dumps(distill(dcfg), indent=2))
     elif args.command == "evaluate":
         from .evaluate import EvalConfig, OutputFolderError, evaluate
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from d3p_policy import DiffusionPolicy, load_checkpoint, parse_sampler, read_manifest
+from d3p_policy import DiffusionPolicy, check_sampler, load_checkpoint, read_manifest
 from d3p_sim import Chunk, TaskEnv
 from d3p_sim import run_episode as play
 
@@ -197,12 +197,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Run (or finish) every sampler's episodes; write summary.json and plot.png. Returns the summary."""
     manifest = read_manifest(cfg.checkpoint)
     for s in cfg.samplers:
-        mode, steps = parse_sampler(s)
-        n_levels = manifest["schedule"]["num_levels"]
-        if mode == "fixed" and not 1 <= steps <= n_levels:
-            raise ValueError(f"sampler {s!r}: K must be in 1..{n_levels}")
-        if mode == "d3p" and not manifest.get("adaptor"):
-            raise ValueError(f"sampler 'd3p' needs a checkpoint with an adaptor; {cfg.checkpoint} has none")
+        check_sampler(s, manifest)
     _claim(cfg.out, cfg.checkpoint, manifest["weights"]["sha256"], cfg.horizon)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     todo = []

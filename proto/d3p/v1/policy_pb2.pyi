@@ -18,12 +18,14 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MODE_UNSPECIFIED: _ClassVar[Mode]
     MODE_D3P: _ClassVar[Mode]
     MODE_FIXED: _ClassVar[Mode]
+    MODE_CP: _ClassVar[Mode]
 DTYPE_UNSPECIFIED: DType
 DTYPE_FLOAT32: DType
 DTYPE_FLOAT64: DType
 MODE_UNSPECIFIED: Mode
 MODE_D3P: Mode
 MODE_FIXED: Mode
+MODE_CP: Mode
 
 class Tensor(_message.Message):
     __slots__ = ("name", "shape", "dtype", "data")

@@ -154,6 +154,8 @@ class Trainer:
         src = load_checkpoint(self.base_checkpoint)
         if src.spec.task != cfg.task:
             raise ValueError(f"checkpoint {base_checkpoint} is a {src.spec.task} policy, the config is for {cfg.task}")
+        if src.model.config.consistency:
+            raise ValueError(f"checkpoint {base_checkpoint} is a consistency student; RL fine-tunes a diffusion policy (BC or DPPO)")
         spec = src.spec
         adaptor = None
         if cfg.mode == "d3p":
