@@ -6,12 +6,14 @@ the served policy computes exactly what was trained.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
+from .falcon import FalconConfig, FalconStream
 from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig
 from .sampling import AdaptorStrides, ChainResult, FixedSteps, StrideRule, sample_chain
 from .schedule import NoiseSchedule
@@ -128,20 +130,23 @@ class PolicySpec:
 
 
 def parse_sampler(text: str) -> tuple[str, int]:
-    """'fixed:K' → ('fixed', K); 'cp:K' → ('cp', K); 'd3p' → ('d3p', 0). Raises ValueError naming
-    the bad part."""
+    """'fixed:K' → ('fixed', K); 'cp:K' → ('cp', K); 'd3p' → ('d3p', 0); 'falcon:EPS[:KAPPA]' →
+    ('falcon', 0) (its parameters: ``FalconConfig.parse``). Raises ValueError naming the bad part."""
     if text == "d3p":
         return "d3p", 0
     mode, _, steps = text.partition(":")
+    if mode == "falcon":
+        FalconConfig.parse(text)
+        return "falcon", 0
     if mode not in ("fixed", "cp") or not steps.isdigit():
-        raise ValueError(f"sampler must be 'fixed:K', 'cp:K' (K an integer) or 'd3p', got {text!r}")
+        raise ValueError(f"sampler must be 'fixed:K', 'cp:K' (K an integer), 'd3p' or 'falcon:EPS', got {text!r}")
     return mode, int(steps)
 
 
 def sampler_misfit(mode: str, has_adaptor: bool, consistency: bool) -> str:
     """Why a policy cannot run a sampler mode ("" if it can): 'd3p' needs an adaptor, 'cp' a
     consistency student, and a student runs only 'cp' (its network reads the level it jumps to)."""
-    if consistency and mode != "cp":
+    if consistency and mode != "cp":  # (falcon too: it streams a diffusion policy's chain)
         return f"this policy is a consistency student; sample it with 'cp:K', not {mode!r}"
     if mode == "cp" and not consistency:
         return "sampler 'cp' needs a consistency student (d3p-train distill); this policy is not one"
@@ -155,7 +160,7 @@ def check_sampler(text: str, manifest: dict) -> tuple[str, int]:
     of 1..N, or ``sampler_misfit``), with a ValueError that says why."""
     mode, steps = parse_sampler(text)
     num_levels = int(manifest.get("schedule", {}).get("num_levels", 10))
-    if mode != "d3p" and not 1 <= steps <= num_levels:
+    if mode in ("fixed", "cp") and not 1 <= steps <= num_levels:
         raise ValueError(f"sampler {text!r}: K must be in 1..{num_levels}")
     why = sampler_misfit(mode, bool(manifest.get("adaptor")), bool(manifest.get("network", {}).get("consistency")))
     if why:
@@ -191,6 +196,8 @@ class DiffusionPolicy(nn.Module):
         why = sampler_misfit(mode, self.adaptor is not None, self.model.config.consistency)
         if why:
             raise ValueError(why)
+        if mode == "falcon":
+            raise ValueError("sampler 'falcon' keeps a history of chains: sample it through DiffusionPolicy.stream")
         if mode == "d3p":
             assert self.adaptor is not None
             return AdaptorStrides(self.adaptor, deterministic=True, generator=generator)
@@ -216,3 +223,26 @@ class DiffusionPolicy(nn.Module):
         chain = sample_chain(self.model, self.schedule, on, rule, eta=0.0, generator=generator, min_nfe=min_nfe, max_nfe=max_nfe)
         actions = self.normalizer.unnormalize_action(chain.actions.clamp(-1, 1))
         return actions.cpu().numpy(), chain
+
+    def stream(self, sampler: str, generator: torch.Generator | None = None) -> Callable[[np.ndarray], tuple[np.ndarray, ChainResult]]:
+        """A sampler for one stream of observations (an episode, a control loop): ``f(obs (1,
+        obs_dim))`` → what ``sample`` returns. Every sampler but 'falcon' forgets each call; a
+        'falcon' stream keeps the buffer of its earlier chains (``d3p_policy.falcon``)."""
+        mode, _ = parse_sampler(sampler)
+        if mode != "falcon":
+            return lambda obs: self.sample(obs, sampler, generator=generator)
+        why = sampler_misfit(mode, self.adaptor is not None, self.model.config.consistency)
+        if why:
+            raise ValueError(why)
+        falcon = FalconStream(self.model, self.schedule, FalconConfig.parse(sampler), generator)
+
+        @torch.inference_mode()
+        def step(obs: np.ndarray) -> tuple[np.ndarray, ChainResult]:
+            o = torch.as_tensor(np.asarray(obs, dtype=np.float32)).to(self.device)
+            if o.dim() != 2 or o.shape != (1, self.spec.obs_dim):
+                raise ValueError(f"obs must have shape (1, {self.spec.obs_dim}), got {tuple(o.shape)}")
+            chain = falcon(self.normalizer.normalize_obs(o))
+            return self.normalizer.unnormalize_action(chain.actions.clamp(-1, 1)).cpu().numpy(), chain
+
+        step.falcon = falcon  # type: ignore[attr-defined]  # its state, for inspection
+        return step

@@ -62,11 +62,12 @@ class LocalPolicy:
 
         self.policy, self.sampler = policy, sampler
         self.generator = torch.Generator().manual_seed(seed)
+        self.stream = policy.stream(sampler, self.generator)  # one per episode: a falcon stream's history is the episode's
         self.inference_s = 0.0
 
     def __call__(self, obs: np.ndarray) -> Chunk:
         t0 = time.perf_counter()
-        actions, chain = self.policy.sample(obs[None], self.sampler, generator=self.generator)
+        actions, chain = self.stream(obs[None])
         self.inference_s += time.perf_counter() - t0
         return Chunk(actions[0, : self.policy.spec.act_steps], int(chain.nfe[0]), list(chain.levels[0]))
 
