@@ -57,7 +57,7 @@ class FalconConfig:
             values = [float(p) for p in params]
         except ValueError:
             raise ValueError(f"sampler {text!r}: EPS and KAPPA must be numbers") from None
-        return cls(*values)
+        return cls(values[0], values[1] if len(values) > 1 else 1.0)
 
     @property
     def name(self) -> str:
