@@ -1,18 +1,24 @@
 """Falcon streaming (d3p_policy.falcon): the sampler string, a threshold that admits nothing (the
 fixed 10-step chain plus the selection's evaluation), one that admits everything (the lowest level
-is reused, its chain continues from the buffered chunk), and the refusals."""
+is reused, its chain continues from the buffered chunk), the refusals; served on a stream, the
+same chunks as in process, and a stream's history bounded in time and by policy."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import make_policy
+from conftest import KEYS, ServerThread, make_policy, random_obs
 
-from d3p_policy import check_sampler, parse_sampler
+from d3p_client import InvalidInput, PolicyClient
+from d3p_policy import check_sampler, load_checkpoint, parse_sampler, save_checkpoint
 from d3p_policy.consistency import student_from_teacher
 from d3p_policy.falcon import FalconConfig, FalconStream
 from d3p_policy.sampling import denoise_once
+from d3p_server.falcon import FalconHistory
+from d3p_server.messages import ChunkResult
 
 
 def observations(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -81,3 +87,51 @@ def test_falcon_refusals() -> None:
         stream(np.zeros((2, 19), np.float32))
     with pytest.raises(ValueError, match="consistency student"):
         FalconStream(student_from_teacher(policy.model), policy.schedule, FalconConfig(0.1))
+
+
+def test_a_served_falcon_stream_equals_in_process(tmp_path: Path) -> None:
+    path = save_checkpoint(make_policy(adaptor=False, seed=3), tmp_path / "base")
+    policy = load_checkpoint(path)
+    server = ServerThread(policies=[f"base={path}"], max_batch_size=8)
+    try:
+        rng = np.random.default_rng(2)
+        obs = [random_obs(rng) for _ in range(4)]
+        options = {"mode": "falcon", "seed": 5, "falcon_epsilon": 1e9, "falcon_kappa": 0.001}
+        local = policy.stream("falcon:1e9:0.001", torch.Generator().manual_seed(5))
+        for url in (server.grpc_url, server.http_url):  # a unary call has no history to continue
+            with PolicyClient(url) as client, pytest.raises(InvalidInput, match="StreamAct"):
+                client.act(obs[0], **options)
+        with PolicyClient(server.grpc_url) as client, client.stream() as session:
+            served = [session.act(o, **options) for o in obs]
+        for n, (o, r) in enumerate(zip(obs[:3], served)):  # the fourth starts afresh from noise (see below)
+            want, chain = local(np.concatenate([o[k].ravel() for k in KEYS])[None])
+            np.testing.assert_allclose(r.actions, want[0], rtol=0, atol=1e-5, err_msg=f"chunk {n}")
+            assert r.nfe == int(chain.nfe[0]) and list(r.levels) == chain.levels[0] and r.mode == "falcon"
+        assert [r.nfe for r in served] == [10, 2, 2, 10] and list(served[1].levels) == [1, 0]
+        # a new stream has no history: its first chunk is the full chain again
+        with PolicyClient(server.grpc_url) as client, client.stream() as session:
+            assert session.act(obs[0], **options).nfe == 10
+            with pytest.raises(InvalidInput, match="NFE bounds"):
+                session.act(obs[0], **options, max_nfe=3)
+    finally:
+        server.stop()
+
+
+def test_a_stream_history_is_bounded_in_time_and_by_policy() -> None:
+    now = [0.0]
+    h = FalconHistory(history=2, ttl_s=1.0, clock=lambda: now[0])
+    assert h.prior("a", 0.1, 1.0).levels == [] and h.prior("a", 0.1, 1.0).reference == b""
+    chunk = np.zeros((4, 7), np.float32).tobytes()
+
+    def answer(levels: list[int]) -> ChunkResult:
+        return ChunkResult("r", "a", "falcon", np.zeros((4, 7), np.float32), len(levels), [10, *levels], 4, "", 0, 0, 0,
+                           trail_levels=levels, trail=chunk * len(levels))  # fmt: skip
+
+    for levels in ([9, 8, 0], [3, 2, 1, 0], [1, 0]):
+        h.record(answer(levels))
+    prior = h.prior("a", 0.1, 1.0)
+    assert prior.levels == [1, 3, 2, 1] and len(prior.candidates) == 4 * len(chunk) and prior.reference == chunk  # two chains, newest first
+    now[0] = 1.5  # older than the TTL: forgotten
+    assert h.prior("a", 0.1, 1.0).levels == []
+    h.record(answer([2, 1, 0]))
+    assert h.prior("b", 0.1, 1.0).levels == [] and h.prior("a", 0.1, 1.0).levels == []  # another policy's history is not used

@@ -122,7 +122,7 @@ def test_bad_inputs_are_named(server: ServerThread, transport: str, change, mess
 @pytest.mark.parametrize(
     ("params", "message"),
     [
-        ({"mode": "fast"}, r"options.mode: must be 'd3p' or 'fixed', got 'fast'"),
+        ({"mode": "fast"}, r"options.mode: must be 'd3p', 'fixed', 'cp' or 'falcon', got 'fast'"),
         ({"mode": "fixed", "steps": 11}, r"options.steps: must be in 1..10"),
         ({"steps": "3"}, r"parameters\['steps'\]: must be an integer, got str"),
         ({"speed": 1}, r"parameters\['speed'\]: unknown parameter"),

@@ -64,7 +64,7 @@ def test_metadata_and_chunks_equal_d3p_v1(ws_server: ServerThread) -> None:
     [
         ({"object": np.zeros(5, np.float32)}, "observation['object']: shape must be [10], got [5]"),
         ({"nope": np.zeros(2, np.float32)}, "observation['nope']: unknown key"),
-        ({"options": {"mode": "fast"}}, "options.mode: must be 'd3p' or 'fixed', got 'fast'"),
+        ({"options": {"mode": "fast"}}, "options.mode: must be 'd3p', 'fixed', 'cp' or 'falcon', got 'fast'"),
         ({"options": {"speed": 1}}, "options['speed']: unknown option"),
         ({"object": np.full(10, np.nan, np.float32)}, "observation['object']: contains NaN or Inf"),
     ],
@@ -127,3 +127,13 @@ def test_openpi_client_drives_a_robosuite_episode() -> None:
     finally:
         env.close()
         s.stop()
+
+
+def test_a_connection_is_a_falcon_stream(ws_server: ServerThread) -> None:
+    """Mode falcon continues the connection's earlier chains; a new connection starts afresh."""
+    rng = np.random.default_rng(4)
+    options = {"mode": "falcon", "seed": 2, "falcon_epsilon": 1e9, "falcon_kappa": 0.001}
+    client = _policy(ws_server)
+    nfe = [client.infer({**random_obs(rng), "options": options})["nfe"] for _ in range(3)]
+    assert nfe == [10, 2, 2]  # then the lowest buffered level: the selection and one step
+    assert _policy(ws_server).infer({**random_obs(rng), "options": options})["nfe"] == 10

@@ -152,10 +152,22 @@ def _tensor(name: str, a: np.ndarray, shape: list[int] | None) -> pb.Tensor:
     return pb.Tensor(name=name, shape=shape if shape is not None else a.shape, dtype=pb.DTYPE_FLOAT32, data=a.tobytes())
 
 
-def _options(policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int, seed: int | None, request_id: str) -> pb.ActOptions:
+def _options(
+    policy: str,
+    mode: str,
+    steps: int,
+    max_nfe: int,
+    min_nfe: int,
+    seed: int | None,
+    request_id: str,
+    falcon: tuple[float, float] = (0.0, 0.0),
+) -> pb.ActOptions:
     if mode not in _MODES:
-        raise InvalidInput(f"options.mode: must be 'd3p', 'fixed', 'cp' or '', got {mode!r}", "options.mode")
-    opts = pb.ActOptions(policy=policy, mode=_MODES[mode], steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, request_id=request_id)
+        raise InvalidInput(f"options.mode: must be 'd3p', 'fixed', 'cp', 'falcon' or '', got {mode!r}", "options.mode")
+    opts = pb.ActOptions(
+        policy=policy, mode=_MODES[mode], steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, request_id=request_id,
+        falcon_epsilon=falcon[0], falcon_kappa=falcon[1],
+    )  # fmt: skip
     if seed is not None:
         opts.seed = seed
     return opts
@@ -342,14 +354,14 @@ class _ClientCore:
 
     def _request(
         self, obs: dict[str, Any], info: PolicyInfo | None, policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int,
-        seed: int | None, request_id: str,
+        seed: int | None, request_id: str, falcon: tuple[float, float] = (0.0, 0.0),
     ) -> pb.ActRequest:  # fmt: skip
         enc = self._encoders.get(policy)
         if enc is None or enc.info is not info:
             enc = self._encoders[policy] = ObservationEncoder(info)
         rid = request_id or f"{self._id_prefix}-{next(self._ids)}"
         return pb.ActRequest(
-            observation=enc.tensors(obs, self.check_inputs), options=_options(policy, mode, steps, max_nfe, min_nfe, seed, rid)
+            observation=enc.tensors(obs, self.check_inputs), options=_options(policy, mode, steps, max_nfe, min_nfe, seed, rid, falcon)
         )
 
     def _backoff_s(self, attempt: int) -> float:
@@ -454,9 +466,9 @@ class PolicyClient(_ClientCore):
             return [info_from_pb(p) for p in resp.policies]
         return [info_from_json(p) for p in self._http_call("GET", "/v1/policies").json()["policies"]]
 
-    def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id) -> pb.ActRequest:
+    def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon=(0.0, 0.0)) -> pb.ActRequest:
         info = self.info(policy) if self.check_inputs else None
-        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon)
 
     def act(
         self,
@@ -470,9 +482,11 @@ class PolicyClient(_ClientCore):
         seed: int | None = None,
         request_id: str = "",
         timeout: float | None = None,
+        falcon_epsilon: float = 0.0,
+        falcon_kappa: float = 0.0,
     ) -> ActResult:
         """One action chunk for one observation."""
-        req = self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        req = self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
         t = self.timeout if timeout is None else timeout
         if self.kind == "grpc":
 
@@ -531,6 +545,8 @@ class StreamSession:
         seed: int | None = None,
         request_id: str = "",
         timeout: float | None = None,
+        falcon_epsilon: float = 0.0,
+        falcon_kappa: float = 0.0,
     ) -> ActResult:
         """The same options as ``PolicyClient.act`` (a misspelt one is a TypeError, not ignored)."""
         if self._closed:
@@ -539,9 +555,9 @@ class StreamSession:
         if self.client.kind != "grpc":
             return self.client.act(
                 obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
-                timeout=timeout,
+                timeout=timeout, falcon_epsilon=falcon_epsilon, falcon_kappa=falcon_kappa,
             )  # fmt: skip
-        req = self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        req = self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
         t0 = time.perf_counter()
         self._requests.put(req)
         try:
@@ -663,9 +679,9 @@ class AsyncPolicyClient(_ClientCore):
             return [info_from_pb(p) for p in resp.policies]
         return [info_from_json(p) for p in (await self._http_call("GET", "/v1/policies")).json()["policies"]]
 
-    async def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id) -> pb.ActRequest:
+    async def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon=(0.0, 0.0)) -> pb.ActRequest:
         info = await self.info(policy) if self.check_inputs else None
-        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon)
 
     async def act(
         self,
@@ -679,9 +695,11 @@ class AsyncPolicyClient(_ClientCore):
         seed: int | None = None,
         request_id: str = "",
         timeout: float | None = None,
+        falcon_epsilon: float = 0.0,
+        falcon_kappa: float = 0.0,
     ) -> ActResult:
         """One action chunk for one observation."""
-        req = await self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        req = await self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
         t = self.timeout if timeout is None else timeout
         if self.kind == "grpc":
 
@@ -729,6 +747,8 @@ class AsyncStreamSession:
         seed: int | None = None,
         request_id: str = "",
         timeout: float | None = None,
+        falcon_epsilon: float = 0.0,
+        falcon_kappa: float = 0.0,
     ) -> ActResult:
         """The same options as ``AsyncPolicyClient.act``."""
         if self._closed:
@@ -737,9 +757,9 @@ class AsyncStreamSession:
         if self._call is None:
             return await self.client.act(
                 obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
-                timeout=timeout,
+                timeout=timeout, falcon_epsilon=falcon_epsilon, falcon_kappa=falcon_kappa,
             )  # fmt: skip
-        req = await self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id)
+        req = await self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
         t0 = time.perf_counter()
         try:
             await self._call.write(req)

@@ -13,6 +13,7 @@ from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
 from .errors import InvalidArgument
+from .falcon import FalconHistory
 from .logutil import RateLimitedLog
 from .messages import ChunkResult, EngineRequest
 from .service import Options, PolicyService
@@ -31,6 +32,8 @@ def options_from_pb(o: pb.ActOptions) -> Options:
         min_nfe=o.min_nfe,
         seed=o.seed if o.HasField("seed") else None,
         request_id=o.request_id,
+        falcon_epsilon=o.falcon_epsilon,
+        falcon_kappa=o.falcon_kappa,
     )
 
 
@@ -54,7 +57,7 @@ def observation_from_pb(tensors, shapes: Mapping[str, Sequence[int]] | None = No
     return obs
 
 
-def request_from_pb(service: PolicyService, request: pb.ActRequest, opts: Options) -> EngineRequest:
+def request_from_pb(service: PolicyService, request: pb.ActRequest, opts: Options, history: FalconHistory | None = None) -> EngineRequest:
     """An ``ActRequest`` as the engine's request. Float32 tensors of exactly the spec's keys and
     shapes take the fast path (their bytes joined, values screened by the engine); anything else is
     decoded and checked in full here, which converts float64 and names what is wrong.
@@ -62,8 +65,8 @@ def request_from_pb(service: PolicyService, request: pb.ActRequest, opts: Option
     f = service.facts(opts.policy)
     flat = f.float32_observation(request.observation)
     if flat is None:
-        return service.validate(observation_from_pb(request.observation, f.obs_shapes), opts)
-    return service.request(f, flat, opts)
+        return service.validate(observation_from_pb(request.observation, f.obs_shapes), opts, history)
+    return service.request(f, flat, opts, history)
 
 
 def parse(message_type: type[Message], data: bytes, transport: str, metrics=None, limited: RateLimitedLog | None = None) -> Any:

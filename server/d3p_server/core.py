@@ -104,7 +104,13 @@ class EngineCore:
         if len(req.obs) != 4 * runner.obs_dim or req.mode not in MODES or not 1 <= req.steps <= runner.num_levels:
             return f"observation of {len(req.obs)} bytes, mode {req.mode!r}, steps {req.steps} do not fit {req.policy}"
         why = sampler_misfit(req.mode, runner.has_adaptor, runner.consistency)
-        return f"policy {req.policy}: {why}" if why else ""
+        if why:
+            return f"policy {req.policy}: {why}"
+        if (req.mode == "falcon") != (req.falcon is not None):
+            return f"mode {req.mode!r} with{'' if req.falcon else 'out'} a Falcon prior"
+        if req.falcon is not None:
+            return runner.falcon_misfit(req.falcon)
+        return ""
 
     def _row(self, key: str, req: EngineRequest, arrival: float, obs: np.ndarray) -> Row:
         return Row(
@@ -120,6 +126,7 @@ class EngineCore:
             obs=obs,
             seed=req.seed,
             request_id=req.request_id or key,
+            falcon=req.falcon,
         )
 
     def cancel(self, policy: str, key: str) -> None:
@@ -159,7 +166,7 @@ class EngineCore:
         ended = [(row, None) for row in plan.dropped]
         if plan.rows:
             ended += [(row, outcome.actions.get(row.key)) for row in self.scheduler.update(plan, outcome)]
-        answers = [self._answer(row, actions) for row, actions in ended]
+        answers = [self._answer(row, actions, outcome.trails.get(row.key)) for row, actions in ended]
         if not self.scheduler.has_work():
             self._last_step_start = None  # idle next: the gap until the next step is not a cycle
         if len(self._steps) >= FLUSH_EVERY:
@@ -177,7 +184,7 @@ class EngineCore:
         self._steps.clear()
         self._done.clear()
 
-    def _answer(self, row: Row, actions: np.ndarray | None) -> Answer:
+    def _answer(self, row: Row, actions: np.ndarray | None, trail: tuple[list[int], bytes] | None = None) -> Answer:
         self.metrics.child(self.metrics.inflight, row.policy).dec()
         rid = row.request_id
         if row.status is Status.DONE and actions is None:
@@ -212,6 +219,8 @@ class EngineCore:
             compute_ms=(end - first) * 1e3,
             total_ms=(end - row.arrival) * 1e3,
             nfe_cap=row.cap_applied,
+            trail_levels=trail[0] if trail else [],
+            trail=trail[1] if trail else b"",
         )
         self._done.append((row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3))
         return Answer(row, result=result)

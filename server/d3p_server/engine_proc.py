@@ -48,7 +48,7 @@ from .ipc import (
     to_engine,
 )
 from .logutil import RateLimitedLog
-from .messages import EngineRequest
+from .messages import EngineRequest, FalconPrior
 from .metrics import EngineMetrics
 from .runner import PolicyRunner
 
@@ -67,7 +67,7 @@ def _row_out(a: Answer) -> RowOut:
     return RowOut(
         a.row.key, "ok", "", r.policy, r.mode, r.request_id, actions=actions.tobytes(), shape=(int(actions.shape[0]), int(actions.shape[1])),
         nfe=r.nfe, levels=r.levels, act_steps=r.act_steps, checkpoint_digest=r.checkpoint_digest, queue_ms=r.queue_ms,
-        compute_ms=r.compute_ms, total_ms=r.total_ms, nfe_cap=r.nfe_cap,
+        compute_ms=r.compute_ms, total_ms=r.total_ms, nfe_cap=r.nfe_cap, trail_levels=r.trail_levels, trail=r.trail,
     )  # fmt: skip
 
 
@@ -128,7 +128,22 @@ class EngineProcess:
                 continue
             self.owner[r.key] = (conn, r.policy)
             arrivals.append(
-                (r.key, EngineRequest(r.policy, r.obs, r.mode, r.steps, r.min_nfe, r.max_nfe, r.seed, r.request_id, r.timeout_s), r.arrival)
+                (
+                    r.key,
+                    EngineRequest(
+                        r.policy,
+                        r.obs,
+                        r.mode,
+                        r.steps,
+                        r.min_nfe,
+                        r.max_nfe,
+                        r.seed,
+                        r.request_id,
+                        r.timeout_s,
+                        None if r.falcon is None else FalconPrior(**msgspec.structs.asdict(r.falcon)),
+                    ),
+                    r.arrival,
+                )  # fmt: skip
             )
         for key, error in self.core.admit(arrivals):
             del self.owner[key]

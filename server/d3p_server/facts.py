@@ -17,7 +17,7 @@ from d3p.v1 import policy_pb2 as pb
 from .errors import InvalidArgument
 
 FLOAT32 = pb.DTYPE_FLOAT32
-MODES = ("d3p", "fixed", "cp")  # the engine's sampler modes ("" on the wire = the policy's default)
+MODES = ("d3p", "fixed", "cp", "falcon")  # the engine's sampler modes ("" on the wire = the policy's default)
 
 
 class ObservationBound:
@@ -170,12 +170,14 @@ class PolicyFacts:
             return f"policy {self.name!r} is a consistency student; use mode 'cp'"
         if mode == "cp" and not self.consistency:
             return f"policy {self.name!r} is not a consistency student; use mode 'fixed' or 'd3p'"
+        # falcon streams any diffusion policy's chain (the consistency student was refused above)
         if mode == "d3p" and not self.has_adaptor:
             return f"policy {self.name!r} has no adaptor; use mode 'fixed'"
         return ""
 
     def default_steps(self, mode: str) -> int:
-        """K when a request leaves steps at 0: every level for 'fixed', one jump for 'cp'."""
+        """K when a request leaves steps at 0: every level for 'fixed' (and the one-level chain of
+        'falcon'), one jump for 'cp'."""
         return 1 if mode == "cp" else self.num_levels
 
     def info(self) -> dict:

@@ -17,6 +17,7 @@ from d3p.v1 import policy_pb2 as pb
 
 from .convert import info_to_pb, options_from_pb, parse, request_from_pb, response_to_pb
 from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
+from .falcon import FalconHistory
 from .logutil import RateLimitedLog
 from .service import PolicyService
 
@@ -42,16 +43,19 @@ class PolicyServicer:
             await abort(context, error)
             raise AssertionError("unreachable") from None  # context.abort raises
 
-    async def _answer(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
-        """One request's answer, counted; raises its ServerError (a bug is a counted Internal)."""
+    async def _answer(self, data: bytes, context: grpc.aio.ServicerContext, history: FalconHistory | None = None) -> pb.ActResponse:
+        """One request's answer, counted; raises its ServerError (a bug is a counted Internal).
+        ``history``: the stream's Falcon history (StreamAct only)."""
         with self.service.answering("grpc", "Act") as answer:
             if len(data) > self.max_request_bytes:
                 raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
             self.service.shed()
             request = parse(pb.ActRequest, data, "grpc", self.metrics, self.limited)
             answer.options = options_from_pb(request.options)
-            req = request_from_pb(self.service, request, answer.options)
+            req = request_from_pb(self.service, request, answer.options, history)
             result = await self.service.act(req, timeout_s=context.time_remaining())
+            if history is not None:
+                history.record(result)
             return response_to_pb(result)
 
     async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
@@ -59,10 +63,12 @@ class PolicyServicer:
 
     async def StreamAct(self, request_iterator, context):  # noqa: N802
         # Responses in request order: one in flight per stream, as a control loop runs. A message
-        # that fails is answered with ActResponse.error, and the stream goes on.
+        # that fails is answered with ActResponse.error, and the stream goes on. The stream's Falcon
+        # history lives here, so it ends with the stream.
+        history = FalconHistory()
         async for request in request_iterator:
             try:
-                yield await self._answer(request, context)
+                yield await self._answer(request, context, history)
             except ServerError as e:
                 yield pb.ActResponse(request_id=_request_id(request), error=error_to_pb(e))
 

@@ -43,8 +43,10 @@ log = logging.getLogger("d3p.http")
 
 class ActOptionsModel(BaseModel):
     policy: str = Field("", description="policy name; empty = the server's default")
-    mode: Literal["", "d3p", "fixed", "cp"] = Field(
-        "", description="'d3p' (adaptor), 'fixed' (K steps), 'cp' (K jumps of a consistency student) or '' (the policy's default)"
+    mode: Literal["", "d3p", "fixed", "cp", "falcon"] = Field(
+        "",
+        description="'d3p' (adaptor), 'fixed' (K steps), 'cp' (K jumps of a consistency student) or '' (the policy's default); "
+        "'falcon' needs a stream (gRPC StreamAct or the openpi websocket) and is refused here",
     )
     steps: int = Field(0, ge=0, description="K for mode 'fixed' or 'cp'; 0 = all levels ('fixed'), one jump ('cp')")
     max_nfe: int = Field(0, ge=0, description="upper bound on NFE; 0 = none")
@@ -76,7 +78,7 @@ class ActResponseModel(BaseModel):
     checkpoint_digest: str = Field(..., description="SHA-256 of the served weights")
     request_id: str
     act_steps: int = Field(..., description="Ta: rows of the chunk to execute")
-    mode: Literal["d3p", "fixed", "cp"]
+    mode: Literal["d3p", "fixed", "cp", "falcon"]
     nfe_cap: int = Field(0, ge=0, description="the NFE cap the latency objective applied to this chain (0 = none)")
 
 

@@ -45,6 +45,16 @@ SOCKET_BUFFER = 4 << 20  # bytes each way; also the largest message (a Done of 6
 
 
 # --- messages ----------------------------------------------------------------------------------
+class FalconIn(msgspec.Struct, array_like=True):
+    """``messages.FalconPrior`` on the wire."""
+
+    epsilon: float
+    kappa: float
+    reference: bytes
+    candidates: bytes
+    levels: list[int]
+
+
 class RowIn(msgspec.Struct, array_like=True):
     key: str
     policy: str
@@ -57,6 +67,7 @@ class RowIn(msgspec.Struct, array_like=True):
     arrival: float  # time.monotonic() at the frontend: one clock for every process on the host
     request_id: str
     obs: bytes  # (obs_dim,) float32 little-endian
+    falcon: FalconIn | None = None
 
 
 class Submit(msgspec.Struct, tag="submit", array_like=True):
@@ -103,6 +114,8 @@ class RowOut(msgspec.Struct, array_like=True):
     compute_ms: float = 0.0
     total_ms: float = 0.0
     nfe_cap: int = 0
+    trail_levels: list[int] = msgspec.field(default_factory=list)  # mode falcon: ChunkResult.trail
+    trail: bytes = b""
 
 
 class Done(msgspec.Struct, tag="done", array_like=True):
@@ -160,6 +173,8 @@ def result_of(out: RowOut) -> ChunkResult | ServerError:
         compute_ms=out.compute_ms,
         total_ms=out.total_ms,
         nfe_cap=out.nfe_cap,
+        trail_levels=out.trail_levels,
+        trail=out.trail,
     )
 
 
@@ -334,6 +349,7 @@ class EngineClient:
                 time.monotonic(),
                 req.request_id,
                 req.obs,
+                None if req.falcon is None else FalconIn(**vars(req.falcon)),
             )
         )
         self._schedule_flush()

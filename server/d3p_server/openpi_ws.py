@@ -12,7 +12,8 @@ Observation dicts map onto a policy's keys: a key is the policy's own (``object`
 openpi's ``observation/`` prefix (``observation/object``); ``observation/state`` (or ``state``) may
 instead give the whole flat observation, the keys concatenated in the policy's order. ``prompt``
 is accepted and ignored (these policies take no language). ``options`` may hold the D3P options of
-``d3p.v1`` (policy, mode, steps, max_nfe, min_nfe, seed, request_id, timeout_ms). The answer holds
+``d3p.v1`` (policy, mode, steps, max_nfe, min_nfe, seed, request_id, timeout_ms, falcon_epsilon,
+falcon_kappa; mode falcon continues the connection's earlier chains). The answer holds
 ``actions`` (float32 [Tp, Da], the only array, so openpi's ``ActionChunkBroker`` can slice the
 answer by step), ``act_steps``, ``nfe``, ``levels`` (a list), ``policy``, ``mode``,
 ``policy_timing`` (queue_ms, compute_ms, total_ms) and, as openpi's server does, ``server_timing``
@@ -43,12 +44,13 @@ from d3p.v1.codec import MAX_DIM, MAX_RANK, clip
 
 from .auth import matches_token
 from .errors import InvalidArgument, ServerError, public_message
+from .falcon import FalconHistory
 from .service import Options, PolicyService
 
 log = logging.getLogger("d3p.openpi")
 TRANSPORT = "openpi"  # the transport label of d3p_requests_total
 ARRAY_DTYPES = {"<f4", "<f8", "<f2", "<i4", "<i8", "|u1", "|b1"}  # accepted in messages; observations must be floats
-OPTION_KEYS = {"policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id", "timeout_ms"}
+OPTION_KEYS = {"policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id", "timeout_ms", "falcon_epsilon", "falcon_kappa"}
 
 
 def pack_array(obj: Any) -> Any:
@@ -105,6 +107,10 @@ def _options(raw: Any) -> tuple[Options, float | None]:
         v = raw.get(key)
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
             raise InvalidArgument(f"options.{key}", f"must be a non-negative integer, got {clip(repr(v))}")
+    for key in ("falcon_epsilon", "falcon_kappa"):
+        v = raw.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0):
+            raise InvalidArgument(f"options.{key}", f"must be a non-negative number, got {clip(repr(v))}")
     timeout_ms = raw.get("timeout_ms")
     if timeout_ms is not None and (isinstance(timeout_ms, bool) or not isinstance(timeout_ms, int | float) or not timeout_ms > 0):
         raise InvalidArgument("options.timeout_ms", f"must be a positive number of milliseconds, got {clip(repr(timeout_ms))}")
@@ -116,6 +122,8 @@ def _options(raw: Any) -> tuple[Options, float | None]:
         min_nfe=raw.get("min_nfe") or 0,
         seed=raw.get("seed"),
         request_id=raw.get("request_id", ""),
+        falcon_epsilon=float(raw.get("falcon_epsilon") or 0.0),
+        falcon_kappa=float(raw.get("falcon_kappa") or 0.0),
     )
     return opts, (float(timeout_ms) / 1000 if timeout_ms is not None else None)
 
@@ -199,6 +207,7 @@ class OpenPIEndpoint:
     async def _handle(self, ws: ServerConnection) -> None:
         await ws.send(packb(self.metadata))
         prev_total_ms: float | None = None
+        history = FalconHistory()  # the connection is the stream: mode falcon continues its chains
         while True:
             try:
                 data = await ws.recv()
@@ -206,7 +215,7 @@ class OpenPIEndpoint:
                 return
             start = time.monotonic()
             try:
-                answer = await self._answer(data)
+                answer = await self._answer(data, history)
             except ServerError as e:
                 await self._send_or_stop(ws, public_message(e))
                 continue
@@ -225,7 +234,7 @@ class OpenPIEndpoint:
         except ConnectionClosed:
             return False
 
-    async def _answer(self, data: bytes | str) -> dict[str, Any]:
+    async def _answer(self, data: bytes | str, history: FalconHistory | None = None) -> dict[str, Any]:
         with self.service.answering(TRANSPORT, "openpi infer") as answer:
             self.service.shed()
             if isinstance(data, str):
@@ -238,8 +247,10 @@ class OpenPIEndpoint:
                 self.metrics.undecodable.labels(transport=TRANSPORT).inc()
                 raise InvalidArgument("message", f"not a msgpack observation: {clip(str(e), 100)}") from None
             obs, answer.options, timeout_s = observation(self.service, message)
-            req = self.service.validate(obs, answer.options)
+            req = self.service.validate(obs, answer.options, history)
             result = await self.service.act(req, timeout_s=timeout_s if timeout_s is not None else self.default_timeout_s)
+            if history is not None:
+                history.record(result)
             return {
                 "actions": np.ascontiguousarray(result.actions, dtype=np.float32),
                 "act_steps": result.act_steps,

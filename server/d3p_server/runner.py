@@ -7,6 +7,7 @@ given seed therefore equals ``DiffusionPolicy.sample`` in-process.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,7 @@ class _Batch:
     groups: list[tuple[Any, torch.Tensor | None]]  # (stride rule, row index or None = all rows)
     min_nfe: torch.Tensor | None  # (B,) int64; None when no row has an NFE bound
     max_nfe: torch.Tensor | None
+    falcon: list[int]  # positions of the rows in mode falcon, whose chunks are kept as they pass
 
 
 def _capped(max_nfe: int, cap: int) -> int:
@@ -76,6 +78,7 @@ class PolicyRunner:
         # batch (the common case), its own RowState while it is out of it.
         self._states: dict[str, RowState | None] = {}
         self._noise = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little") >> 1)  # unseeded rows
+        self._trails: dict[str, list[tuple[int, torch.Tensor]]] = {}  # falcon rows: the chunks they passed
 
     # --- facts ------------------------------------------------------------------------------------
     @property
@@ -89,6 +92,58 @@ class PolicyRunner:
     @property
     def act_steps(self) -> int:
         return self.policy.spec.act_steps
+
+    def falcon_misfit(self, prior: Any) -> str:
+        """What makes a ``messages.FalconPrior`` unfit for this policy ("" if nothing)."""
+        chunk = 4 * self.policy.spec.horizon_steps * self.policy.spec.action_dim
+        if not (math.isfinite(prior.epsilon) and prior.epsilon >= 0 and math.isfinite(prior.kappa) and prior.kappa > 0):
+            return f"falcon epsilon {prior.epsilon} must be >= 0 and kappa {prior.kappa} > 0"
+        if len(prior.reference) not in (0, chunk) or len(prior.candidates) != chunk * len(prior.levels):
+            return f"falcon prior of {len(prior.reference)} + {len(prior.candidates)} bytes for {len(prior.levels)} chunks of {chunk}"
+        if (not prior.reference and prior.levels) or any(not 1 <= lv < self.num_levels for lv in prior.levels):
+            return f"falcon candidates at levels {prior.levels[:10]} (they must lie in 1..{self.num_levels - 1}, with a reference)"
+        return ""
+
+    def _falcon_select(self, rows: list, obs: torch.Tensor, x: torch.Tensor) -> dict[str, int]:
+        """Falcon's selection for new rows whose stream has history, one forward over all their
+        candidates: each candidate's Tweedie estimate against its stream's reference, the ones within
+        epsilon drawn with probability ∝ exp(−level / kappa). A chosen chunk replaces the row's noise
+        in ``x``; returns each such row's start level (the top level when none qualified)."""
+        spec = self.policy.spec
+        shape = (spec.horizon_steps, spec.action_dim)
+        picks = [(i, r) for i, r in enumerate(rows) if r.falcon is not None and r.falcon.levels]
+        if not picks:
+            return {}
+        cands = [torch.frombuffer(bytearray(r.falcon.candidates), dtype=torch.float32).reshape(-1, *shape) for _, r in picks]
+        sizes = [c.shape[0] for c in cands]
+        xc = torch.cat(cands).to(self.device)
+        lv = torch.tensor([lv for _, r in picks for lv in r.falcon.levels], dtype=torch.int64, device=self.device)
+        oc = torch.cat([obs[i].expand(n, -1) for (i, _), n in zip(picks, sizes)])
+        level_t, level_ab = self._tables
+        eps = self.policy.model(xc, level_t[lv], oc)
+        ab = level_ab[lv].reshape(-1, 1, 1)
+        x0 = ((xc - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+        refs = torch.cat(
+            [
+                torch.frombuffer(bytearray(r.falcon.reference), dtype=torch.float32).reshape(1, *shape).expand(n, *shape)
+                for (_, r), n in zip(picks, sizes)
+            ]
+        ).to(self.device)
+        dist = (x0 - refs).pow(2).flatten(1).mean(dim=1).sqrt().cpu()
+        starts: dict[str, int] = {}
+        at = 0
+        for (i, r), n in zip(picks, sizes):
+            d, levels = dist[at : at + n], lv[at : at + n].cpu()
+            ok = torch.nonzero(d <= r.falcon.epsilon).squeeze(-1)
+            starts[r.key] = self.num_levels
+            if ok.numel():
+                gen = torch.Generator().manual_seed(int(r.seed)) if r.seed is not None else self._noise
+                weights = torch.softmax(-levels[ok].double() / r.falcon.kappa, dim=0)
+                pick = int(ok[int(torch.multinomial(weights, 1, generator=gen))])
+                x[i] = xc[at + pick]
+                starts[r.key] = int(levels[pick])
+            at += n
+        return starts
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
@@ -115,6 +170,7 @@ class PolicyRunner:
         """Drop the state of rows that will not step again (dropped, failed)."""
         for k in keys:
             self._states.pop(k, None)
+            self._trails.pop(k, None)
 
     # --- one step ---------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -124,15 +180,17 @@ class PolicyRunner:
         rows = plan.rows
         try:
             fresh = None
+            starts: dict[str, int] = {}
             if plan.new:  # their tensors, batched, join this step's batch directly
                 fresh = ([r.key for r in plan.new], *self.init_states(plan.new))
+                starts = self._falcon_select(plan.new, fresh[1], fresh[2])
                 for r in plan.new:
                     self._states[r.key] = None
             keys = tuple(r.key for r in rows)
             batch = self._batch
             if batch is None or batch.keys != keys:
                 batch = self._batch = self._assemble(rows, fresh)
-            level = torch.tensor([r.level for r in rows], dtype=torch.int64, device=self.device)
+            level = torch.tensor([starts.get(r.key, r.level) for r in rows], dtype=torch.int64, device=self.device)
             nxt = self._propose(batch, level)
             min_nfe, max_nfe = batch.min_nfe, batch.max_nfe
             if any(r.nfe_cap for r in rows):  # the latency objective's cap, which changes step to step
@@ -143,6 +201,7 @@ class PolicyRunner:
                 nxt = bound_next_level(level, nxt, nfe, min_nfe, max_nfe)
             batch.x = denoise_once(self.policy.model, self._tables, batch.obs, batch.x, level, nxt, eta=0.0)
             next_levels = nxt.tolist()
+            trails = self._keep_trails(rows, batch, next_levels) if batch.falcon else {}
             done = [i for i, j in enumerate(next_levels) if j == 0]
             finished: dict[str, np.ndarray] = {}
             if done:  # finished rows leave with their chunks, unnormalised together
@@ -151,11 +210,24 @@ class PolicyRunner:
                 for n, i in enumerate(done):
                     finished[rows[i].key] = actions[n]
                     self._states.pop(rows[i].key, None)
-            return StepOutcome(next_levels=next_levels, actions=finished)
+            return StepOutcome(next_levels=next_levels, actions=finished, starts=starts, trails=trails)
         except Exception as e:  # a bad batch fails its rows, never the engine
             self._batch = None
             self.forget(r.key for r in rows)
             return StepOutcome(next_levels=[], error=f"{type(e).__name__}: {e}")
+
+    def _keep_trails(self, rows: list, batch: _Batch, next_levels: list[int]) -> dict[str, tuple[list[int], bytes]]:
+        """Keep the chunk each falcon row just reached; a row that reached level 0 leaves with its
+        trail, the chunks it passed and its clean chunk, normalised float32 bytes."""
+        out: dict[str, tuple[list[int], bytes]] = {}
+        for i in batch.falcon:
+            key, j = rows[i].key, next_levels[i]
+            trail = self._trails.setdefault(key, [])
+            trail.append((j, batch.x[i].clamp(-1, 1) if j == 0 else batch.x[i].clone()))
+            if j == 0:
+                del self._trails[key]
+                out[key] = ([lv for lv, _ in trail], torch.stack([c for _, c in trail]).cpu().numpy().astype("<f4").tobytes())
+        return out
 
     def _propose(self, batch: _Batch, level: torch.Tensor) -> torch.Tensor:
         """Each row's next level from its stride rule (the adaptor, or the fixed-K grid)."""
@@ -217,7 +289,7 @@ class PolicyRunner:
                 if self._adaptor is None:
                     raise RuntimeError(f"policy {self.name} has no adaptor")
                 rule = self._adaptor
-            else:  # 'fixed', or 'cp': a consistency student's jumps along the same grid
+            else:  # 'fixed'; 'cp', a consistency student's jumps along the same grid; 'falcon' (steps N: one level a step)
                 rule = self._fixed[r.steps]
             modes.setdefault(rule, []).append(i)
         groups: list[tuple[Any, torch.Tensor | None]] = [
@@ -231,6 +303,7 @@ class PolicyRunner:
             groups=groups,
             min_nfe=torch.tensor([r.min_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
             max_nfe=torch.tensor([r.max_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
+            falcon=[i for i, r in enumerate(rows) if r.mode == "falcon"],
         )
 
     def warmup(self, batch_sizes: tuple[int, ...] = (1, 8, 64)) -> None:

@@ -57,6 +57,7 @@ class Row:
     request_id: str = ""  # the client's id, echoed in the answer
     nfe_cap: int = 0  # the latency objective's cap on this d3p row's NFE now (0 = none)
     cap_applied: int = 0  # the lowest cap applied over the chain, echoed in the answer (0 = none)
+    falcon: Any = None  # mode falcon: the stream's messages.FalconPrior, read by the runner on the first step
 
     def __post_init__(self) -> None:
         if self.level < 0:
@@ -83,6 +84,10 @@ class StepOutcome:
     next_levels: list[int]
     error: str | None = None  # a failed forward fails the planned rows, not the engine
     actions: dict[str, Any] = field(default_factory=dict)  # key -> (Tp, Da) chunk in environment units
+    # Falcon rows on their first step: the level the runner's selection started them at (the top
+    # level when no buffered chunk qualified); the selection's evaluation counts in their NFE
+    starts: dict[str, int] = field(default_factory=dict)
+    trails: dict[str, Any] = field(default_factory=dict)  # finished Falcon rows: (levels, chunks bytes)
 
 
 class QueueFull(Exception):
@@ -267,6 +272,12 @@ class Scheduler:
         if len(outcome.next_levels) != len(plan.rows):
             raise ValueError("runner returned a different number of rows than planned")
         for r, j in zip(plan.rows, outcome.next_levels):
+            start = outcome.starts.get(r.key)
+            if start is not None:
+                if not 0 < start <= r.level:
+                    raise ValueError(f"row {r.key}: start level {start} is not in 1..{r.level}")
+                r.nfe += 1  # the selection's evaluation
+                r.level, r.levels = start, [start]
             if not 0 <= j < r.level:
                 raise ValueError(f"row {r.key}: next level {j} does not descend from {r.level}")
             r.level = j

@@ -20,6 +20,7 @@ from d3p.v1.codec import clip
 
 from .errors import DeadlineExceeded, Internal, InvalidArgument, NotFound, Overloaded, ServerError, Unavailable, outcome_of
 from .facts import MODES, PolicyFacts
+from .falcon import FalconHistory
 from .messages import ChunkResult, EngineRequest
 from .scheduler import QueueFull
 
@@ -43,12 +44,14 @@ class EngineLike(Protocol):
 @dataclass
 class Options:
     policy: str = ""
-    mode: str = ""  # "", "d3p", "fixed", "cp"
+    mode: str = ""  # "", "d3p", "fixed", "cp", "falcon"
     steps: int = 0
     max_nfe: int = 0
     min_nfe: int = 0
     seed: int | None = None
     request_id: str = ""
+    falcon_epsilon: float = 0.0  # mode falcon: the selection threshold (RMS, normalised action units)
+    falcon_kappa: float = 0.0  # mode falcon: the selection temperature; 0 = 1
 
 
 @dataclass
@@ -101,18 +104,32 @@ class PolicyService:
         return [self.info(n) for n in sorted(self.policies)]
 
     # --- validation -------------------------------------------------------------------------------
-    def request(self, f: PolicyFacts, obs: bytes, opts: Options) -> EngineRequest:
+    def request(self, f: PolicyFacts, obs: bytes, opts: Options, history: FalconHistory | None = None) -> EngineRequest:
         """The engine's request for policy ``f`` from a flat float32 observation and the options;
-        raises InvalidArgument for an option out of range. Values are the engine's to screen."""
+        raises InvalidArgument for an option out of range. Values are the engine's to screen.
+        ``history``: the stream's Falcon history, which only a stream has (mode falcon needs it)."""
         n = f.num_levels
         mode = opts.mode or f.default_mode
         if mode not in MODES:
-            raise InvalidArgument("options.mode", f"must be 'd3p', 'fixed' or 'cp', got {clip(mode)!r}")
+            raise InvalidArgument("options.mode", f"must be 'd3p', 'fixed', 'cp' or 'falcon', got {clip(mode)!r}")
         if why := f.mode_misfit(mode):
             raise InvalidArgument("options.mode", why)
         steps = opts.steps or f.default_steps(mode)
-        if mode != "d3p" and not 1 <= steps <= n:
+        if mode in ("fixed", "cp") and not 1 <= steps <= n:
             raise InvalidArgument("options.steps", f"must be in 1..{n} for mode {mode!r}, got {steps}")
+        prior = None
+        if mode == "falcon":
+            if history is None:
+                raise InvalidArgument(
+                    "options.mode", "mode 'falcon' continues from the stream's earlier chains: use StreamAct or the openpi websocket"
+                )
+            if opts.max_nfe or opts.min_nfe:
+                raise InvalidArgument("options.max_nfe" if opts.max_nfe else "options.min_nfe", "NFE bounds do not apply to mode 'falcon'")
+            if not (math.isfinite(opts.falcon_epsilon) and opts.falcon_epsilon >= 0):
+                raise InvalidArgument("options.falcon_epsilon", f"must be a number >= 0, got {opts.falcon_epsilon}")
+            if not (math.isfinite(opts.falcon_kappa) and opts.falcon_kappa >= 0):
+                raise InvalidArgument("options.falcon_kappa", f"must be a number > 0 (0 = 1), got {opts.falcon_kappa}")
+            prior = history.prior(f.name, opts.falcon_epsilon, opts.falcon_kappa or 1.0)
         for name, v in (("options.max_nfe", opts.max_nfe), ("options.min_nfe", opts.min_nfe)):
             if not 0 <= v <= n:
                 raise InvalidArgument(name, f"must be in 0..{n} (0 = no bound), got {v}")
@@ -126,18 +143,19 @@ class PolicyService:
             policy=f.name,
             obs=obs,
             mode=mode,
-            steps=steps if mode != "d3p" else n,
+            steps=steps if mode in ("fixed", "cp") else n,
             min_nfe=opts.min_nfe,
             max_nfe=opts.max_nfe,
             seed=opts.seed,
             request_id=opts.request_id,
+            falcon=prior,
         )
 
-    def validate(self, obs: dict[str, np.ndarray], opts: Options) -> EngineRequest:
+    def validate(self, obs: dict[str, np.ndarray], opts: Options, history: FalconHistory | None = None) -> EngineRequest:
         """Check decoded arrays (any float dtype, from JSON or a float64 tensor) against their policy,
         values included, and convert them to the engine's float32; raises InvalidArgument."""
         f = self.facts(opts.policy)
-        req = self.request(f, b"", opts)  # the options first, as on the fast path
+        req = self.request(f, b"", opts, history)  # the options first, as on the fast path
         if len(obs) != len(f.obs_keys) or any(k not in f.obs_slices for k in obs):
             unknown = sorted(k for k in obs if k not in f.obs_slices)
             if unknown:

@@ -17,7 +17,13 @@ _TO_NP = {pb.DTYPE_FLOAT32: np.dtype("<f4"), pb.DTYPE_FLOAT64: np.dtype("<f8")}
 _TO_PB = {np.dtype("float32"): pb.DTYPE_FLOAT32, np.dtype("float64"): pb.DTYPE_FLOAT64}
 DTYPE_NAMES = {pb.DTYPE_FLOAT32: "float32", pb.DTYPE_FLOAT64: "float64"}
 DTYPES = {name: enum for enum, name in DTYPE_NAMES.items()}
-MODES = {"": pb.MODE_UNSPECIFIED, "d3p": pb.MODE_D3P, "fixed": pb.MODE_FIXED, "cp": pb.MODE_CP}  # the mode names of every API
+MODES = {
+    "": pb.MODE_UNSPECIFIED,
+    "d3p": pb.MODE_D3P,
+    "fixed": pb.MODE_FIXED,
+    "cp": pb.MODE_CP,
+    "falcon": pb.MODE_FALCON,
+}  # the mode names of every API
 MODE_NAMES = {enum: name for name, enum in MODES.items()}
 
 MAX_RANK = 8  # no observation or action of a policy has more dimensions; numpy's own limit is 64

@@ -19,6 +19,7 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MODE_D3P: _ClassVar[Mode]
     MODE_FIXED: _ClassVar[Mode]
     MODE_CP: _ClassVar[Mode]
+    MODE_FALCON: _ClassVar[Mode]
 DTYPE_UNSPECIFIED: DType
 DTYPE_FLOAT32: DType
 DTYPE_FLOAT64: DType
@@ -26,6 +27,7 @@ MODE_UNSPECIFIED: Mode
 MODE_D3P: Mode
 MODE_FIXED: Mode
 MODE_CP: Mode
+MODE_FALCON: Mode
 
 class Tensor(_message.Message):
     __slots__ = ("name", "shape", "dtype", "data")
@@ -40,7 +42,7 @@ class Tensor(_message.Message):
     def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class ActOptions(_message.Message):
-    __slots__ = ("policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id")
+    __slots__ = ("policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id", "falcon_epsilon", "falcon_kappa")
     POLICY_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -48,6 +50,8 @@ class ActOptions(_message.Message):
     MIN_NFE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    FALCON_EPSILON_FIELD_NUMBER: _ClassVar[int]
+    FALCON_KAPPA_FIELD_NUMBER: _ClassVar[int]
     policy: str
     mode: Mode
     steps: int
@@ -55,7 +59,9 @@ class ActOptions(_message.Message):
     min_nfe: int
     seed: int
     request_id: str
-    def __init__(self, policy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., steps: _Optional[int] = ..., max_nfe: _Optional[int] = ..., min_nfe: _Optional[int] = ..., seed: _Optional[int] = ..., request_id: _Optional[str] = ...) -> None: ...
+    falcon_epsilon: float
+    falcon_kappa: float
+    def __init__(self, policy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., steps: _Optional[int] = ..., max_nfe: _Optional[int] = ..., min_nfe: _Optional[int] = ..., seed: _Optional[int] = ..., request_id: _Optional[str] = ..., falcon_epsilon: _Optional[float] = ..., falcon_kappa: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("observation", "options")
