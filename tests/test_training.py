@@ -455,3 +455,44 @@ def test_the_nfe_trace_labels_every_chunk(tiny_checkpoint: Path) -> None:
     assert all(c["phase"] in PHASES and 1 <= c["nfe"] <= 10 and c["levels"][0] == 10 and c["levels"][-1] == 0 for c in tr["chunks"])
     assert tr["success"] == (tr["first_success_step"] is not None) and set(tr["nfe_by_phase"]) <= set(PHASES)
     assert tr["nfe_mean"] == pytest.approx(np.mean([c["nfe"] for c in tr["chunks"]]))
+
+
+def test_rank_correlation_hand_values() -> None:
+    from d3p_training.criticality import rank_correlation
+
+    assert rank_correlation(np.array([1, 2, 3, 4]), np.array([10, 20, 30, 40])) == pytest.approx(1.0)
+    assert rank_correlation(np.array([1, 2, 3, 4]), np.array([4, 3, 2, 1])) == pytest.approx(-1.0)
+    assert rank_correlation(np.array([1, 2, 3, 4]), np.array([1, 5, 2, 3])) == pytest.approx(0.4)  # ranks 0,3,1,2
+    assert rank_correlation(np.array([1, 1, 2, 2]), np.array([1, 2, 3, 4])) == pytest.approx(
+        np.corrcoef([0.5, 0.5, 2.5, 2.5], [0, 1, 2, 3])[0, 1]
+    )
+    assert math.isnan(rank_correlation(np.ones(3), np.arange(3)))
+
+
+def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, tiny_checkpoint: Path) -> None:
+    from d3p_training.criticality import CriticalityConfig, perturbed_episode, run
+
+    out = tmp_path / "crit"
+    cfg = CriticalityConfig(
+        expert=tiny_checkpoint, out=out, episodes=12, sampler="fixed:2", workers=1, epochs=5, d3p=tiny_checkpoint,
+        trace_seeds=[100_000], horizon=24,
+    )  # fmt: skip
+    summary = run(cfg)
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in rows) == list(range(300_000, 300_012))
+    for r in rows:
+        assert 0 <= r["t"] < 24 and len(r["obs"]) == 19 and len(r["action"]) == 7
+        assert 0 <= r["return"] <= sum(0.99**k for k in range(24 - r["t"])) + 1e-9  # reward ≤ 1 a step, from t on
+    assert summary["episodes"] == 12 and summary["predictor"]["val_samples"] == 1
+    assert (out / "predictor.safetensors").stat().st_size > 1000 and (out / "criticality.png").stat().st_size > 1000
+    d3p = summary["d3p"]
+    assert d3p["chunks"] == 6 and sum(p["chunks"] for p in d3p["by_phase"].values()) == 6  # 24 steps / Ta = 4
+    # the same seed is the same episode (perturbation step, noise and chains from the seed)
+    env = TaskEnv("lift")
+    again = perturbed_episode(load_checkpoint(tiny_checkpoint), env, "fixed:2", rows[0]["seed"], 0.1, 0.99, horizon=24)
+    env.close()
+    assert again["t"] == rows[0]["t"] and again["return"] == rows[0]["return"] and again["action"] == rows[0]["action"]
+    # a rerun finds every episode done and collects none
+    before = (out / "episodes.jsonl").read_text()
+    run(cfg)
+    assert (out / "episodes.jsonl").read_text() == before

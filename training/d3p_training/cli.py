@@ -136,6 +136,25 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
 
 
+def _add_criticality(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "criticality",
+        help="the paper's empirical study: perturbed-return Monte Carlo, a return predictor, and D3P's NFE beside it (resumable)",
+        description="Runs the expert with one Gaussian-perturbed action per episode, fits D_phi(o, a) to the return after the "
+        "perturbation, and (with --d3p) plots D_phi and the D3P policy's NFE along the same episodes. Rerun to resume.",
+    )
+    p.add_argument("--expert", type=Path, required=True, help="the expert policy (a diffusion policy with > 90%% success)")
+    p.add_argument("--out", type=Path, required=True, help="results directory (episodes.jsonl, predictor, summary.json, figure)")
+    p.add_argument("--d3p", type=Path, default=None, help="a D3P checkpoint of the same task: plot its NFE beside D_phi")
+    p.add_argument("--episodes", type=int, default=1000, help="Monte-Carlo episodes, one perturbed action each (default 1000)")
+    p.add_argument("--sampler", default="fixed:10", help="the expert's sampler (default fixed:10)")
+    p.add_argument("--noise-std", type=float, default=0.1, help="std of the action perturbation (default 0.1, the paper's)")
+    p.add_argument("--gamma", type=float, default=0.99, help="discount of the perturbed return (default 0.99, the paper's)")
+    p.add_argument("--epochs", type=int, default=300, help="epochs of the predictor's fit (default 300)")
+    p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
+    p.add_argument("--seed", type=int, default=300_000, help="seed of the first episode (default 300000)")
+
+
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="roll a checkpoint out in parallel environments")
     p.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory")
@@ -316,6 +335,7 @@ def _run(argv: list[str]) -> int:
     _add_attach_adaptor(sub)
     _add_bc(sub)
     _add_distill(sub)
+    _add_criticality(sub)
     _add_evaluate(sub)
     _add_rl(sub)
     _add_trace(sub)
@@ -444,6 +464,26 @@ def _run(argv: list[str]) -> int:
         except ValueError as e:
             raise UsageError(str(e)) from None
         print(json.dumps(distill(dcfg), indent=2))
+    elif args.command == "criticality":
+        from .criticality import CriticalityConfig, run
+
+        check_evaluate_args(args.expert, [args.sampler])
+        if args.d3p is not None:
+            check_evaluate_args(args.d3p, ["d3p"])
+        try:
+            ccfg = CriticalityConfig(
+                expert=args.expert, out=args.out, episodes=args.episodes, sampler=args.sampler, noise_std=args.noise_std,
+                gamma=args.gamma, workers=args.workers, seed=args.seed, epochs=args.epochs, d3p=args.d3p, command=command,
+            )  # fmt: skip
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        s = run(ccfg)
+        print(
+            json.dumps({k: s[k] for k in ("task", "episodes", "expert_success_rate", "predictor", "perturbed_return_by_phase")}, indent=2)
+        )
+        if "d3p" in s:
+            print(json.dumps(s["d3p"], indent=2))
+        print(f"wrote {args.out / 'summary.json'}")
     elif args.command == "evaluate":
         from .evaluate import EvalConfig, OutputFolderError, evaluate
 
