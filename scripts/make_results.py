@@ -161,6 +161,29 @@ def _seeds(base: Path, prefix: str) -> list[int]:
     )
 
 
+def _baseline_cells(base: Path, pre: str, seeds: list[int]) -> list[tuple[str, str, dict[int, dict]]]:
+    """The paper's other baselines for a protocol base, derived from that seed's DPPO policy:
+    consistency students (``cp-{pre}sSEED``, samplers cp:K) and Falcon (``falcon-{pre}sSEED``,
+    samplers falcon:EPS). (row label, sampler, {seed: its cell}) in table order."""
+    out: list[tuple[str, str, dict[int, dict]]] = []
+    for kind in ("cp", "falcon"):
+        per_seed = {sd: _cells(_load(base / f"{kind}-{pre}s{sd}" / "summary.json")) for sd in seeds}
+        samplers = {s for cells in per_seed.values() for s in cells}
+
+        def order(s: str) -> float:
+            return float(s.split(":")[1])
+
+        for s in sorted(samplers, key=order, reverse=kind == "falcon"):
+            n = s.split(":")[1]
+            label = (
+                f"CP, {n} step{'s' if n != '1' else ''}"
+                if kind == "cp"
+                else f"Falcon ε = {n}" + (f", κ = {s.split(':')[2]}" if s.count(":") > 1 else "")
+            )
+            out.append((label, s, {sd: per_seed[sd][s] for sd in seeds if s in per_seed[sd]}))
+    return out
+
+
 def _protocol_bases(base: Path) -> list[str]:
     """The BC bases a task's protocol ran on, newest first: "" (the task's first base, untagged runs)
     and every tag with a ``protocol-bc-TAG`` folder (runs ``d3p-TAG-sSEED``, ``dppo-TAG-sSEED``)."""
@@ -236,6 +259,9 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
     for label, _, cells in runs_d3p:
         have = [sd for sd in cells if cells[sd]]
         out += _protocol_row(label, [cells[sd] for sd in have], [dppo[sd].get("fixed:10") for sd in have])
+    baselines = _baseline_cells(base, pre, seeds)
+    for label, _, cells in baselines:
+        out += _protocol_row(label, list(cells.values()), [dppo[sd].get("fixed:10") for sd in cells])
     for k in ks:
         cells = [dppo[sd][f"fixed:{k}"] for sd in seeds if f"fixed:{k}" in dppo[sd]]
         out += _protocol_row(f"DPPO K = {k}", cells, [dppo[sd].get("fixed:10") for sd in seeds if f"fixed:{k}" in dppo[sd]])
@@ -293,7 +319,7 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
         out += [*runs, ""]
     png = base / (f"frontier-{tag}.png" if tag else "frontier.png")
     if any(dppo.values()) or bc:
-        _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png)
+        _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png, baselines)
         out += [f"![{t}: the fixed-K frontier and D3P]({os.path.relpath(png, ROOT / 'docs')})", ""]
     return out
 
@@ -435,7 +461,13 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 
 def _plot_frontier(
-    task: str, d3p_runs: list[tuple[str, list[dict | None]]], dppo: dict[int, dict], bc: dict, ks: list[int], path: Path
+    task: str,
+    d3p_runs: list[tuple[str, list[dict | None]]],
+    dppo: dict[int, dict],
+    bc: dict,
+    ks: list[int],
+    path: Path,
+    baselines: list[tuple[str, str, dict[int, dict]]] | None = None,
 ) -> None:
     import matplotlib
 
@@ -449,6 +481,17 @@ def _plot_frontier(
         bl = [(k, bc[f"fixed:{k}"][key] * scale) for k in ks if f"fixed:{k}" in bc]
         if bl:
             ax.plot([k for k, _ in bl], [v for _, v in bl], "s--", color="C7", label="BC, fixed K")
+        for kind, marker, color, name in (
+            ("cp:", "^:", "C5", "CP (distilled from DPPO), K jumps"),
+            ("falcon:", "v:", "C6", "Falcon on DPPO, ε swept"),
+        ):
+            pts = sorted(
+                (_mean_std([c["nfe_mean"] for c in cells.values()])[0], _mean_std([c[key] * scale for c in cells.values()])[0])
+                for _, s, cells in baselines or []
+                if s.startswith(kind) and cells
+            )
+            if pts:
+                ax.plot([x for x, _ in pts], [y for _, y in pts], marker, color=color, label=f"{name} (mean over seeds)")
         for j, (label, per_seed) in enumerate(d3p_runs):
             for i, c in enumerate(x for x in per_seed if x):
                 ax.plot(
