@@ -292,6 +292,11 @@ def test_distillation_lowers_its_loss_ships_a_cp_checkpoint_and_resumes(lift_dat
     assert result["samplers"]["cp:1"]["nfe_mean"] == 1 and result["samplers"]["cp:3"]["nfe_mean"] == 3
     with pytest.raises(ValueError, match="consistency student"):
         distill(DistillConfig(teacher=out, dataset=lift_dataset, out=tmp_path / "cp2", iterations=1))
+    # Falcon runs on the teacher, one stream per episode: the first chunk is the full chain
+    falcon = evaluate(EvalConfig(checkpoint=teacher, out=tmp_path / "falcon", samplers=["falcon:0.05"], episodes=2, workers=1, horizon=12))
+    rows = [json.loads(x) for x in (tmp_path / "falcon" / "episodes-falcon0.05.jsonl").read_text().splitlines()]
+    assert falcon["samplers"]["falcon:0.05"]["episodes"] == 2 and all(r["nfe"][0] == 10 and len(r["nfe"]) == 3 for r in rows)
+    assert all(2 <= n <= 11 for r in rows for n in r["nfe"][1:])
 
 
 def test_distillation_schedule_warms_up_then_anneals_and_restarts() -> None:
