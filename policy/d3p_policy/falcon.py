@@ -64,6 +64,34 @@ class FalconConfig:
         return f"falcon:{self.epsilon:g}" + ("" if self.kappa == 1.0 else f":{self.kappa:g}")
 
 
+def estimate_distances(
+    model: DiffusionMLP,
+    tables: tuple[torch.Tensor, torch.Tensor],
+    obs: torch.Tensor,
+    x: torch.Tensor,
+    level: torch.Tensor,
+    reference: torch.Tensor,
+) -> torch.Tensor:
+    """RMS distance (M,) between each candidate's Tweedie estimate of its clean chunk and its
+    reference: one network evaluation over the M candidates. obs (M, obs_dim) normalised, x and
+    reference (M, Tp, Da), level (M,) in 1..N − 1."""
+    level_t, level_ab = tables
+    eps = model(x, level_t.to(x.device)[level], obs)
+    ab = level_ab.to(x.device)[level].reshape(-1, 1, 1)
+    x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
+    return (x0 - reference).pow(2).flatten(1).mean(dim=1).sqrt()
+
+
+def choose(dist: torch.Tensor, level: torch.Tensor, epsilon: float, kappa: float, generator: torch.Generator | None) -> int | None:
+    """Falcon's draw: among the candidates within ``epsilon``, index i with probability ∝
+    exp(−level_i / κ); None when none is within it. dist, level (M,) on any device."""
+    ok = torch.nonzero(dist.cpu() <= epsilon).squeeze(-1)
+    if ok.numel() == 0:
+        return None
+    weights = torch.softmax(-level.cpu()[ok].double() / kappa, dim=0)
+    return int(ok[int(torch.multinomial(weights, 1, generator=generator))])
+
+
 class FalconStream:
     """One stream's Falcon state (a control loop's episode, a server stream): the buffer and the
     reference. ``__call__(obs)`` samples the next chunk for one normalised observation (1, obs_dim)."""
@@ -93,17 +121,10 @@ class FalconStream:
         assert pool and self.reference is not None
         x = torch.stack([c[0] for c in pool]).to(obs.device)
         level = torch.tensor([c[1] for c in pool], dtype=torch.int64, device=obs.device)
-        level_t, level_ab = self._tables
-        eps = self.model(x, level_t.to(obs.device)[level], obs.expand(len(pool), -1))
-        ab = level_ab.to(obs.device)[level].reshape(-1, 1, 1)
-        x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
-        dist = (x0 - self.reference.to(obs.device)).pow(2).flatten(1).mean(dim=1).sqrt()
-        ok = torch.nonzero(dist <= self.config.epsilon).squeeze(-1)
-        if ok.numel() == 0:
-            return None
-        weights = torch.softmax(-level[ok].double().cpu() / self.config.kappa, dim=0)
-        pick = int(ok[int(torch.multinomial(weights, 1, generator=self.generator))])
-        return x[pick], int(level[pick])
+        ref = self.reference.to(obs.device).expand_as(x)
+        dist = estimate_distances(self.model, self._tables, obs.expand(len(pool), -1), x, level, ref)
+        pick = choose(dist, level, self.config.epsilon, self.config.kappa, self.generator)
+        return None if pick is None else (x[pick], int(level[pick]))
 
     @torch.inference_mode()
     def __call__(self, obs: torch.Tensor) -> ChainResult:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from d3p_policy import AdaptorStrides, DiffusionPolicy, FixedSteps, bound_next_level, load_checkpoint, read_manifest
+from d3p_policy.falcon import choose, estimate_distances
 from d3p_policy.sampling import denoise_once, initial_noise
 
 from .scheduler import StepOutcome, StepPlan
@@ -119,29 +120,21 @@ class PolicyRunner:
         xc = torch.cat(cands).to(self.device)
         lv = torch.tensor([lv for _, r in picks for lv in r.falcon.levels], dtype=torch.int64, device=self.device)
         oc = torch.cat([obs[i].expand(n, -1) for (i, _), n in zip(picks, sizes)])
-        level_t, level_ab = self._tables
-        eps = self.policy.model(xc, level_t[lv], oc)
-        ab = level_ab[lv].reshape(-1, 1, 1)
-        x0 = ((xc - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1, 1)
         refs = torch.cat(
             [
                 torch.frombuffer(bytearray(r.falcon.reference), dtype=torch.float32).reshape(1, *shape).expand(n, *shape)
                 for (_, r), n in zip(picks, sizes)
             ]
         ).to(self.device)
-        dist = (x0 - refs).pow(2).flatten(1).mean(dim=1).sqrt().cpu()
+        dist = estimate_distances(self.policy.model, self._tables, oc, xc, lv, refs).cpu()
         starts: dict[str, int] = {}
         at = 0
         for (i, r), n in zip(picks, sizes):
-            d, levels = dist[at : at + n], lv[at : at + n].cpu()
-            ok = torch.nonzero(d <= r.falcon.epsilon).squeeze(-1)
-            starts[r.key] = self.num_levels
-            if ok.numel():
-                gen = torch.Generator().manual_seed(int(r.seed)) if r.seed is not None else self._noise
-                weights = torch.softmax(-levels[ok].double() / r.falcon.kappa, dim=0)
-                pick = int(ok[int(torch.multinomial(weights, 1, generator=gen))])
+            gen = torch.Generator().manual_seed(int(r.seed)) if r.seed is not None else self._noise
+            pick = choose(dist[at : at + n], lv[at : at + n], r.falcon.epsilon, r.falcon.kappa, gen)
+            starts[r.key] = self.num_levels if pick is None else int(lv[at + pick])
+            if pick is not None:
                 x[i] = xc[at + pick]
-                starts[r.key] = int(levels[pick])
             at += n
         return starts
 
