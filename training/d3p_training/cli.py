@@ -83,28 +83,33 @@ def _add_attach_adaptor(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the adaptor's initial weights")
 
 
+def _add_supervised(p: argparse.ArgumentParser, iterations: int, batch: int, lr: float, lr_help: str, every: tuple[int, int]) -> None:
+    """The options BC and distillation share: the dataset, the run's length, AdamW, the EMA, saving."""
+    p.add_argument("--dataset", type=Path, required=True, help="robomimic-layout HDF5 demonstrations")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory; rerun with the same --out to resume")
+    p.add_argument("--iterations", type=int, default=iterations, help=f"gradient steps (default {iterations})")
+    p.add_argument("--batch-size", type=int, default=batch, help=f"batch size (default {batch})")
+    p.add_argument("--lr", type=float, default=lr, help=f"{lr_help} (default {lr:g})")
+    p.add_argument("--lr-min", type=float, default=1e-5, help="final (minimum) learning rate (default 1e-5)")
+    p.add_argument("--weight-decay", type=float, default=1e-6, help="AdamW weight decay (default 1e-6)")
+    p.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the shipped weights (default 0.999)")
+    p.add_argument("--checkpoint-every", type=int, default=every[0], help=f"iterations between checkpoints (default {every[0]})")
+    p.add_argument("--log-every", type=int, default=every[1], help=f"iterations between log.csv rows (default {every[1]})")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
+
+
 def _add_bc(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bc", help="behaviour cloning of the base diffusion policy (resumable)")
     p.add_argument("--task", required=True, choices=sorted(TASKS), help="task the dataset is for")
-    p.add_argument("--dataset", type=Path, required=True, help="robomimic-layout HDF5 demonstrations")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint directory; rerun with the same --out to resume")
-    p.add_argument("--iterations", type=int, default=60_000, help="gradient steps (default 60000)")
-    p.add_argument("--batch-size", type=int, default=256, help="batch size (default 256)")
-    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate, cosine-decayed (default 3e-4)")
-    p.add_argument("--lr-min", type=float, default=1e-5, help="final learning rate (default 1e-5)")
-    p.add_argument("--weight-decay", type=float, default=1e-6, help="AdamW weight decay (default 1e-6)")
-    p.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the shipped weights (default 0.999)")
+    _add_supervised(p, 60_000, 256, 3e-4, "peak learning rate, cosine-decayed", (5000, 200))
     p.add_argument("--ema-start", type=int, default=1000, help="iteration at which the EMA starts (default 1000)")
     p.add_argument("--hidden-dim", type=int, default=512, help="width of the residual MLP (default 512)")
     p.add_argument("--num-blocks", type=int, default=1, help="residual blocks of two layers (default 1, as DPPO)")
-    p.add_argument("--checkpoint-every", type=int, default=5000, help="iterations between checkpoints (default 5000)")
-    p.add_argument("--log-every", type=int, default=200, help="iterations between log.csv rows (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument(
         "--raw-quats", action="store_true", help="keep quaternion observations as the simulator signs them (default: canonical sign)"
     )
-    p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
 
 
 def _add_distill(sub: argparse._SubParsersAction) -> None:
@@ -116,24 +121,12 @@ def _add_distill(sub: argparse._SubParsersAction) -> None:
         "table but for the length (the paper: 1500 epochs).",
     )
     p.add_argument("--teacher", type=Path, required=True, help="the diffusion policy to distil (the paper: the DPPO-fine-tuned one)")
-    p.add_argument("--dataset", type=Path, required=True, help="robomimic-layout HDF5 demonstrations of the teacher's task")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint directory; rerun with the same --out to resume")
-    p.add_argument("--iterations", type=int, default=3000, help="gradient steps (default 3000)")
-    p.add_argument("--batch-size", type=int, default=512, help="batch size (default 512)")
-    p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate of each cosine cycle (default 1e-4)")
-    p.add_argument("--lr-min", type=float, default=1e-5, help="minimum learning rate (default 1e-5)")
+    _add_supervised(p, 3000, 512, 1e-4, "peak learning rate of each cosine cycle", (500, 50))
     p.add_argument("--warmup", type=int, default=100, help="warm-up iterations of each cycle (default 100)")
     p.add_argument("--cycle", type=int, default=0, help="iterations per cosine cycle; 0 = one cycle over the run (default)")
-    p.add_argument("--weight-decay", type=float, default=1e-6, help="AdamW weight decay (default 1e-6)")
     p.add_argument("--w-dsm", type=float, default=1.0, help="weight of the DSM loss (default 1)")
     p.add_argument("--w-ctm", type=float, default=1.0, help="weight of the CTM loss (default 1)")
     p.add_argument("--huber-c", type=float, default=0.0, help="pseudo-Huber constant; 0 = 0.00054 * sqrt(chunk size) (default)")
-    p.add_argument("--ema-decay", type=float, default=0.999, help="EMA decay of the shipped weights (default 0.999)")
-    p.add_argument("--checkpoint-every", type=int, default=500, help="iterations between checkpoints (default 500)")
-    p.add_argument("--log-every", type=int, default=50, help="iterations between log.csv rows (default 50)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--device", default="auto", help="'auto' (CUDA when available), 'cpu' or 'cuda[:N]'")
 
 
 def _add_criticality(sub: argparse._SubParsersAction) -> None:

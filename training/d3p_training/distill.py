@@ -15,7 +15,6 @@ step and generator states, rewritten with every checkpoint; rerun the same comma
 from __future__ import annotations
 
 import copy
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -32,7 +31,7 @@ from d3p_sim import OBS_KEYS
 from .bc import _jsonable
 from .data import make_chunks, read_dataset
 from .provenance import git_revision, provenance
-from .resume import load_state, save_state, truncate_log
+from .resume import SupervisedRun
 
 
 @dataclass
@@ -113,24 +112,9 @@ def distill(cfg: DistillConfig) -> dict:
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    step, elapsed = 0, 0.0
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    state = load_state(cfg.out)
-    if state is not None:
-        model.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        opt.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"])
-        step, elapsed = int(state["step"]), float(state["elapsed"])
-        print(f"resuming from iteration {step} ({cfg.out / 'resume.json'})", flush=True)
-    log_path = cfg.out / "log.csv"
-    new_log = not log_path.exists() or step == 0
-    if not new_log:
-        truncate_log(log_path, step + 1)
-    log_f = open(log_path, "w" if new_log else "a", newline="")
-    log = csv.writer(log_f, lineterminator="\n")
-    if new_log:
-        log.writerow(["iteration", "loss", "dsm", "ctm", "lr", "elapsed_s"])
+    run = SupervisedRun(cfg.out, model, ema, opt, gen)
+    step, elapsed = run.step, run.elapsed
+    log_f, log = run.open_log(["iteration", "loss", "dsm", "ctm", "lr", "elapsed_s"])
 
     def checkpoint(final: bool = False) -> None:
         student = _student_policy(teacher_policy)
@@ -141,11 +125,7 @@ def distill(cfg: DistillConfig) -> dict:
         prov["dataset"] = {"path": str(cfg.dataset), "episodes": len(episodes), "samples": int(obs_np.shape[0])}
         prov["huber_c"] = c
         save_checkpoint(student, cfg.out, provenance=prov)
-        save_state(
-            cfg.out,
-            {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state()}
-            | {"step": step, "elapsed": elapsed},
-        )
+        run.save(step, elapsed)
 
     n = obs_t.shape[0]
     window: list[tuple[float, float]] = []

@@ -10,7 +10,8 @@ temporary names first and carry the same random generation id, so a save interru
 two renames is detected and refused instead of being mixed.
 
 Also ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC
-both use it), and ``upgrade_log_header``: carry a log begun under fewer columns over to today's.
+both use it), ``upgrade_log_header``: carry a log begun under fewer columns over to today's, and
+``SupervisedRun``: the state and log of BC and distillation runs.
 """
 
 from __future__ import annotations
@@ -117,3 +118,54 @@ def upgrade_log_header(path: Path, fields: list[str]) -> None:
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)
+
+
+class SupervisedRun:
+    """The resume state and log of a supervised run (BC, distillation): a model, its EMA, the
+    optimiser and the batch generator, plus the iteration and the wall time spent.
+
+        run = SupervisedRun(out, model, ema, opt, gen)   # loads out/resume.* when they exist
+        log = run.open_log(["iteration", "loss", ...])   # log.csv, cut back to the resumed iteration
+        run.save(step, elapsed)                          # with every checkpoint
+    """
+
+    def __init__(
+        self, out: Path, model: torch.nn.Module, ema: torch.nn.Module, optimizer: torch.optim.Optimizer, generator: torch.Generator
+    ):
+        self.out, self.model, self.ema, self.optimizer, self.generator = out, model, ema, optimizer, generator
+        self.step, self.elapsed = 0, 0.0
+        out.mkdir(parents=True, exist_ok=True)
+        state = load_state(out)
+        if state is not None:
+            model.load_state_dict(state["model"])
+            ema.load_state_dict(state["ema"])
+            optimizer.load_state_dict(state["optimizer"])
+            generator.set_state(state["generator"])
+            self.step, self.elapsed = int(state["step"]), float(state["elapsed"])
+            print(f"resuming from iteration {self.step} ({out / REST})", flush=True)
+
+    def open_log(self, header: list[str]) -> tuple[Any, Any]:
+        """(file, csv writer) of ``log.csv``: new with ``header`` on a fresh run, else appended to
+        after dropping the rows logged past the resumed state (rows are logged at completed steps)."""
+        path = self.out / "log.csv"
+        new = not path.exists() or self.step == 0
+        if not new:
+            truncate_log(path, self.step + 1)
+        f = open(path, "w" if new else "a", newline="")
+        writer = csv.writer(f, lineterminator="\n")
+        if new:
+            writer.writerow(header)
+        return f, writer
+
+    def save(self, step: int, elapsed: float) -> None:
+        save_state(
+            self.out,
+            {
+                "model": self.model.state_dict(),
+                "ema": self.ema.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "generator": self.generator.get_state(),
+                "step": step,
+                "elapsed": elapsed,
+            },
+        )
