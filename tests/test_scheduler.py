@@ -98,6 +98,24 @@ def test_update_refuses_a_level_that_does_not_descend() -> None:
         s.update(plan, StepOutcome(next_levels=[4]))
 
 
+def test_a_falcon_start_counts_the_selection_and_restarts_the_levels() -> None:
+    s = Scheduler(max_batch_size=8)
+    s.add(make_row("f", mode="falcon"))
+    s.add(make_row("g", mode="falcon"))  # no buffered chunk qualified: from the top, the selection still counted
+    s.add(make_row("x"))
+    plan = s.schedule(now=0.0)
+    s.update(plan, StepOutcome(next_levels=[2, 9, 9], starts={"f": 3, "g": 10}), now=0.0)
+    f, g, x = (next(r for r in plan.rows if r.key == k) for k in "fgx")
+    assert (f.level, f.levels, f.nfe) == (2, [3, 2], 2) and (g.levels, g.nfe) == ([10, 9], 2) and (x.levels, x.nfe) == ([10, 9], 1)
+    plan = s.schedule(now=0.0)
+    done = s.update(plan, StepOutcome(next_levels=[1 if r.key == "f" else 8 for r in plan.rows]), now=0.0)
+    assert done == [] and f.levels == [3, 2, 1] and f.nfe == 3
+    s.add(make_row("h", mode="falcon"))
+    plan = s.schedule(now=0.0)
+    with pytest.raises(ValueError, match="start level 11"):
+        s.update(plan, StepOutcome(next_levels=[max(r.level - 1, 0) for r in plan.rows], starts={"h": 11}), now=0.0)
+
+
 def test_timing_fields() -> None:
     s = Scheduler()
     s.add(make_row("a", top=1, arrival=1.0))
