@@ -70,7 +70,7 @@ def _mutate_options(rng: random.Random, o: pb.ActOptions) -> str:
     elif kind == "nfe":
         o.max_nfe, o.min_nfe = rng.choice([0, 3, 11, 2**32 - 1]), rng.choice([0, 5, 11, 2**32 - 1])
     elif kind == "mode":
-        o.mode = rng.choice([5, 6, 100, 2**20])  # enums no Mode names (3 and 4 are MODE_CP and MODE_FALCON)
+        o.mode = rng.choice([5, 6, 100, 2**20])  # values with no Mode name (3 and 4 are MODE_CP and MODE_FALCON)
     elif kind == "policy":
         o.policy = rng.choice(["nope", "p" * 100_000, "TINY", " tiny", "\u2603"])
     elif kind == "request_id":
