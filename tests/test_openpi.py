@@ -117,8 +117,10 @@ def test_openpi_client_drives_a_robosuite_episode() -> None:
         env.reset(seed=100_000)
         before = metric(s.http_url, "d3p_requests_total", transport="openpi", status="ok")
         success = False
-        for _ in range(120):
-            step = broker.infer({f"observation/{k}": v for k, v in observation(env.obs_dict).items()})
+        for t in range(120):
+            # seeded chains (the broker asks every 4th step), so the episode is the same on every run
+            obs = {f"observation/{k}": v for k, v in observation(env.obs_dict).items()}
+            step = broker.infer({**obs, "options": {"seed": t}})
             assert step["actions"].shape == (7,)  # one action of the chunk per step
             _, _, done = env.step(step["actions"])
             success = success or done
