@@ -385,9 +385,9 @@ def _nfe_where_line(results: Path, run: Path, label: str) -> str:
         return f"{sum(xs) / len(xs):.2f} ({len(xs):,} chunks)" if xs else "—"
 
     along = " / ".join(f"{sum(xs) / len(xs):.2f}" for xs in fifths if xs)
-    return (
-        f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {mean(failed)} in the failed episodes"
-        + (f"; after it, by fifth of the hold: {along}." if along else ".")
+    failed_part = f"{mean(failed)} in the failed episodes" if failed else "no episode failed"
+    return f"{label}, where it spends its NFE: {mean(pre)} before a success, {mean(post)} after it, {failed_part}" + (
+        f"; after it, by fifth of the hold: {along}." if along else "."
     )
 
 
