@@ -24,8 +24,17 @@ from d3p_policy import load_checkpoint
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "tests" / "golden" / "checkpoints.safetensors"
 SAMPLERS = ("fixed:10", "fixed:3", "fixed:1", "d3p")
+STUDENT_SAMPLERS = ("cp:1", "cp:3", "cp:5")  # a consistency student samples only with cp:K
 N_OBS = 4
 SEED = 1234
+
+
+def samplers_of(policy) -> tuple[str, ...]:
+    """The samplers a checkpoint is pinned under: cp:K for a consistency student; fixed:K for any
+    other, and d3p where it has an adaptor."""
+    if policy.model.config.consistency:
+        return STUDENT_SAMPLERS
+    return SAMPLERS if policy.adaptor is not None else SAMPLERS[:3]
 
 
 def golden_observations(policy, n: int = N_OBS, seed: int = 0) -> np.ndarray:
@@ -62,13 +71,11 @@ def main() -> None:
         policy = load_checkpoint(d)
         obs = golden_observations(policy)
         tensors[f"{d.name}/obs"] = obs
-        for sampler in SAMPLERS:
-            if sampler == "d3p" and policy.adaptor is None:
-                continue
+        for sampler in samplers_of(policy):
             actions, nfe = chunks(policy, obs, sampler)
             tensors[f"{d.name}/{sampler}/actions"] = actions
             tensors[f"{d.name}/{sampler}/nfe"] = nfe
-        print(f"{d.name}: {', '.join(s for s in SAMPLERS if f'{d.name}/{s}/actions' in tensors)}")
+        print(f"{d.name}: {', '.join(samplers_of(policy))}")
     OUT.parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(OUT))
     print(f"wrote {OUT} ({OUT.stat().st_size} bytes, {len(tensors)} tensors)")

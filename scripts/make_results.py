@@ -481,7 +481,7 @@ def _plot_frontier(
         bl = [(k, bc[f"fixed:{k}"][key] * scale) for k in ks if f"fixed:{k}" in bc]
         if bl:
             ax.plot([k for k, _ in bl], [v for _, v in bl], "s--", color="C7", label="BC, fixed K")
-        for kind, marker, color, name in (
+        for kind, marker, color, what in (  # (not `name`: that is the axis's label)
             ("cp:", "^:", "C5", "CP (distilled from DPPO), K jumps"),
             ("falcon:", "v:", "C6", "Falcon on DPPO, ε swept"),
         ):
@@ -491,7 +491,7 @@ def _plot_frontier(
                 if s.startswith(kind) and cells
             )
             if pts:
-                ax.plot([x for x, _ in pts], [y for _, y in pts], marker, color=color, label=f"{name} (mean over seeds)")
+                ax.plot([x for x, _ in pts], [y for _, y in pts], marker, color=color, label=f"{what} (mean over seeds)")
         for j, (label, per_seed) in enumerate(d3p_runs):
             for i, c in enumerate(x for x in per_seed if x):
                 ax.plot(

@@ -35,8 +35,9 @@ def test_checkpoint_reproduces_its_golden_chunks(name: str) -> None:
     policy = load_checkpoint(ROOT / "checkpoints" / name)
     obs = GOLDEN[f"{name}/obs"]
     np.testing.assert_array_equal(obs, make_golden.golden_observations(policy))
-    samplers = [s for s in make_golden.SAMPLERS if f"{name}/{s}/actions" in GOLDEN]
-    assert samplers[:3] == ["fixed:10", "fixed:3", "fixed:1"] and (("d3p" in samplers) == (policy.adaptor is not None))
+    samplers = make_golden.samplers_of(policy)
+    pinned = sorted({k.split("/")[1] for k in GOLDEN if k.startswith(f"{name}/") and k.endswith("/actions")})
+    assert pinned == sorted(samplers), f"{name} is pinned under {pinned}, expected {list(samplers)}"
     for sampler in samplers:
         actions, nfe = make_golden.chunks(policy, obs, sampler)
         np.testing.assert_array_equal(nfe, GOLDEN[f"{name}/{sampler}/nfe"], err_msg=f"{name} {sampler}")
