@@ -474,6 +474,27 @@ def test_rank_correlation_hand_values() -> None:
     assert math.isnan(rank_correlation(np.ones(3), np.arange(3)))
 
 
+def test_criticality_per_phase_hand_values() -> None:
+    from d3p_training.criticality import d3p_by_phase
+
+    chunks = [
+        {"phase": "grasp", "predicted_return": 10.0, "nfe": 8},
+        {"phase": "grasp", "predicted_return": 20.0, "nfe": 6},
+        {"phase": "grasp", "predicted_return": 30.0, "nfe": 4},
+        {"phase": "lift", "predicted_return": 50.0, "nfe": 2},
+        {"phase": "lift", "predicted_return": 60.0, "nfe": 3},
+        {"phase": "place", "predicted_return": 5.0, "nfe": 3},
+        {"phase": "place", "predicted_return": 6.0, "nfe": 3},
+        {"phase": "place", "predicted_return": 7.0, "nfe": 3},
+    ]
+    by = d3p_by_phase(chunks)
+    assert list(by) == ["grasp", "lift", "place"]  # the order of PHASES; no approach chunk, no approach row
+    assert by["grasp"] == {"chunks": 3, "predicted_return_mean": 20.0, "nfe_mean": 6.0, "spearman_criticality_nfe": pytest.approx(1.0)}
+    assert by["lift"]["spearman_criticality_nfe"] is None  # two chunks: no correlation reported
+    assert by["place"]["spearman_criticality_nfe"] is None  # constant NFE
+    assert by["place"]["nfe_mean"] == 3.0 and by["lift"]["predicted_return_mean"] == 55.0
+
+
 def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, tiny_checkpoint: Path) -> None:
     from d3p_training.criticality import CriticalityConfig, perturbed_episode, run
 
@@ -492,6 +513,11 @@ def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, t
     assert (out / "predictor.safetensors").stat().st_size > 1000 and (out / "criticality.png").stat().st_size > 1000
     d3p = summary["d3p"]
     assert d3p["chunks"] == 6 and sum(p["chunks"] for p in d3p["by_phase"].values()) == 6  # 24 steps / Ta = 4
+    for phase, mc in summary["perturbed_return_by_phase"].items():
+        mine = [r for r in rows if r["phase"] == phase]
+        assert mc["episodes"] == len(mine) and mc["success_rate"] == pytest.approx(np.mean([r["success"] for r in mine]))
+        assert mc["step_mean"] == pytest.approx(np.mean([r["t"] for r in mine]))
+    assert set(d3p["by_phase"]) == {c["phase"] for e in json.loads((out / "d3p_episodes.json").read_text()) for c in e["chunks"]}
     # the same seed is the same episode (perturbation step, noise and chains from the seed)
     env = TaskEnv("lift")
     again = perturbed_episode(load_checkpoint(tiny_checkpoint), env, "fixed:2", rows[0]["seed"], 0.1, 0.99, horizon=24)

@@ -218,6 +218,30 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def _json_float(x: float) -> float | None:
+    return None if np.isnan(x) else float(x)
+
+
+def d3p_by_phase(chunks: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per phase of D3P's chunks: how many, D_φ's mean prediction, the mean NFE, and the rank
+    correlation of criticality (−D_φ) with NFE inside the phase (None below 3 chunks or when
+    either is constant)."""
+    out = {}
+    for p in PHASES:
+        mask = np.array([c["phase"] == p for c in chunks])
+        if not mask.any():
+            continue
+        pr = np.array([c["predicted_return"] for c in chunks])[mask]
+        nfe = np.array([c["nfe"] for c in chunks], float)[mask]
+        out[p] = {
+            "chunks": int(mask.sum()),
+            "predicted_return_mean": float(pr.mean()),
+            "nfe_mean": float(nfe.mean()),
+            "spearman_criticality_nfe": _json_float(rank_correlation(-pr, nfe)) if mask.sum() > 2 else None,
+        }
+    return out
+
+
 def d3p_episodes(checkpoint: Path, seeds: list[int], predict, horizon: int | None = None) -> list[dict[str, Any]]:
     """D3P episodes with, per chunk, its NFE, phase and D_φ's prediction at its first step."""
     import torch
@@ -292,7 +316,14 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
     predict, fit, net = fit_predictor(cfg, rows, expert.normalizer.normalize_obs)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(cfg.out / "predictor.safetensors"))
     by_phase_mc = {
-        p: {"episodes": sum(r["phase"] == p for r in rows), "return_mean": float(np.mean([r["return"] for r in rows if r["phase"] == p]))}
+        p: {
+            "episodes": sum(r["phase"] == p for r in rows),
+            "return_mean": float(np.mean([r["return"] for r in rows if r["phase"] == p])),
+            # the return also counts the steps left after the perturbation; whether the episode still
+            # succeeds is the slip's cost without that confound
+            "success_rate": float(np.mean([r["success"] for r in rows if r["phase"] == p])),
+            "step_mean": float(np.mean([r["t"] for r in rows if r["phase"] == p])),
+        }
         for p in PHASES
         if any(r["phase"] == p for r in rows)
     }
@@ -317,16 +348,8 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
             "seeds": cfg.trace_seeds,
             "chunks": len(chunks),
             # criticality is a low predicted return: a positive ρ(−D_φ, NFE) means more steps where slips cost more
-            "spearman_criticality_nfe": rank_correlation(-pr, nfe),
-            "by_phase": {
-                p: {
-                    "chunks": int(sum(c["phase"] == p for c in chunks)),
-                    "predicted_return_mean": float(pr[[c["phase"] == p for c in chunks]].mean()),
-                    "nfe_mean": float(nfe[[c["phase"] == p for c in chunks]].mean()),
-                }
-                for p in PHASES
-                if any(c["phase"] == p for c in chunks)
-            },
+            "spearman_criticality_nfe": _json_float(rank_correlation(-pr, nfe)),
+            "by_phase": d3p_by_phase(chunks),
         }
         (cfg.out / "d3p_episodes.json").write_text(json.dumps(eps) + "\n")
         plot(expert.spec.task, eps[0], cfg.out / "criticality.png")
