@@ -495,6 +495,43 @@ def test_criticality_per_phase_hand_values() -> None:
     assert by["place"]["nfe_mean"] == 3.0 and by["lift"]["predicted_return_mean"] == 55.0
 
 
+def test_paired_criticality_measures_each_slip_against_its_unperturbed_twin(tmp_path: Path, tiny_checkpoint: Path) -> None:
+    from d3p_training.criticality import CriticalityConfig, perturbed_episode, run
+
+    out = tmp_path / "paired"
+    cfg = CriticalityConfig(
+        expert=tiny_checkpoint, out=out, episodes=10, sampler="fixed:2", workers=1, epochs=2, horizon=16, paired=True,
+        noise_std=0.5,
+    )  # fmt: skip
+    summary = run(cfg)
+    rows = {r["seed"]: r for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines())}
+    twins = {r["seed"]: r for r in map(json.loads, (out / "unperturbed.jsonl").read_text().splitlines())}
+    assert set(rows) == set(twins) == set(range(300_000, 300_010))
+    for seed, r in rows.items():  # the same step, observation and action: the twin replays the episode up to t
+        assert (twins[seed]["t"], twins[seed]["obs"], twins[seed]["action"]) == (r["t"], r["obs"], r["action"])
+    # the twin is the episode with the noise drawn and not added, rerun here in-process
+    env = TaskEnv("lift")
+    policy = load_checkpoint(tiny_checkpoint)
+    seed = min(rows, key=lambda s: rows[s]["t"])
+    assert perturbed_episode(policy, env, "fixed:2", seed, 0.5, 0.99, 16, perturb=False) == {
+        k: v for k, v in twins[seed].items() if k != "wall_s"
+    }
+    env.close()
+    for phase, stats in summary["perturbed_return_by_phase"].items():
+        mine = [r for r in rows.values() if r["phase"] == phase]
+        assert stats["return_drop_mean"] == pytest.approx(np.mean([twins[r["seed"]]["return"] - r["return"] for r in mine]))
+        assert stats["success_unperturbed_rate"] == pytest.approx(np.mean([twins[r["seed"]]["success"] for r in mine]))
+    # a rerun collects nothing; a twin file that disagrees with the episodes is refused by name
+    before = (out / "unperturbed.jsonl").read_text()
+    run(cfg)
+    assert (out / "unperturbed.jsonl").read_text() == before
+    bad = [json.loads(x) for x in before.splitlines()]
+    bad[0]["obs"][0] += 1.0
+    (out / "unperturbed.jsonl").write_text("".join(json.dumps(x) + "\n" for x in bad))
+    with pytest.raises(RuntimeError, match=f"seed {bad[0]['seed']}: the unperturbed episode diverged"):
+        run(cfg)
+
+
 def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, tiny_checkpoint: Path) -> None:
     from d3p_training.criticality import CriticalityConfig, perturbed_episode, run
 
@@ -517,7 +554,11 @@ def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, t
         mine = [r for r in rows if r["phase"] == phase]
         assert mc["episodes"] == len(mine) and mc["success_rate"] == pytest.approx(np.mean([r["success"] for r in mine]))
         assert mc["step_mean"] == pytest.approx(np.mean([r["t"] for r in mine]))
-    assert set(d3p["by_phase"]) == {c["phase"] for e in json.loads((out / "d3p_episodes.json").read_text()) for c in e["chunks"]}
+    eps = json.loads((out / "d3p_episodes.json").read_text())
+    assert set(d3p["by_phase"]) == {c["phase"] for e in eps for c in e["chunks"]}
+    before = [c["nfe"] for e in eps for c in e["chunks"] if e["first_success_step"] is None or c["t"] <= e["first_success_step"]]
+    assert d3p["nfe_mean_before_success"] == pytest.approx(np.mean(before))
+    assert d3p["nfe_mean_after_success"] is None or len(before) < 6  # None when no chunk started after a success
     # the same seed is the same episode (perturbation step, noise and chains from the seed)
     env = TaskEnv("lift")
     again = perturbed_episode(load_checkpoint(tiny_checkpoint), env, "fixed:2", rows[0]["seed"], 0.1, 0.99, horizon=24)

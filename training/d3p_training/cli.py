@@ -146,6 +146,11 @@ def _add_criticality(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=300, help="epochs of the predictor's fit (default 300)")
     p.add_argument("--workers", type=int, default=2, help="parallel environment processes (default 2)")
     p.add_argument("--seed", type=int, default=300_000, help="seed of the first episode (default 300000)")
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="also run every seed without its perturbation (twice the episodes): the summary then gives the return and success each slip cost",
+    )
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -466,7 +471,8 @@ def _run(argv: list[str]) -> int:
         try:
             ccfg = CriticalityConfig(
                 expert=args.expert, out=args.out, episodes=args.episodes, sampler=args.sampler, noise_std=args.noise_std,
-                gamma=args.gamma, workers=args.workers, seed=args.seed, epochs=args.epochs, d3p=args.d3p, command=command,
+                gamma=args.gamma, workers=args.workers, seed=args.seed, epochs=args.epochs, d3p=args.d3p, paired=args.paired,
+                command=command,
             )  # fmt: skip
         except ValueError as e:
             raise UsageError(str(e)) from None

@@ -15,7 +15,11 @@ order and lets the rollouts resume), and a 10% split is held out to report R². 
 summed from the perturbed step on (the paper's sum from τ = 0 with γ^(τ − t) would weight rewards
 before t by powers above 1).
 
-Episodes are appended to ``episodes.jsonl`` as they finish, so an interrupted run resumes.
+With ``paired`` every seed also runs without its perturbation (``unperturbed.jsonl``): the policy's
+chains and the environment are seeded, so that twin is the same episode up to the perturbed step,
+and the difference of the two returns is what the slip cost, free of how many steps remained.
+
+Episodes are appended to their file as they finish, so an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ class CriticalityConfig:
     d3p: Path | None = None  # the D3P policy whose episodes the figure reads (None: no figure)
     trace_seeds: list[int] = field(default_factory=lambda: [100_000 + i for i in range(6)])
     horizon: int | None = None  # episode length (default: the task's)
+    paired: bool = False  # also run every seed unperturbed: the slip's cost is the difference
     command: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -68,10 +73,19 @@ class CriticalityConfig:
 
 # --- the Monte-Carlo episodes ---------------------------------------------------------------------
 def perturbed_episode(
-    policy, env: TaskEnv, sampler: str, seed: int, noise_std: float, gamma: float, horizon: int | None = None
+    policy,
+    env: TaskEnv,
+    sampler: str,
+    seed: int,
+    noise_std: float,
+    gamma: float,
+    horizon: int | None = None,
+    perturb: bool = True,
 ) -> dict[str, Any]:
     """One expert episode with one perturbed action at a step drawn from the seed. Returns the
-    perturbed step's observation, unperturbed action, return from that step on and task phase."""
+    perturbed step's observation, unperturbed action, return from that step on and task phase.
+    With ``perturb=False`` the same step and noise are drawn but the noise is not added: the
+    episode is the perturbed one's counterfactual, identical up to that step."""
     rng = np.random.default_rng([seed, 1])  # the perturbation's own stream (the chains draw from the policy's)
     horizon = horizon or env.spec.horizon
     t_pert = int(rng.integers(0, horizon))
@@ -87,7 +101,7 @@ def perturbed_episode(
         for a in chunk.actions:
             if t == t_pert:
                 record = {"obs": obs.tolist(), "action": np.asarray(a).tolist(), "phase": phase_of(env.spec.name, obs, z0, target, solved)}
-                a = a + xi
+                a = a + xi if perturb else a
             obs, reward, success = env.step(a)
             solved = solved or success
             rewards.append(reward)
@@ -114,35 +128,47 @@ def _init_worker(checkpoint: str) -> None:
     _ENV = TaskEnv(_POLICY.spec.task)
 
 
-def _work(args: tuple[int, str, float, float, int | None]) -> dict[str, Any]:
-    seed, sampler, std, gamma, horizon = args
+def _work(args: tuple[int, str, float, float, int | None, bool]) -> dict[str, Any]:
+    seed, sampler, std, gamma, horizon, perturb = args
     assert _POLICY is not None and _ENV is not None
     t0 = time.time()
-    row = perturbed_episode(_POLICY, _ENV, sampler, seed, std, gamma, horizon)
+    row = perturbed_episode(_POLICY, _ENV, sampler, seed, std, gamma, horizon, perturb)
     row["wall_s"] = round(time.time() - t0, 2)
     return row
 
 
 def collect(cfg: CriticalityConfig) -> list[dict[str, Any]]:
-    """Run the episodes not yet in ``episodes.jsonl``; return every episode of this config's seeds."""
+    """Run the episodes not yet in ``episodes.jsonl`` (and, paired, their unperturbed twins not yet
+    in ``unperturbed.jsonl``); return every episode of this config's seeds, a paired one with its
+    twin's ``return_unperturbed`` and ``success_unperturbed``."""
     cfg.out.mkdir(parents=True, exist_ok=True)
-    path = cfg.out / "episodes.jsonl"
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    done = {r["seed"] for r in _read_episodes(path)}
-    todo = [(s, cfg.sampler, cfg.noise_std, cfg.gamma, cfg.horizon) for s in seeds if s not in done]
+    files = {True: cfg.out / "episodes.jsonl", False: cfg.out / "unperturbed.jsonl"}
+    todo = []
+    for perturb in (True, False) if cfg.paired else (True,):
+        done = {r["seed"] for r in _read_episodes(files[perturb])}
+        todo += [(s, cfg.sampler, cfg.noise_std, cfg.gamma, cfg.horizon, perturb) for s in seeds if s not in done]
     if todo:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
             min(cfg.workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(str(cfg.expert),)
         ) as pool:
-            futures = [pool.submit(_work, job) for job in todo]
+            futures = {pool.submit(_work, job): job[-1] for job in todo}
             with tqdm(total=len(todo), desc="criticality episodes", unit="ep") as bar:
                 for fut in as_completed(futures):
-                    with open(path, "a") as f:
+                    with open(files[futures[fut]], "a") as f:
                         f.write(json.dumps(fut.result()) + "\n")
                     bar.update(1)
     wanted = set(seeds)
-    return sorted((r for r in _read_episodes(path) if r["seed"] in wanted), key=lambda r: r["seed"])
+    rows = sorted((r for r in _read_episodes(files[True]) if r["seed"] in wanted), key=lambda r: r["seed"])
+    if cfg.paired:
+        twins = {r["seed"]: r for r in _read_episodes(files[False]) if r["seed"] in wanted}
+        for r in rows:
+            twin = twins[r["seed"]]
+            if twin["t"] != r["t"] or twin["obs"] != r["obs"]:  # the same seed must replay the same episode up to t
+                raise RuntimeError(f"seed {r['seed']}: the unperturbed episode diverged before step {r['t']}; rerun both files")
+            r["return_unperturbed"], r["success_unperturbed"] = twin["return"], twin["success"]
+    return rows
 
 
 # --- the return predictor D_φ ---------------------------------------------------------------------
@@ -220,6 +246,15 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 def _json_float(x: float) -> float | None:
     return None if np.isnan(x) else float(x)
+
+
+def _mean_or_nan(xs: list[float]) -> float:
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+def _after_success(episode: dict[str, Any], chunk: dict[str, Any]) -> bool:
+    first = episode["first_success_step"]
+    return first is not None and chunk["t"] > first
 
 
 def d3p_by_phase(chunks: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -327,6 +362,11 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
         for p in PHASES
         if any(r["phase"] == p for r in rows)
     }
+    if cfg.paired:  # the slip's cost against the same episode without it
+        for p, stats in by_phase_mc.items():
+            mine = [r for r in rows if r["phase"] == p]
+            stats["return_drop_mean"] = float(np.mean([r["return_unperturbed"] - r["return"] for r in mine]))
+            stats["success_unperturbed_rate"] = float(np.mean([r["success_unperturbed"] for r in mine]))
     summary: dict[str, Any] = {
         "task": expert.spec.task,
         "expert": str(cfg.expert),
@@ -350,6 +390,9 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
             # criticality is a low predicted return: a positive ρ(−D_φ, NFE) means more steps where slips cost more
             "spearman_criticality_nfe": _json_float(rank_correlation(-pr, nfe)),
             "by_phase": d3p_by_phase(chunks),
+            # "place" holds both the alignment and, once solved, keeping the nut on the peg
+            "nfe_mean_before_success": _json_float(_mean_or_nan([c["nfe"] for e in eps for c in e["chunks"] if not _after_success(e, c)])),
+            "nfe_mean_after_success": _json_float(_mean_or_nan([c["nfe"] for e in eps for c in e["chunks"] if _after_success(e, c)])),
         }
         (cfg.out / "d3p_episodes.json").write_text(json.dumps(eps) + "\n")
         plot(expert.spec.task, eps[0], cfg.out / "criticality.png")
