@@ -248,8 +248,29 @@ def _json_float(x: float) -> float | None:
     return None if np.isnan(x) else float(x)
 
 
-def _mean_or_nan(xs: list[float]) -> float:
-    return float(np.mean(xs)) if xs else float("nan")
+def _mean_or_none(xs: list[float]) -> float | None:
+    return float(np.mean(xs)) if xs else None
+
+
+def mc_by_phase(rows: list[dict[str, Any]], paired: bool = False) -> dict[str, dict[str, Any]]:
+    """The Monte-Carlo episodes by the phase of the perturbed step: how many, their mean return,
+    the share that still succeeded (the return also counts the steps left after the slip; success
+    does not) and the mean step; paired, the mean return the slip cost and the twins' success."""
+    out = {}
+    for p in PHASES:
+        mine = [r for r in rows if r["phase"] == p]
+        if not mine:
+            continue
+        out[p] = {
+            "episodes": len(mine),
+            "return_mean": float(np.mean([r["return"] for r in mine])),
+            "success_rate": float(np.mean([r["success"] for r in mine])),
+            "step_mean": float(np.mean([r["t"] for r in mine])),
+        }
+        if paired:
+            out[p]["return_drop_mean"] = float(np.mean([r["return_unperturbed"] - r["return"] for r in mine]))
+            out[p]["success_unperturbed_rate"] = float(np.mean([r["success_unperturbed"] for r in mine]))
+    return out
 
 
 def _after_success(episode: dict[str, Any], chunk: dict[str, Any]) -> bool:
@@ -350,23 +371,7 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
     expert = load_checkpoint(cfg.expert)
     predict, fit, net = fit_predictor(cfg, rows, expert.normalizer.normalize_obs)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(cfg.out / "predictor.safetensors"))
-    by_phase_mc = {
-        p: {
-            "episodes": sum(r["phase"] == p for r in rows),
-            "return_mean": float(np.mean([r["return"] for r in rows if r["phase"] == p])),
-            # the return also counts the steps left after the perturbation; whether the episode still
-            # succeeds is the slip's cost without that confound
-            "success_rate": float(np.mean([r["success"] for r in rows if r["phase"] == p])),
-            "step_mean": float(np.mean([r["t"] for r in rows if r["phase"] == p])),
-        }
-        for p in PHASES
-        if any(r["phase"] == p for r in rows)
-    }
-    if cfg.paired:  # the slip's cost against the same episode without it
-        for p, stats in by_phase_mc.items():
-            mine = [r for r in rows if r["phase"] == p]
-            stats["return_drop_mean"] = float(np.mean([r["return_unperturbed"] - r["return"] for r in mine]))
-            stats["success_unperturbed_rate"] = float(np.mean([r["success_unperturbed"] for r in mine]))
+    by_phase_mc = mc_by_phase(rows, cfg.paired)
     summary: dict[str, Any] = {
         "task": expert.spec.task,
         "expert": str(cfg.expert),
@@ -391,8 +396,8 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
             "spearman_criticality_nfe": _json_float(rank_correlation(-pr, nfe)),
             "by_phase": d3p_by_phase(chunks),
             # "place" holds both the alignment and, once solved, keeping the nut on the peg
-            "nfe_mean_before_success": _json_float(_mean_or_nan([c["nfe"] for e in eps for c in e["chunks"] if not _after_success(e, c)])),
-            "nfe_mean_after_success": _json_float(_mean_or_nan([c["nfe"] for e in eps for c in e["chunks"] if _after_success(e, c)])),
+            "nfe_mean_before_success": _mean_or_none([c["nfe"] for e in eps for c in e["chunks"] if not _after_success(e, c)]),
+            "nfe_mean_after_success": _mean_or_none([c["nfe"] for e in eps for c in e["chunks"] if _after_success(e, c)]),
         }
         (cfg.out / "d3p_episodes.json").write_text(json.dumps(eps) + "\n")
         plot(expert.spec.task, eps[0], cfg.out / "criticality.png")
