@@ -453,9 +453,14 @@ def _label_axes(ax, ylabel: str) -> None:
 def _finish(fig, axes, title: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    axes[0].legend(fontsize=8)
+    # One legend for both panels, below them, so it never covers the points of the cheap end.
+    handles, labels = axes[0].get_legend_handles_labels()
+    ncol = 3
+    rows = -(-len(labels) // ncol)
+    fig.set_figheight(fig.get_figheight() + 0.25 * rows)
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.075 * rows, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
