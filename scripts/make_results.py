@@ -592,7 +592,7 @@ def _criticality_section() -> list[str]:
         out += [f"### {t}: expert {s['expert']}, {s['episodes']} episodes" + (f"; D3P {d['checkpoint']}" if d else ""), ""]
         fit = s["predictor"]
         out.append(
-            f"Expert success with the slip: {s['expert_success_rate']:.0%}. D_φ: held-out R² {fit['val_r2']:.2f} on "
+            f"Expert success with the slip: {s['expert_success_rate']:.1%}. D_φ: held-out R² {fit['val_r2']:.2f} on "
             f"{fit['val_samples']} episodes. Wall time {_fmt_min(s.get('wall_time_s_this_run'))} (the last run of `{s['command']}`)."
         )
         out.append("")
