@@ -159,7 +159,7 @@ def echo_rps(port: int, data: Path, connections: int, duration: float) -> float:
 
 def serve(args: list[str], grpc_port: int, http_port: int) -> tuple[subprocess.Popen, int, list[int]]:
     """Start d3p-server; returns (the process, its engine process's pid, its frontend processes' pids)."""
-    cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
+    cmd = [sys.executable, "-m", "d3p_server.cli", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
            "--max-inflight", "1024", "--log-level", "warning", *args]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = proc.stdout.readline() if proc.stdout else ""

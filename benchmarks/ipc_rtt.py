@@ -1,6 +1,6 @@
 """The frontend ↔ engine hop, in isolation: the round trip of a 200-byte message between two
 processes when the receiver is blocked as the message is sent (as it is at one client), over a
-Unix SOCK_SEQPACKET socket pair (what ``d3p_server.ipc`` uses) and, when pyzmq is installed, over
+Unix SOCK_SEQPACKET socket pair (what ``d3p_server.wire.ipc`` uses) and, when pyzmq is installed, over
 ZeroMQ PUSH/PULL pairs on ``ipc://`` (what it used before).
 
     .venv/bin/python benchmarks/ipc_rtt.py --calls 2000 --gap-ms 2

@@ -115,7 +115,7 @@ def free_port() -> int:
 
 def start(kind: str, port: int) -> subprocess.Popen:
     if kind == "d3p":
-        cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0",
+        cmd = [sys.executable, "-m", "d3p_server.cli", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0",
                "--openpi-port", str(port), "--policy", f"lift-bc={CHECKPOINT}", "--log-level", "warning"]  # fmt: skip
     else:
         cmd = [sys.executable, "-c", OPENPI_STYLE if kind == "openpi-style" else ECHO, str(port), str(CHECKPOINT)]

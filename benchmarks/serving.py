@@ -54,7 +54,7 @@ SERVER_ARGS: list[str] = []  # extra d3p-server flags for every server this benc
 class ServerProcess:
     def __init__(self, grpc_port: int, http_port: int, max_batch_size: int = 64, max_inflight: int = 256, extra: tuple[str, ...] = ()):
         self.grpc_port, self.http_port = grpc_port, http_port
-        cmd = [sys.executable, "-m", "d3p_server.app", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
+        cmd = [sys.executable, "-m", "d3p_server.cli", "--host", "127.0.0.1", "--grpc-port", str(grpc_port), "--http-port", str(http_port),
                "--max-batch-size", str(max_batch_size), "--max-inflight", str(max_inflight), "--log-level", "warning", *SERVER_ARGS, *extra]  # fmt: skip
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         line = self.proc.stdout.readline() if self.proc.stdout else ""

@@ -92,7 +92,7 @@ class ServerThread:
     """A real d3p server (gRPC + HTTP on free loopback ports) on its own event loop thread."""
 
     def __init__(self, **settings):
-        from d3p_server.app import start_server
+        from d3p_server.launch import start_server
         from d3p_server.settings import ServerSettings
 
         settings = {"grpc_port": 0, "http_port": 0, **settings}

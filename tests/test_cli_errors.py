@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from d3p_loadtest.run import main as loadtest_main
-from d3p_server.app import main as server_main
+from d3p_server.cli import main as server_main
 from d3p_training.cli import main as train_main
 
 

@@ -163,7 +163,7 @@ def test_a_student_checkpoint_round_trips_and_samples_only_cp(tmp_path: Path) ->
         with pytest.raises(ValueError, match="target level"):
             policy.model(x, levels.timesteps[top], o)
     for bad, why in (
-        ("fixed:5", "consistency student; sample it with 'cp:K'"),
+        ("fixed:5", r"consistency student: it runs only mode 'cp' \(sampler 'cp:K'\)"),
         ("d3p", "consistency student"),
         ("cp:0", "1..10"),
         ("cp:11", "1..10"),
@@ -197,9 +197,9 @@ def test_a_served_student_equals_in_process(tmp_path: Path, tiny_checkpoint: Pat
                 np.testing.assert_allclose(served.actions, local[0], rtol=0, atol=1e-5)
                 assert served.nfe == (steps or 1) and list(served.levels) == chain.levels[0] and served.mode == "cp"
             assert client.act(random_obs(rng), policy="cp").nfe == 1  # the policy's default mode is cp
-            with pytest.raises(InvalidInput, match="consistency student; use mode 'cp'"):
+            with pytest.raises(InvalidInput, match="is a consistency student: it runs only mode 'cp'"):
                 client.act(random_obs(rng), policy="cp", mode="fixed", steps=3)
-            with pytest.raises(InvalidInput, match="not a consistency student"):
+            with pytest.raises(InvalidInput, match="mode 'cp' needs a consistency student"):
                 client.act(random_obs(rng), policy="tiny", mode="cp", steps=1)
             assert client.act(random_obs(rng), policy="tiny", mode="fixed", steps=2).nfe == 2  # the other policy is unaffected
     finally:

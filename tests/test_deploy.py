@@ -60,7 +60,7 @@ def test_hpa_scales_the_deployment_on_an_exported_metric() -> None:
     (metric,) = hpa["spec"]["metrics"]
     published = {r["name"]["as"] for r in rules["rules"]}
     assert metric["pods"]["metric"]["name"] in published
-    from d3p_server.metrics import EngineMetrics
+    from d3p_server.engine.metrics import EngineMetrics
 
     assert "d3p_inflight_requests" in EngineMetrics().exposition().decode()
 

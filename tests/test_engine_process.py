@@ -88,10 +88,11 @@ def test_deadline_and_errors_cross_the_process_boundary(proc_server: ServerThrea
 
 
 def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture) -> None:
-    from d3p_server import ipc
-    from d3p_server.core import EngineCore
-    from d3p_server.engine_proc import EngineProcess
-    from d3p_server.runner import PolicyRunner
+    from d3p_server.engine.core import EngineCore
+    from d3p_server.engine.process import EngineProcess
+    from d3p_server.engine.runner import PolicyRunner
+    from d3p_server.wire import ipc
+    from d3p_server.wire.messages import EngineRequest
 
     class Capture:
         def __init__(self) -> None:
@@ -108,10 +109,10 @@ def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.
     assert not core.has_work() and not push.sent
     good = np.zeros(19, "<f4").tobytes()
     rows = [
-        ipc.RowIn("a", "tiny", "fixed", 2, 0, 0, 1, None, time.monotonic(), "a", good),
-        ipc.RowIn("b", "tiny", "fixed", 2, 0, 0, 1, None, time.monotonic(), "b", good[:8]),  # wrong size
-        ipc.RowIn("c", "nope", "fixed", 2, 0, 0, 1, None, time.monotonic(), "c", good),  # unknown policy
-        ipc.RowIn("d", "tiny", "fixed", 99, 0, 0, 1, None, time.monotonic(), "d", good),  # impossible steps
+        EngineRequest(key="a", policy="tiny", mode="fixed", steps=2, obs=good, seed=1, arrival=time.monotonic()),
+        EngineRequest(key="b", policy="tiny", mode="fixed", steps=2, obs=good[:8], seed=1, arrival=time.monotonic()),  # wrong size
+        EngineRequest(key="c", policy="nope", mode="fixed", steps=2, obs=good, seed=1, arrival=time.monotonic()),  # unknown policy
+        EngineRequest(key="d", policy="tiny", mode="fixed", steps=99, obs=good, seed=1, arrival=time.monotonic()),  # impossible steps
     ]
     proc.handle(0, ipc.encode(ipc.Submit(rows, [])))
     (done,) = push.sent
@@ -121,7 +122,7 @@ def test_malformed_ipc_frames_are_refused(tiny_checkpoint: Path, caplog: pytest.
 
 
 def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
-    from d3p_server.app import main
+    from d3p_server.cli import main
 
     for k in list(os.environ):
         if k.startswith("D3P_"):
@@ -135,7 +136,7 @@ def test_a_load_error_in_the_engine_is_one_line(capsys, monkeypatch) -> None:
 def _start(tiny_checkpoint: Path, frontends: int = 1) -> tuple[subprocess.Popen, int, int, int, list[int]]:
     """The server as a user starts it; its ports, engine pid and (with several) frontend pids."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "d3p_server.app", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
+        [sys.executable, "-m", "d3p_server.cli", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1",
          "--grpc-port", "0", "--http-port", "0", "--max-batch-size", "8", "--log-level", "warning", "--frontends", str(frontends)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -234,25 +235,34 @@ def test_sigterm_drains_every_process_with_nothing_lost(tiny_checkpoint: Path, f
 
 
 def test_every_engine_status_becomes_its_error_in_the_frontend() -> None:
-    from d3p_server import errors, ipc
+    from d3p_server.wire import errors
+    from d3p_server.wire.messages import ChunkResult
 
     for status, cls in errors.BY_STATUS.items():
-        message = "observation['object']: bad" if cls is errors.InvalidArgument else f"a {status} answer"
-        err = ipc.result_of(ipc.RowOut("k", status, message, "p", "d3p", "k"))
-        assert type(err) is cls and err.status == status and str(err) == message
-    ok = ipc.RowOut("k", "ok", "", "p", "d3p", "r", actions=np.zeros((4, 7), "<f4").tobytes(), shape=(4, 7), nfe=3, levels=[10, 5, 1, 0])
-    assert ipc.result_of(ok).nfe == 3 and ipc.result_of(ok).actions.shape == (4, 7)
-    err = ipc.result_of(ipc.RowOut("k", "invalid_argument", "observation['x']: no", "p", "d3p", "k"))
-    assert err.field == "observation['x']"
+        field = "observation['object']" if cls is errors.InvalidArgument else ""
+        answer = ChunkResult(key="k", request_id="k", policy="p", mode="d3p", status=status, message="bad", field=field)
+        err = answer.error()
+        assert type(err) is cls and err.status == status
+        assert str(err) == ("observation['object']: bad" if field else "bad")
+    ok = ChunkResult(key="k", request_id="r", policy="p", mode="d3p", actions=np.zeros((4, 7), "<f4").tobytes(), shape=(4, 7), nfe=3)
+    assert ok.error() is None and ok.chunk.shape == (4, 7)
+    failed = ChunkResult.failed(ok_request(), errors.InvalidArgument("observation['x']", "no"))
+    assert failed.error().field == "observation['x']" and str(failed.error()) == "observation['x']: no"  # type: ignore[union-attr]
+
+
+def ok_request():
+    from d3p_server.wire.messages import EngineRequest
+
+    return EngineRequest(key="k", policy="p", obs=b"", mode="d3p", steps=10, request_id="r")
 
 
 def test_admission_screens_a_batch_of_arrivals_row_by_row(tiny_checkpoint: Path) -> None:
     """The engine screens arrivals in one pass per policy; only the offending rows are refused,
     each with an error naming its field, and the rest are admitted."""
-    from d3p_server.core import EngineCore
-    from d3p_server.errors import InvalidArgument, Overloaded
-    from d3p_server.messages import EngineRequest
-    from d3p_server.runner import PolicyRunner
+    from d3p_server.engine.core import EngineCore
+    from d3p_server.engine.runner import PolicyRunner
+    from d3p_server.wire.errors import InvalidArgument, Overloaded
+    from d3p_server.wire.messages import EngineRequest
 
     core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 3)
     good = flat(random_obs(np.random.default_rng(4)))[0].astype("<f4")
@@ -260,19 +270,18 @@ def test_admission_screens_a_batch_of_arrivals_row_by_row(tiny_checkpoint: Path)
     nan[1] = np.nan
     huge[12] = 3.0e38  # robot0_eef_pos element 2 (object is the first 10 values)
 
-    def req(obs: np.ndarray, policy: str = "tiny") -> EngineRequest:
-        return EngineRequest(policy, obs.tobytes(), "fixed", 2)
+    def req(key: str, obs: np.ndarray, policy: str = "tiny") -> EngineRequest:
+        return EngineRequest(key=key, policy=policy, obs=obs.tobytes(), mode="fixed", steps=2, arrival=time.monotonic())
 
-    now = time.monotonic()
-    arrivals = [("a", req(good), now), ("b", req(nan), now), ("c", req(huge), now), ("d", req(good[:5]), now), ("e", req(good), now)]
-    refused = dict(core.admit(arrivals))
+    arrivals = [req("a", good), req("b", nan), req("c", huge), req("d", good[:5]), req("e", good)]
+    refused = {r.key: r.error() for r in core.admit(arrivals)}
     assert sorted(refused) == ["b", "c", "d"]
     assert all(isinstance(e, InvalidArgument) for e in refused.values())
     assert str(refused["b"]) == "observation['object']: contains NaN or Inf"
     assert str(refused["c"]).startswith("observation['robot0_eef_pos']: element 2 = 3e+38 is outside the range")
     assert "do not fit tiny" in str(refused["d"])
     assert core.scheduler.inflight == 2
-    more = dict(core.admit([("f", req(good), now), ("g", req(good), now)]))  # the limit is 3
+    more = {r.key: r.error() for r in core.admit([req("f", good), req("g", good)])}  # the limit is 3
     assert list(more) == ["g"] and isinstance(more["g"], Overloaded)
 
 
@@ -306,7 +315,7 @@ class _Capture:
         self.sent: list = []
 
     def send(self, data) -> None:
-        from d3p_server import ipc
+        from d3p_server.wire import ipc
 
         self.sent.append(ipc.from_engine.decode(data))
 
@@ -318,18 +327,19 @@ class _Capture:
 
 
 def test_the_engine_answers_each_frontend_on_its_own_socket(tiny_checkpoint: Path, caplog: pytest.LogCaptureFixture) -> None:
-    from d3p_server import ipc
-    from d3p_server.core import EngineCore
-    from d3p_server.engine_proc import EngineProcess
-    from d3p_server.runner import PolicyRunner
+    from d3p_server.engine.core import EngineCore
+    from d3p_server.engine.process import EngineProcess
+    from d3p_server.engine.runner import PolicyRunner
+    from d3p_server.wire import ipc
+    from d3p_server.wire.messages import EngineRequest
 
     core = EngineCore({"tiny": PolicyRunner("tiny", tiny_checkpoint)}, 8, 16)
     a, b = _Capture(), _Capture()
     proc = EngineProcess(core, [a, b], os.getppid())  # type: ignore[list-item]
     good = np.zeros(19, "<f4").tobytes()
 
-    def row(key: str) -> ipc.RowIn:
-        return ipc.RowIn(key, "tiny", "fixed", 3, 0, 0, 1, None, time.monotonic(), key, good)
+    def row(key: str) -> EngineRequest:
+        return EngineRequest(key=key, policy="tiny", obs=good, mode="fixed", steps=3, seed=1, request_id=key, arrival=time.monotonic())
 
     proc.handle(0, ipc.encode(ipc.Submit([row("0.1"), row("0.2"), row("0.3")], [])))
     proc.handle(1, ipc.encode(ipc.Submit([row("1.1"), row("0.1")], [("tiny", "0.2")])))  # a clash; another's row to cancel

@@ -17,8 +17,8 @@ from d3p_policy import check_sampler, load_checkpoint, parse_sampler, save_check
 from d3p_policy.consistency import student_from_teacher
 from d3p_policy.falcon import FalconConfig, FalconStream
 from d3p_policy.sampling import denoise_once
-from d3p_server.falcon import FalconHistory
-from d3p_server.messages import ChunkResult
+from d3p_server.frontend.streams import FalconHistory
+from d3p_server.wire.messages import ChunkResult
 
 
 def observations(n: int, seed: int = 0) -> list[np.ndarray]:
@@ -124,8 +124,8 @@ def test_a_stream_history_is_bounded_in_time_and_by_policy() -> None:
     chunk = np.zeros((4, 7), np.float32).tobytes()
 
     def answer(levels: list[int]) -> ChunkResult:
-        return ChunkResult("r", "a", "falcon", np.zeros((4, 7), np.float32), len(levels), [10, *levels], 4, "", 0, 0, 0,
-                           trail_levels=levels, trail=chunk * len(levels))  # fmt: skip
+        return ChunkResult(key="k", request_id="r", policy="a", mode="falcon", actions=chunk, shape=(4, 7), nfe=len(levels),
+                           levels=[10, *levels], act_steps=4, trail_levels=levels, trail=chunk * len(levels))  # fmt: skip
 
     for levels in ([9, 8, 0], [3, 2, 1, 0], [1, 0]):
         h.record(answer(levels))

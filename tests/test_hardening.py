@@ -191,7 +191,7 @@ def test_undecodable_stream_and_info_requests_are_invalid_argument(server: Serve
 
 
 def test_rate_limited_log_counts_what_it_drops(caplog: pytest.LogCaptureFixture) -> None:
-    from d3p_server.logutil import RateLimitedLog
+    from d3p_server.wire.logutil import RateLimitedLog
 
     now = [0.0]
     limited = RateLimitedLog(logging.getLogger("test.limited"), interval_s=10.0, clock=lambda: now[0])
@@ -231,7 +231,7 @@ def _edit_manifest(d: Path, edit) -> None:
 
 
 def test_manifest_without_weights_is_incompatible(tiny_checkpoint: Path, tmp_path: Path) -> None:
-    from d3p_server.runner import PolicyRunner
+    from d3p_server.engine.runner import PolicyRunner
 
     d = _copy_checkpoint(tiny_checkpoint, tmp_path / "c")
     _edit_manifest(d, lambda m: m.pop("weights"))
@@ -412,7 +412,7 @@ def test_schemathesis_finds_nothing(server: ServerThread, tmp_path: Path) -> Non
 
 
 def test_one_error_table_maps_every_outcome() -> None:
-    from d3p_server import errors
+    from d3p_server.wire import errors
 
     classes = [c for c in vars(errors).values() if isinstance(c, type) and issubclass(c, errors.ServerError)]
     assert {c.status for c in classes} == set(errors.OUTCOMES) - {"ok", "unauthenticated"}  # auth is answered by its interceptor
@@ -429,9 +429,12 @@ def test_the_request_path_imports_no_torch() -> None:
     import sys
 
     code = (
-        "import sys\n"
-        "import d3p_server.service, d3p_server.grpc_service, d3p_server.http_app, d3p_server.facts, d3p_server.convert\n"
-        "import d3p_server.errors, d3p_server.metrics, d3p_server.auth, d3p_server.settings, d3p_server.ipc, d3p_server.app\n"
+        "import sys, pkgutil, importlib\n"
+        "import d3p_server.frontend, d3p_server.wire\n"
+        "for pkg in (d3p_server.frontend, d3p_server.wire):\n"
+        "    for m in pkgutil.iter_modules(pkg.__path__):\n"
+        "        importlib.import_module(f'{pkg.__name__}.{m.name}')\n"
+        "import d3p_server.launch, d3p_server.cli, d3p_server.supervisor, d3p_server.settings\n"
         "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))\n"
         "assert not bad, bad[:5]\n"
     )
@@ -439,11 +442,75 @@ def test_the_request_path_imports_no_torch() -> None:
     assert r.returncode == 0, r.stderr[-2000:]
 
 
+def _server_imports() -> dict[str, set[str]]:
+    """Every module of d3p_server and the d3p_server modules it imports (at any depth of its code,
+    lazy imports included), read with ``ast``."""
+    import ast
+
+    root = Path(__file__).resolve().parent.parent / "server" / "d3p_server"
+    graph: dict[str, set[str]] = {}
+    for path in root.rglob("*.py"):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        package = name if parts[-1] == "__init__" else name.rpartition(".")[0]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name.startswith("d3p_server")}
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                    target = f"{base}.{node.module}" if node.module else base
+                else:
+                    target = node.module or ""
+                if target.startswith("d3p_server"):
+                    deps.add(target)
+                    deps |= {f"{target}.{a.name}" for a in node.names}  # ``from . import kserve``
+        graph[name] = deps
+    return {m: {d for d in deps if d in graph and d != m} for m, deps in graph.items()}
+
+
+def test_the_wings_import_only_the_wire_layer_and_nothing_circles() -> None:
+    """engine/ and frontend/ never import each other, wire/ imports neither (nor the launcher),
+    and no module of the server reaches itself through its imports."""
+    graph = _server_imports()
+    assert any(m.startswith("d3p_server.engine.") for m in graph) and any(m.startswith("d3p_server.frontend.") for m in graph)
+
+    def wing(m: str) -> str:
+        parts = m.split(".")
+        return parts[1] if len(parts) > 1 and parts[1] in ("wire", "engine", "frontend") else "top"
+
+    allowed = {
+        "wire": {"wire"},
+        "engine": {"wire", "engine"},
+        "frontend": {"wire", "frontend", "top"},
+        "top": {"wire", "engine", "frontend", "top"},
+    }
+    wrong = sorted((m, d) for m, deps in graph.items() for d in deps if wing(d) not in allowed[wing(m)])
+    assert not wrong, wrong
+    leaf = {"d3p_server.settings"}  # the only top-level module a wing may read: it imports nothing of the server
+    assert all(not graph[m] for m in leaf)
+    wrong = sorted((m, d) for m, deps in graph.items() if wing(m) == "frontend" for d in deps if wing(d) == "top" and d not in leaf)
+    assert not wrong, wrong
+
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), list(graph[start])
+        while todo:
+            m = todo.pop()
+            if m not in seen:
+                seen.add(m)
+                todo += graph[m]
+        return seen
+
+    circles = sorted(m for m in graph if m in reach(m) and not m.endswith("__init__"))
+    assert not circles, circles
+
+
 @pytest.mark.parametrize("name", ["lift-d3p", "square-d3p-long", "can-d3p"])
 def test_the_bound_normalises_as_the_checkpoint_does(name: str) -> None:
     """The request path's numpy normalisation (from the manifest) equals the policy's own."""
     from d3p_policy import read_manifest
-    from d3p_server.facts import PolicyFacts
+    from d3p_server.wire.facts import PolicyFacts
 
     d = Path(__file__).resolve().parent.parent / "checkpoints" / name
     policy, facts = load_checkpoint(d), PolicyFacts.from_manifest(name, read_manifest(d), 20.0)
@@ -462,7 +529,7 @@ def test_the_fast_observation_path_takes_only_exact_float32_tensors(tiny_checkpo
     """``PolicyFacts.float32_observation`` joins the bytes of float32 tensors of exactly the spec's
     keys and shapes (any order); anything else is None, i.e. decoded and checked the careful way."""
     from d3p_policy import read_manifest
-    from d3p_server.facts import PolicyFacts
+    from d3p_server.wire.facts import PolicyFacts
 
     facts = PolicyFacts.from_manifest("tiny", read_manifest(tiny_checkpoint), 20.0)
     obs = random_obs(np.random.default_rng(2))

@@ -183,7 +183,7 @@ def test_token_guards_infer_but_not_health(tiny_checkpoint: Path) -> None:
                 "tiny", _inputs(transport, obs), headers={"authorization": "Bearer s3cret"}, parameters={"mode": "fixed", "steps": 2}
             )
             assert r.as_numpy("nfe").tolist() == [2]
-        text = s.server.service.engine.metrics.exposition().decode()  # /metrics itself needs the token here
+        text = s.server.service.metrics.exposition().decode()  # /metrics itself needs the token here
         denied = {
             smp.labels["transport"]: smp.value
             for fam in text_string_to_metric_families(text)

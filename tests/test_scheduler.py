@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from d3p_server.scheduler import QueueFull, Row, Scheduler, Status, StepOutcome
+from d3p_server.engine.scheduler import Row, Scheduler, Status, StepOutcome
+from d3p_server.wire.errors import Overloaded
 
 
 def make_row(rid: str, policy: str = "p", top: int = 10, mode: str = "fixed", **kw) -> Row:
@@ -54,7 +55,7 @@ def test_queue_full_rejects_at_once() -> None:
     s = Scheduler(max_batch_size=4, max_inflight=2)
     s.add(make_row("a"))
     s.add(make_row("b"))
-    with pytest.raises(QueueFull, match="limit 2"):
+    with pytest.raises(Overloaded, match="limit 2"):
         s.add(make_row("c"))
     assert s.inflight == 2
 
@@ -134,7 +135,7 @@ class FakeClock:
 
 
 def _governor(clock: FakeClock, **kw):
-    from d3p_server.scheduler import NfeGovernor
+    from d3p_server.engine.scheduler import NfeGovernor
 
     return NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=64, clock=clock, **kw)
 
@@ -170,7 +171,7 @@ def test_governor_falls_at_once_and_rises_one_level_per_interval() -> None:
 def test_governor_spends_the_measured_queue_wait_before_the_steps() -> None:
     """T(c) = q + c · ⌈R/B⌉ · P · s: time already spent waiting for a first step (the frontend, the
     IPC hop, a busy core) comes out of the objective before the steps are counted."""
-    from d3p_server.scheduler import NfeGovernor
+    from d3p_server.engine.scheduler import NfeGovernor
 
     clock = FakeClock()
     g = NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=4, clock=clock, smoothing=1.0)
@@ -187,7 +188,7 @@ def test_governor_spends_the_measured_queue_wait_before_the_steps() -> None:
 
 
 def test_scheduler_caps_only_d3p_rows_within_their_bounds() -> None:
-    from d3p_server.scheduler import NfeGovernor
+    from d3p_server.engine.scheduler import NfeGovernor
 
     clock = FakeClock()
     g = NfeGovernor(slo_s=0.050, num_levels=10, max_batch_size=4, clock=clock)
@@ -210,7 +211,7 @@ def test_scheduler_caps_only_d3p_rows_within_their_bounds() -> None:
 
 
 def test_governor_refuses_a_nonpositive_objective() -> None:
-    from d3p_server.scheduler import NfeGovernor
+    from d3p_server.engine.scheduler import NfeGovernor
 
     with pytest.raises(ValueError):
         NfeGovernor(slo_s=0, num_levels=10, max_batch_size=8)

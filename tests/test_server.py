@@ -459,7 +459,7 @@ def test_drain_lets_in_flight_requests_finish(tiny_checkpoint: Path) -> None:
 
 def test_sigterm_stops_the_process_cleanly(tiny_checkpoint: Path) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "d3p_server.app", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"],
+        [sys.executable, "-m", "d3p_server.cli", "--policy", f"tiny={tiny_checkpoint}", "--host", "127.0.0.1", "--grpc-port", "0", "--http-port", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -519,8 +519,8 @@ def test_a_burst_beyond_grpc_cores_pending_limit_gets_answers_not_cancels(tiny_c
 def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Path) -> None:
     """Rows join mid-chain, finish at different steps, exceed the batch size and carry NFE bounds:
     the runner's kept batch must still give every row the in-process chunk."""
-    from d3p_server.runner import PolicyRunner
-    from d3p_server.scheduler import Row, Scheduler
+    from d3p_server.engine.runner import PolicyRunner
+    from d3p_server.engine.scheduler import Row, Scheduler
 
     runner = PolicyRunner("tiny", tiny_checkpoint)
     sched = Scheduler(max_batch_size=3, max_inflight=64)
@@ -557,8 +557,8 @@ def test_runner_keeps_each_row_exact_while_the_batch_changes(tiny_checkpoint: Pa
 
 
 def test_unseeded_rows_draw_distinct_noise_in_one_batch(tiny_checkpoint: Path) -> None:
-    from d3p_server.runner import PolicyRunner
-    from d3p_server.scheduler import Row, Scheduler
+    from d3p_server.engine.runner import PolicyRunner
+    from d3p_server.engine.scheduler import Row, Scheduler
 
     runner = PolicyRunner("tiny", tiny_checkpoint)
     sched = Scheduler(max_batch_size=8, max_inflight=8)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from d3p_server.app import parse_args
+from d3p_server.cli import parse_args
 from d3p_server.settings import ServerSettings
 
 

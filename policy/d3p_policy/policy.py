@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from d3p.v1 import modes
+
 from .falcon import FalconConfig, FalconStream
 from .networks import Adaptor, AdaptorConfig, DiffusionMLP, NetworkConfig
 from .sampling import AdaptorStrides, ChainResult, FixedSteps, StrideRule, sample_chain
@@ -144,15 +146,9 @@ def parse_sampler(text: str) -> tuple[str, int]:
 
 
 def sampler_misfit(mode: str, has_adaptor: bool, consistency: bool) -> str:
-    """Why a policy cannot run a sampler mode ("" if it can): 'd3p' needs an adaptor, 'cp' a
-    consistency student, and a student runs only 'cp' (its network reads the level it jumps to)."""
-    if consistency and mode != "cp":  # (falcon too: it streams a diffusion policy's chain)
-        return f"this policy is a consistency student; sample it with 'cp:K', not {mode!r}"
-    if mode == "cp" and not consistency:
-        return "sampler 'cp' needs a consistency student (d3p-train distill); this policy is not one"
-    if mode == "d3p" and not has_adaptor:
-        return "sampler 'd3p' needs a checkpoint with an adaptor; this one has none"
-    return ""
+    """Why a policy cannot run a sampler mode ("" if it can): the mode table's rule
+    (``d3p.v1.modes.misfit``), which the server and the SDK read too."""
+    return modes.misfit(mode, has_adaptor, consistency)
 
 
 def check_sampler(text: str, manifest: dict) -> tuple[str, int]:

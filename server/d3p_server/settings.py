@@ -63,6 +63,10 @@ class ServerSettings(BaseSettings):
         le=32,
         description="frontend processes sharing both ports (SO_REUSEPORT) over one engine process; more than 1 adds a supervisor process",
     )
+    engine: Literal["process", "inprocess"] = Field(
+        "process",
+        description="'process': the engine in a process of its own (many clients); 'inprocess': on a thread of the server's process (one robot at the edge, batch 1)",
+    )
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, how long in-flight requests may take")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="debug | info | warning | error")
 
@@ -77,6 +81,12 @@ class ServerSettings(BaseSettings):
     @classmethod
     def _lower(cls, v):
         return v.lower() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _layout(self) -> ServerSettings:
+        if self.engine == "inprocess" and self.frontends > 1:
+            raise ValueError("engine 'inprocess' serves from one process: it cannot be shared by --frontends > 1")
+        return self
 
     @model_validator(mode="after")
     def _tls_pair(self) -> ServerSettings:

@@ -1,18 +1,18 @@
 """``d3p-server --frontends N``: N frontend processes on the same two ports over one engine process.
 
     supervisor (this process: no transport, no torch)
-      ├── engine process     python -m d3p_server.engine_proc   one socket pair per frontend
+      ├── engine process     python -m d3p_server.engine.process   one socket pair per frontend
       ├── frontend 0         python -m d3p_server.supervisor 0 FD STATUS_FD     binds the ports
       └── frontend 1..N-1    the same, on frontend 0's ports (SO_REUSEPORT)
 
 The kernel spreads new TCP connections over the frontends; each frontend is the server of
-``app.start_server`` attached to the engine over its own socket pair, counting its requests in
+``launch.start_server`` attached to the engine over its own socket pair, counting its requests in
 prometheus_client's multiprocess mode so any frontend's ``/metrics`` has the sum of all of them.
 
 Lifecycle: ready (the one ready line on stdout) once the engine has warmed up and every frontend
-has bound both ports. SIGTERM or SIGINT: every frontend drains (readiness false, in-flight requests
-finish), tells the engine it has stopped, and exits; the engine exits when all have; then this
-process exits 0. If any of the processes dies, the others are stopped the same way and this
+has bound both ports. SIGTERM or SIGINT, to this process or to the whole process group: every
+frontend drains (readiness false, in-flight requests finish), tells the engine it has stopped, and
+exits; the engine (which ignores both signals) exits when all have; then this process exits 0. If any of the processes dies, the others are stopped the same way and this
 process exits 1, for a supervisor above (systemd, Kubernetes) to restart the whole server.
 """
 
@@ -30,7 +30,10 @@ import sys
 import tempfile
 import time
 
+from .frontend.metrics import MULTIPROC_ENV
+from .launch import drain_on_signals, engine_config, run, spawn_engine, start_server
 from .settings import ServerSettings
+from .wire.ipc import socket_pair
 
 log = logging.getLogger("d3p.supervisor")
 POLL_S = 0.1
@@ -43,19 +46,10 @@ class _Child:
 
 def supervise(settings: ServerSettings) -> int:
     """Run the server as N frontends over one engine until a signal or a death; the exit status."""
-    from .app import _engine_config
-    from .ipc import socket_pair
-    from .metrics import MULTIPROC_ENV
-
     n = settings.frontends
     metrics_dir = tempfile.mkdtemp(prefix="d3p-metrics-")
     pairs = [socket_pair() for _ in range(n)]
-    engine_fds = [theirs.fileno() for _, theirs in pairs]
-    cfg = {**_engine_config(settings), "fds": engine_fds, "parent": os.getpid()}
-    engine = _Child(
-        "engine",
-        subprocess.Popen([sys.executable, "-m", "d3p_server.engine_proc", json.dumps(cfg)], stdin=subprocess.DEVNULL, pass_fds=engine_fds),
-    )
+    engine = _Child("engine", spawn_engine(engine_config(settings), [theirs for _, theirs in pairs]))
     for _, theirs in pairs:
         theirs.close()
     children = [engine]
@@ -170,22 +164,18 @@ def frontend_main(argv: list[str]) -> int:
     settings = ServerSettings.model_validate_json(sys.stdin.buffer.read())
     fmt = f"%(asctime)s %(levelname)s %(name)s[frontend {index}]: %(message)s"
     logging.basicConfig(level=settings.log_level.upper(), format=fmt)
-    from .app import _run
-
-    return _run(_frontend(settings, socket.socket(fileno=fd), index, status_fd, parent))
+    return run(_frontend(settings, socket.socket(fileno=fd), index, status_fd, parent))
 
 
 async def _frontend(settings: ServerSettings, sock: socket.socket, index: int, status_fd: int, parent: int) -> int:
     import asyncio
-
-    from .app import _drain_on_signals, start_server
 
     try:
         server = await start_server(settings, engine_sock=sock, index=index)
     except (ValueError, OSError) as e:
         print(f"d3p-server: frontend {index}: {e}", file=sys.stderr, flush=True)
         return 2
-    _drain_on_signals(server)
+    drain_on_signals(server)
     os.write(status_fd, json.dumps({"grpc": server.grpc_port, "http": server.http_port}).encode())
     os.close(status_fd)
 

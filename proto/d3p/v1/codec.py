@@ -11,20 +11,15 @@ import math
 
 import numpy as np
 
+from . import modes
 from . import policy_pb2 as pb
 
 _TO_NP = {pb.DTYPE_FLOAT32: np.dtype("<f4"), pb.DTYPE_FLOAT64: np.dtype("<f8")}
 _TO_PB = {np.dtype("float32"): pb.DTYPE_FLOAT32, np.dtype("float64"): pb.DTYPE_FLOAT64}
 DTYPE_NAMES = {pb.DTYPE_FLOAT32: "float32", pb.DTYPE_FLOAT64: "float64"}
 DTYPES = {name: enum for enum, name in DTYPE_NAMES.items()}
-MODES = {
-    "": pb.MODE_UNSPECIFIED,
-    "d3p": pb.MODE_D3P,
-    "fixed": pb.MODE_FIXED,
-    "cp": pb.MODE_CP,
-    "falcon": pb.MODE_FALCON,
-}  # the mode names of every API
-MODE_NAMES = {enum: name for name, enum in MODES.items()}
+MODES = dict(modes.ENUMS)  # mode name -> d3p.v1.Mode, "" = unspecified (the table: d3p.v1.modes)
+MODE_NAMES = dict(modes.BY_ENUM)
 
 MAX_RANK = 8  # no observation or action of a policy has more dimensions; numpy's own limit is 64
 MAX_DIM = 2**31 - 1

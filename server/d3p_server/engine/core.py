@@ -4,8 +4,9 @@
     outcome = core.execute(plan)          # the tensors: adaptor, one batched forward, per-row DDIM step
     answers = core.update(plan, outcome)  # every row that ended, with its chunk or its error
 
-The engine process (``engine_proc``) drives it with the rows that arrive over IPC; tests drive it
-directly. Both ends are checked here: arriving observations are screened against each policy's
+The engine process (``engine.process``) and the in-process engine (``engine.inprocess``) drive it
+with the requests that arrive; tests drive it directly. It takes ``wire.messages.EngineRequest``
+and answers ``wire.messages.ChunkResult``, the types the frontend sends and receives. Both ends are checked here: arriving observations are screened against each policy's
 bound (``admit``), and a chunk with NaN or Inf becomes an error, so no answer carries one.
 """
 
@@ -13,31 +14,21 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from d3p_policy.policy import sampler_misfit
+from d3p.v1 import modes
 
-from .errors import Cancelled, DeadlineExceeded, Internal, InvalidArgument, Overloaded, ServerError
-from .facts import MODES, PolicyFacts
-from .logutil import RateLimitedLog
-from .messages import ChunkResult, EngineRequest
+from ..wire.errors import Cancelled, DeadlineExceeded, Internal, InvalidArgument, Overloaded, ServerError
+from ..wire.facts import PolicyFacts
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import ChunkResult, EngineRequest
 from .metrics import EngineMetrics
 from .runner import PolicyRunner
-from .scheduler import NfeGovernor, QueueFull, Row, Scheduler, Status, StepOutcome, StepPlan
+from .scheduler import NfeGovernor, Row, Scheduler, Status, StepOutcome, StepPlan
 
 log = logging.getLogger("d3p.engine")
 FLUSH_EVERY = 256  # engine steps between histogram flushes under continuous load
-
-
-@dataclass
-class Answer:
-    """A row that ended: exactly one of ``result`` and ``error`` is set."""
-
-    row: Row
-    result: ChunkResult | None = None
-    error: ServerError | None = None
 
 
 class EngineCore:
@@ -66,31 +57,30 @@ class EngineCore:
         self._last_step_start: float | None = None
 
     # --- admission --------------------------------------------------------------------------------
-    def admit(self, arrivals: list[tuple[str, EngineRequest, float]]) -> list[tuple[str, ServerError]]:
-        """Admit requests that arrived together, as (engine key, request, time.monotonic() of
-        arrival). Each policy's observations are screened in one vectorised pass (NaN, Inf, values
-        outside the bound); returns (key, error) for every request refused, InvalidArgument or
-        Overloaded (beyond the in-flight limit)."""
-        refused: list[tuple[str, ServerError]] = []
-        by_policy: dict[str, list[tuple[str, EngineRequest, float]]] = {}
-        for item in arrivals:
-            key, req, _ = item
+    def admit(self, arrivals: list[EngineRequest]) -> list[ChunkResult]:
+        """Admit requests that arrived together (each with its ``key`` and ``arrival``). Each
+        policy's observations are screened in one vectorised pass (NaN, Inf, values outside the
+        bound); returns the answer of every request refused, InvalidArgument or Overloaded (beyond
+        the in-flight limit)."""
+        refused: list[ChunkResult] = []
+        by_policy: dict[str, list[EngineRequest]] = {}
+        for req in arrivals:
             problem = self._misfit(req)
             if problem:
-                refused.append((key, InvalidArgument("request", problem)))
+                refused.append(ChunkResult.failed(req, InvalidArgument("request", problem)))
             else:
-                by_policy.setdefault(req.policy, []).append(item)
+                by_policy.setdefault(req.policy, []).append(req)
         for policy, items in by_policy.items():
-            obs = np.frombuffer(b"".join([req.obs for _, req, _ in items]), "<f4").reshape(len(items), -1)
+            obs = np.frombuffer(b"".join([req.obs for req in items]), "<f4").reshape(len(items), -1)
             errors = self.facts[policy].bound.screen(obs)
-            for i, (key, req, arrival) in enumerate(items):
+            for i, req in enumerate(items):
                 if i in errors:
-                    refused.append((key, errors[i]))
+                    refused.append(ChunkResult.failed(req, errors[i]))
                     continue
                 try:
-                    self.scheduler.add(self._row(key, req, arrival, obs[i]))
-                except QueueFull as e:
-                    refused.append((key, Overloaded(str(e))))
+                    self.scheduler.add(self._row(req, obs[i]))
+                except Overloaded as e:
+                    refused.append(ChunkResult.failed(req, e))
                     continue
                 self.metrics.child(self.metrics.inflight, policy).inc()
         return refused
@@ -101,33 +91,34 @@ class EngineCore:
         runner = self.runners.get(req.policy)
         if runner is None:
             return f"no policy {req.policy!r}"
-        if len(req.obs) != 4 * runner.obs_dim or req.mode not in MODES or not 1 <= req.steps <= runner.num_levels:
+        if len(req.obs) != 4 * runner.obs_dim or req.mode not in modes.MODES or not 1 <= req.steps <= runner.num_levels:
             return f"observation of {len(req.obs)} bytes, mode {req.mode!r}, steps {req.steps} do not fit {req.policy}"
-        why = sampler_misfit(req.mode, runner.has_adaptor, runner.consistency)
+        why = modes.misfit(req.mode, runner.has_adaptor, runner.consistency)
         if why:
             return f"policy {req.policy}: {why}"
-        if (req.mode == "falcon") != (req.falcon is not None):
-            return f"mode {req.mode!r} with{'' if req.falcon else 'out'} a Falcon prior"
-        if req.falcon is not None:
-            return runner.falcon_misfit(req.falcon)
-        return ""
+        return runner.prior_misfit(req.mode, req.prior)
 
-    def _row(self, key: str, req: EngineRequest, arrival: float, obs: np.ndarray) -> Row:
+    def _row(self, req: EngineRequest, obs: np.ndarray) -> Row:
+        """The engine's row for an admitted request: built here, once."""
         return Row(
-            key=key,
+            key=req.key,
             policy=req.policy,
             mode=req.mode,
             steps=req.steps,
             top_level=self.runners[req.policy].num_levels,
             min_nfe=req.min_nfe,
             max_nfe=req.max_nfe,
-            deadline=None if req.timeout_s is None else arrival + req.timeout_s,
-            arrival=arrival,
+            deadline=None if req.timeout_s is None else req.arrival + req.timeout_s,
+            arrival=req.arrival,
             obs=obs,
             seed=req.seed,
-            request_id=req.request_id or key,
-            falcon=req.falcon,
+            request_id=req.request_id or req.key,
+            prior=req.prior,
         )
+
+    def describe(self) -> tuple[dict[str, dict], dict[str, str]]:
+        """Each policy's manifest and description: what the frontend builds its ``PolicyFacts`` from."""
+        return {n: r.manifest for n, r in self.runners.items()}, {n: r.description for n, r in self.runners.items()}
 
     def cancel(self, policy: str, key: str) -> None:
         self.scheduler.cancel(policy, key)
@@ -162,11 +153,11 @@ class EngineCore:
             log.error("step of %d rows of %s failed: %s", len(plan.rows), plan.policy, outcome.error)
         return outcome
 
-    def update(self, plan: StepPlan, outcome: StepOutcome) -> list[Answer]:
+    def update(self, plan: StepPlan, outcome: StepOutcome) -> list[ChunkResult]:
         ended = [(row, None) for row in plan.dropped]
         if plan.rows:
             ended += [(row, outcome.actions.get(row.key)) for row in self.scheduler.update(plan, outcome)]
-        answers = [self._answer(row, actions, outcome.trails.get(row.key)) for row, actions in ended]
+        answers = [self._answer(row, actions, outcome.answers.get(row.key)) for row, actions in ended]
         if not self.scheduler.has_work():
             self._last_step_start = None  # idle next: the gap until the next step is not a cycle
         if len(self._steps) >= FLUSH_EVERY:
@@ -184,7 +175,8 @@ class EngineCore:
         self._steps.clear()
         self._done.clear()
 
-    def _answer(self, row: Row, actions: np.ndarray | None, trail: tuple[list[int], bytes] | None = None) -> Answer:
+    def _answer(self, row: Row, actions: np.ndarray | None, extra: dict | None = None) -> ChunkResult:
+        """The answer of a row that ended. ``extra``: what its mode's hooks add (Falcon's trail)."""
         self.metrics.child(self.metrics.inflight, row.policy).dec()
         rid = row.request_id
         if row.status is Status.DONE and actions is None:
@@ -196,21 +188,30 @@ class EngineCore:
                 f"nonfinite:{row.policy}", f"policy {row.policy} produced a non-finite action chunk; answered as an error"
             )
             row.status, row.error = Status.FAILED, f"policy {row.policy} produced a non-finite action chunk (NaN or Inf); it was not sent"
+        error: ServerError | None = None
         if row.status is Status.EXPIRED:
-            return Answer(row, error=DeadlineExceeded(f"request {rid} passed its deadline after {row.nfe} denoising steps"))
-        if row.status is Status.CANCELLED:
-            return Answer(row, error=Cancelled(f"request {rid} was cancelled"))
-        if row.status is not Status.DONE:
-            return Answer(row, error=Internal(f"request {rid} failed: {row.error}"))
+            error = DeadlineExceeded(f"request {rid} passed its deadline after {row.nfe} denoising steps")
+        elif row.status is Status.CANCELLED:
+            error = Cancelled(f"request {rid} was cancelled")
+        elif row.status is not Status.DONE:
+            error = Internal(f"request {rid} failed: {row.error}")
+        if error is not None:
+            return ChunkResult(
+                key=row.key, request_id=rid, policy=row.policy, mode=row.mode, status=error.status, message=str(error),
+                nfe=row.nfe, levels=list(row.levels),
+            )  # fmt: skip
         assert actions is not None
         runner = self.runners[row.policy]
         end = row.finished_at or time.monotonic()
         first = row.first_step or end
+        chunk = np.ascontiguousarray(actions, dtype="<f4")
         result = ChunkResult(
+            key=row.key,
             request_id=rid,
             policy=row.policy,
             mode=row.mode,
-            actions=actions,
+            actions=chunk.tobytes(),
+            shape=(int(chunk.shape[0]), int(chunk.shape[1])),
             nfe=row.nfe,
             levels=list(row.levels),
             act_steps=runner.act_steps,
@@ -219,8 +220,7 @@ class EngineCore:
             compute_ms=(end - first) * 1e3,
             total_ms=(end - row.arrival) * 1e3,
             nfe_cap=row.cap_applied,
-            trail_levels=trail[0] if trail else [],
-            trail=trail[1] if trail else b"",
+            **(extra or {}),
         )
         self._done.append((row.policy, row.mode, result.nfe, result.queue_ms / 1e3, result.total_ms / 1e3))
-        return Answer(row, result=result)
+        return result

@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from d3p.v1 import modes
 from d3p.v1 import policy_pb2 as pb
 
 from .errors import InvalidArgument
 
 FLOAT32 = pb.DTYPE_FLOAT32
-MODES = ("d3p", "fixed", "cp", "falcon")  # the engine's sampler modes ("" on the wire = the policy's default)
 
 
 class ObservationBound:
@@ -161,24 +161,12 @@ class PolicyFacts:
 
     @property
     def default_mode(self) -> str:
-        return "d3p" if self.has_adaptor else "cp" if self.consistency else "fixed"
+        return modes.default_mode(self.has_adaptor, self.consistency)
 
     def mode_misfit(self, mode: str) -> str:
-        """Why this policy cannot run ``mode`` ("" if it can); the same rule as
-        ``d3p_policy.policy.sampler_misfit``, which the frontend cannot import (it loads no torch)."""
-        if self.consistency and mode != "cp":
-            return f"policy {self.name!r} is a consistency student; use mode 'cp'"
-        if mode == "cp" and not self.consistency:
-            return f"policy {self.name!r} is not a consistency student; use mode 'fixed' or 'd3p'"
-        # falcon streams any diffusion policy's chain (the consistency student was refused above)
-        if mode == "d3p" and not self.has_adaptor:
-            return f"policy {self.name!r} has no adaptor; use mode 'fixed'"
-        return ""
-
-    def default_steps(self, mode: str) -> int:
-        """K when a request leaves steps at 0: every level for 'fixed' (and the one-level chain of
-        'falcon'), one jump for 'cp'."""
-        return 1 if mode == "cp" else self.num_levels
+        """Why this policy cannot run ``mode`` ("" if it can): the mode table's rule."""
+        why = modes.misfit(mode, self.has_adaptor, self.consistency)
+        return f"policy {self.name!r}: {why}" if why else ""
 
     def info(self) -> dict:
         return {

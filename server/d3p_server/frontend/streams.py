@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from collections import deque
 
-from .messages import ChunkResult, FalconPrior
+from ..wire.messages import ChunkResult, FalconPrior
 
 
 class FalconHistory:

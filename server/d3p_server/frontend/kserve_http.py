@@ -28,8 +28,9 @@ from fastapi.responses import JSONResponse, Response
 
 from d3p.v1.codec import clip
 
+from ..wire.errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
+from ..wire.messages import ChunkResult, EngineRequest
 from . import kserve
-from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
 from .service import Answer, PolicyService
 
 log = logging.getLogger("d3p.kserve")
@@ -158,9 +159,7 @@ def _wants_binary(obj: dict[str, Any], params: dict[str, Any]) -> tuple[list[str
     return [o["name"] for o in outs], binary
 
 
-def add_routes(
-    app: FastAPI, service: PolicyService, max_request_bytes: int, default_timeout_s: float | None, ready: Callable[[], bool], version: str
-) -> None:
+def add_routes(app: FastAPI, service: PolicyService, default_timeout_s: float | None, ready: Callable[[], bool], version: str) -> None:
     tags: list[str | Enum] = ["Open Inference Protocol (KServe v2)"]
 
     @app.get("/v2", summary="Server metadata", tags=tags)
@@ -216,39 +215,38 @@ def add_routes(
         openapi_extra={"requestBody": INFER_BODY, **VERSIONED},
     )
     async def infer(name: str, request: Request) -> Response:
+        declared = request.headers.get("content-length")
+        size = int(declared) if declared is not None and declared.isdigit() else None
+        parsed: dict[str, Any] = {}
+
+        async def decode(answer: Answer) -> tuple[EngineRequest, float | None]:
+            body = await request.body()
+            service.check_size(len(body))
+            f = kserve.model(service, name, request.path_params.get("version", ""))
+            obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
+            params = obj.get("parameters") or {}
+            if not isinstance(params, dict):
+                raise InvalidArgument("parameters", "must be an object")
+            request_id = obj.get("id", "")
+            if not isinstance(request_id, str):
+                raise InvalidArgument("id", "must be a string")
+            requested, as_binary = _wants_binary(obj, params)
+            opts, timeout_s = kserve.options(params, request_id)
+            opts.policy = f.name
+            answer.options = opts
+            req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
+            kserve.check_outputs(requested)  # before the work, not after it
+            parsed.update(name=f.name, request_id=request_id, batched=batched, requested=requested, as_binary=as_binary)
+            return req, timeout_s
+
         try:
-            with service.answering(TRANSPORT, "infer") as answer:
-                return await _infer(name, request, answer)
+            result = await service.call(TRANSPORT, decode, size=size, policy=name, default_timeout_s=default_timeout_s)
         except ServerError as e:  # a bug arrives as Internal: a clean, counted 500
             return error_response(e)
-
-    async def _infer(name: str, request: Request, answer: Answer) -> Response:
-        service.shed(name)
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
-            raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
-        body = await request.body()
-        if len(body) > max_request_bytes:
-            raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
-        f = kserve.model(service, name, request.path_params.get("version", ""))
-        obj, binary = _json_part(body, request.headers.get(HEADER_LENGTH))
-        params = obj.get("parameters") or {}
-        if not isinstance(params, dict):
-            raise InvalidArgument("parameters", "must be an object")
-        request_id = obj.get("id", "")
-        if not isinstance(request_id, str):
-            raise InvalidArgument("id", "must be a string")
-        requested, as_binary = _wants_binary(obj, params)
-        opts, timeout_s = kserve.options(params, request_id)
-        opts.policy = f.name
-        answer.options = opts
-        req, batched = kserve.engine_request(service, f, _inputs(obj, binary), opts)
-        kserve.check_outputs(requested)
-        result = await service.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
-        return _answer(f.name, request_id, result, batched, requested, as_binary)
+        return _answer(result=result, **parsed)
 
 
-def _answer(name: str, request_id: str, result, batched: bool, requested: list[str], as_binary: bool) -> Response:
+def _answer(name: str, request_id: str, result: ChunkResult, batched: bool, requested: list[str], as_binary: bool) -> Response:
     body: dict[str, Any] = {"model_name": name, "model_version": kserve.MODEL_VERSION, "parameters": kserve.response_parameters(result)}
     if request_id:
         body["id"] = request_id

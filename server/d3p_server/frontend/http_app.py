@@ -30,10 +30,10 @@ from pydantic.json_schema import models_json_schema
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1.codec import clip
 
+from ..wire.errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import ChunkResult, EngineRequest
 from .convert import options_from_pb, parse, request_from_pb, response_to_pb
-from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, UnsupportedMediaType, outcome_of, public_message
-from .logutil import RateLimitedLog
-from .messages import ChunkResult
 from .service import Answer, Options, PolicyService
 
 PROTOBUF = "application/x-protobuf"
@@ -108,7 +108,7 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 def result_json(r: ChunkResult) -> dict[str, Any]:
     return {
-        "actions": r.actions.tolist(),
+        "actions": r.chunk.tolist(),
         "nfe": r.nfe,
         "levels": r.levels,
         "timing": {"queue_ms": r.queue_ms, "compute_ms": r.compute_ms, "total_ms": r.total_ms},
@@ -158,7 +158,6 @@ def _timeout_header(value: str) -> float:
 def create_app(
     service: PolicyService,
     frontend_metrics: Callable[[], bytes],
-    max_request_bytes: int,
     default_timeout_s: float | None,
     ready,
     engine_metrics: Callable[[], Awaitable[str]] | None = None,
@@ -167,7 +166,7 @@ def create_app(
     ``frontend_metrics()`` (the frontends' families) followed by ``engine_metrics()`` (the engine
     process's)."""
     app = FastAPI(title="D3P policy server", version="1", description=__doc__)
-    counters = service.engine.metrics
+    counters = service.metrics
     limited = RateLimitedLog(log)
 
     @app.post(
@@ -195,45 +194,40 @@ def create_app(
         response_class=Response,
     )
     async def act(request: Request) -> Response:
+        declared = request.headers.get("content-length")  # refused before reading: an oversize body never reaches memory
+        size = int(declared) if declared is not None and declared.isdigit() else None
+
+        async def decode(answer: Answer) -> tuple[EngineRequest, float | None]:
+            ctype = request.headers.get("content-type", JSON).split(";")[0].strip().lower()
+            if ctype not in (JSON, PROTOBUF):
+                raise UnsupportedMediaType(f"Content-Type must be {JSON} or {PROTOBUF}, got {clip(ctype, 100)!r}")
+            body = await request.body()
+            service.check_size(len(body))
+            timeout_ms: float | None = None
+            if ctype == PROTOBUF:
+                msg = parse(pb.ActRequest, body, "http", counters, limited)
+                opts = answer.options = options_from_pb(msg.options)
+                req = request_from_pb(service, msg, opts)
+            else:
+                try:
+                    model = ActRequestModel.model_validate_json(body)
+                except ValidationError as e:
+                    err = e.errors()[0]
+                    field = ".".join(str(p) for p in err["loc"]) or "request"
+                    raise InvalidArgument(clip(field), err["msg"]) from None
+                o = model.options
+                opts = answer.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
+                req = service.validate(_json_observation(model.observation), opts)
+                timeout_ms = o.timeout_ms
+            header_timeout = request.headers.get("x-d3p-timeout-ms")
+            if header_timeout is not None:
+                timeout_ms = _timeout_header(header_timeout)
+            return req, timeout_ms / 1000 if timeout_ms is not None else None
+
         try:
-            with service.answering("http", "/v1/act") as answer:
-                return await _act(request, answer)
+            result = await service.call("http", decode, size=size, default_timeout_s=default_timeout_s)
         except ServerError as e:  # a bug arrives as Internal: a clean, counted 500
             return _error_for(e)
-
-    async def _act(request: Request, answer: Answer) -> Response:
-        service.shed()  # before the body is read or parsed
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > max_request_bytes:
-            # Refuse before reading: an oversize body never reaches memory.
-            raise InvalidArgument("request", f"{declared} bytes exceeds the limit of {max_request_bytes}")
-        ctype = request.headers.get("content-type", JSON).split(";")[0].strip().lower()
-        if ctype not in (JSON, PROTOBUF):
-            raise UnsupportedMediaType(f"Content-Type must be {JSON} or {PROTOBUF}, got {clip(ctype, 100)!r}")
-        body = await request.body()
-        if len(body) > max_request_bytes:
-            raise InvalidArgument("request", f"{len(body)} bytes exceeds the limit of {max_request_bytes}")
-        timeout_ms: float | None = None
-        if ctype == PROTOBUF:
-            msg = parse(pb.ActRequest, body, "http", counters, limited)
-            opts = answer.options = options_from_pb(msg.options)
-            req = request_from_pb(service, msg, opts)
-        else:
-            try:
-                model = ActRequestModel.model_validate_json(body)
-            except ValidationError as e:
-                err = e.errors()[0]
-                field = ".".join(str(p) for p in err["loc"]) or "request"
-                raise InvalidArgument(clip(field), err["msg"]) from None
-            o = model.options
-            opts = answer.options = Options(o.policy, o.mode, o.steps, o.max_nfe, o.min_nfe, o.seed, o.request_id)
-            req = service.validate(_json_observation(model.observation), opts)
-            timeout_ms = o.timeout_ms
-        header_timeout = request.headers.get("x-d3p-timeout-ms")
-        if header_timeout is not None:
-            timeout_ms = _timeout_header(header_timeout)
-        timeout_s = timeout_ms / 1000 if timeout_ms is not None else default_timeout_s
-        result = await service.act(req, timeout_s=timeout_s)
         if PROTOBUF in request.headers.get("accept", ""):
             return Response(response_to_pb(result).SerializeToString(), media_type=PROTOBUF)
         return JSONResponse(result_json(result))

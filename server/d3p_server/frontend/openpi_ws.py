@@ -42,10 +42,11 @@ from websockets.http11 import Request, Response
 
 from d3p.v1.codec import MAX_DIM, MAX_RANK, clip
 
+from ..wire.errors import InvalidArgument, ServerError, public_message
+from ..wire.messages import EngineRequest
 from .auth import matches_token
-from .errors import InvalidArgument, ServerError, public_message
-from .falcon import FalconHistory
-from .service import Options, PolicyService
+from .service import Answer, Options, PolicyService
+from .streams import FalconHistory
 
 log = logging.getLogger("d3p.openpi")
 TRANSPORT = "openpi"  # the transport label of d3p_requests_total
@@ -173,7 +174,7 @@ class OpenPIEndpoint:
         self.token = token
         self.max_request_bytes = max_request_bytes
         self.default_timeout_s = default_timeout_s
-        self.metrics = service.engine.metrics
+        self.metrics = service.metrics
         self.server: Server | None = None
         self.port = 0
 
@@ -235,8 +236,7 @@ class OpenPIEndpoint:
             return False
 
     async def _answer(self, data: bytes | str, history: FalconHistory | None = None) -> dict[str, Any]:
-        with self.service.answering(TRANSPORT, "openpi infer") as answer:
-            self.service.shed()
+        async def decode(answer: Answer) -> tuple[EngineRequest, float | None]:
             if isinstance(data, str):
                 raise InvalidArgument("message", "must be a binary msgpack frame, got text")
             try:
@@ -247,20 +247,19 @@ class OpenPIEndpoint:
                 self.metrics.undecodable.labels(transport=TRANSPORT).inc()
                 raise InvalidArgument("message", f"not a msgpack observation: {clip(str(e), 100)}") from None
             obs, answer.options, timeout_s = observation(self.service, message)
-            req = self.service.validate(obs, answer.options, history)
-            result = await self.service.act(req, timeout_s=timeout_s if timeout_s is not None else self.default_timeout_s)
-            if history is not None:
-                history.record(result)
-            return {
-                "actions": np.ascontiguousarray(result.actions, dtype=np.float32),
-                "act_steps": result.act_steps,
-                "nfe": result.nfe,
-                "levels": list(result.levels),  # a list: openpi's ActionChunkBroker slices every array by step
-                "policy": result.policy,
-                "mode": result.mode,
-                "request_id": result.request_id,
-                "policy_timing": {"queue_ms": result.queue_ms, "compute_ms": result.compute_ms, "total_ms": result.total_ms},
-            }
+            return self.service.validate(obs, answer.options, history), timeout_s
+
+        result = await self.service.call(TRANSPORT, decode, default_timeout_s=self.default_timeout_s, history=history)
+        return {
+            "actions": np.array(result.chunk, dtype=np.float32),
+            "act_steps": result.act_steps,
+            "nfe": result.nfe,
+            "levels": list(result.levels),  # a list: openpi's ActionChunkBroker slices every array by step
+            "policy": result.policy,
+            "mode": result.mode,
+            "request_id": result.request_id,
+            "policy_timing": {"queue_ms": result.queue_ms, "compute_ms": result.compute_ms, "total_ms": result.total_ms},
+        }
 
     async def close(self) -> None:
         if self.server is not None:

@@ -7,7 +7,6 @@ given seed therefore equals ``DiffusionPolicy.sample`` in-process.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,10 +16,15 @@ import numpy as np
 import torch
 
 from d3p_policy import AdaptorStrides, DiffusionPolicy, FixedSteps, bound_next_level, load_checkpoint, read_manifest
-from d3p_policy.falcon import choose, estimate_distances
 from d3p_policy.sampling import denoise_once, initial_noise
 
+from .falcon import FalconHooks
+from .modes import ModeHooks
 from .scheduler import StepOutcome, StepPlan
+
+# The modes that keep state between steps, and their hooks (engine/modes.py). Every other mode is
+# its stride rule alone.
+HOOKS: dict[str, type[ModeHooks]] = {"falcon": FalconHooks}
 
 
 @dataclass
@@ -46,7 +50,7 @@ class _Batch:
     groups: list[tuple[Any, torch.Tensor | None]]  # (stride rule, row index or None = all rows)
     min_nfe: torch.Tensor | None  # (B,) int64; None when no row has an NFE bound
     max_nfe: torch.Tensor | None
-    falcon: list[int]  # positions of the rows in mode falcon, whose chunks are kept as they pass
+    hooked: dict[str, list[int]]  # mode -> positions of its rows, for the modes with hooks
 
 
 def _capped(max_nfe: int, cap: int) -> int:
@@ -71,15 +75,15 @@ class PolicyRunner:
         sched = self.policy.schedule
         self.num_levels = sched.num_levels
         self.obs_dim = self.policy.spec.obs_dim  # computed once: the engine process checks every row against it
-        self._tables = (sched.level_timesteps().to(self.device), sched.level_alpha_bars().to(self.device))
+        self.tables = (sched.level_timesteps().to(self.device), sched.level_alpha_bars().to(self.device))
         self._fixed = {k: FixedSteps(sched, k) for k in range(1, sched.num_levels + 1)}
         self._adaptor = AdaptorStrides(self.policy.adaptor) if self.policy.adaptor is not None else None
         self._batch: _Batch | None = None
         # Every row between its first and last step, by key: None while its tensors live in the kept
         # batch (the common case), its own RowState while it is out of it.
         self._states: dict[str, RowState | None] = {}
-        self._noise = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little") >> 1)  # unseeded rows
-        self._trails: dict[str, list[tuple[int, torch.Tensor]]] = {}  # falcon rows: the chunks they passed
+        self.noise = torch.Generator().manual_seed(int.from_bytes(os.urandom(8), "little") >> 1)  # unseeded rows
+        self.hooks: dict[str, ModeHooks] = {mode: cls(self) for mode, cls in HOOKS.items()}
 
     # --- facts ------------------------------------------------------------------------------------
     @property
@@ -94,49 +98,13 @@ class PolicyRunner:
     def act_steps(self) -> int:
         return self.policy.spec.act_steps
 
-    def falcon_misfit(self, prior: Any) -> str:
-        """What makes a ``messages.FalconPrior`` unfit for this policy ("" if nothing)."""
-        chunk = 4 * self.policy.spec.horizon_steps * self.policy.spec.action_dim
-        if not (math.isfinite(prior.epsilon) and prior.epsilon >= 0 and math.isfinite(prior.kappa) and prior.kappa > 0):
-            return f"falcon epsilon {prior.epsilon} must be >= 0 and kappa {prior.kappa} > 0"
-        if len(prior.reference) not in (0, chunk) or len(prior.candidates) != chunk * len(prior.levels):
-            return f"falcon prior of {len(prior.reference)} + {len(prior.candidates)} bytes for {len(prior.levels)} chunks of {chunk}"
-        if (not prior.reference and prior.levels) or any(not 1 <= lv < self.num_levels for lv in prior.levels):
-            return f"falcon candidates at levels {prior.levels[:10]} (they must lie in 1..{self.num_levels - 1}, with a reference)"
-        return ""
-
-    def _falcon_select(self, rows: list, obs: torch.Tensor, x: torch.Tensor) -> dict[str, int]:
-        """Falcon's selection for new rows whose stream has history, one forward over all their
-        candidates: each candidate's Tweedie estimate against its stream's reference, the ones within
-        epsilon drawn with probability ∝ exp(−level / kappa). A chosen chunk replaces the row's noise
-        in ``x``; returns each such row's start level (the top level when none qualified)."""
-        spec = self.policy.spec
-        shape = (spec.horizon_steps, spec.action_dim)
-        picks = [(i, r) for i, r in enumerate(rows) if r.falcon is not None and r.falcon.levels]
-        if not picks:
-            return {}
-        cands = [torch.frombuffer(bytearray(r.falcon.candidates), dtype=torch.float32).reshape(-1, *shape) for _, r in picks]
-        sizes = [c.shape[0] for c in cands]
-        xc = torch.cat(cands).to(self.device)
-        lv = torch.tensor([lv for _, r in picks for lv in r.falcon.levels], dtype=torch.int64, device=self.device)
-        oc = torch.cat([obs[i].expand(n, -1) for (i, _), n in zip(picks, sizes)])
-        refs = torch.cat(
-            [
-                torch.frombuffer(bytearray(r.falcon.reference), dtype=torch.float32).reshape(1, *shape).expand(n, *shape)
-                for (_, r), n in zip(picks, sizes)
-            ]
-        ).to(self.device)
-        dist = estimate_distances(self.policy.model, self._tables, oc, xc, lv, refs).cpu()
-        starts: dict[str, int] = {}
-        at = 0
-        for (i, r), n in zip(picks, sizes):
-            gen = torch.Generator().manual_seed(int(r.seed)) if r.seed is not None else self._noise
-            pick = choose(dist[at : at + n], lv[at : at + n], r.falcon.epsilon, r.falcon.kappa, gen)
-            starts[r.key] = self.num_levels if pick is None else int(lv[at + pick])
-            if pick is not None:
-                x[i] = xc[at + pick]
-            at += n
-        return starts
+    def prior_misfit(self, mode: str, prior) -> str:
+        """What makes a row's mode state unfit for this policy ("" if nothing): a mode with hooks
+        checks its own; a mode without takes none."""
+        hooks = self.hooks.get(mode)
+        if hooks is None:
+            return f"mode {mode!r} takes no stream state" if prior is not None else ""
+        return hooks.misfit(prior)
 
     # --- per-row state ----------------------------------------------------------------------------
     @torch.inference_mode()
@@ -148,7 +116,7 @@ class PolicyRunner:
         spec = self.policy.spec
         raw = torch.as_tensor(np.stack([r.obs for r in rows]), dtype=torch.float32).to(self.device)
         obs = self.policy.normalizer.normalize_obs(raw)
-        x = initial_noise(len(rows), spec.horizon_steps, spec.action_dim, self._noise)  # seeded rows overwritten below
+        x = initial_noise(len(rows), spec.horizon_steps, spec.action_dim, self.noise)  # seeded rows overwritten below
         for i, r in enumerate(rows):
             if r.seed is not None:
                 x[i] = initial_noise(1, spec.horizon_steps, spec.action_dim, torch.Generator().manual_seed(int(r.seed)))[0]
@@ -161,9 +129,11 @@ class PolicyRunner:
 
     def forget(self, keys) -> None:
         """Drop the state of rows that will not step again (dropped, failed)."""
+        keys = set(keys)
         for k in keys:
             self._states.pop(k, None)
-            self._trails.pop(k, None)
+        for hooks in self.hooks.values():
+            hooks.forget(keys)
 
     # --- one step ---------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -176,7 +146,7 @@ class PolicyRunner:
             starts: dict[str, int] = {}
             if plan.new:  # their tensors, batched, join this step's batch directly
                 fresh = ([r.key for r in plan.new], *self.init_states(plan.new))
-                starts = self._falcon_select(plan.new, fresh[1], fresh[2])
+                starts = self._prepare(plan.new, fresh[1], fresh[2])
                 for r in plan.new:
                     self._states[r.key] = None
             keys = tuple(r.key for r in rows)
@@ -192,9 +162,11 @@ class PolicyRunner:
             if min_nfe is not None and max_nfe is not None:
                 nfe = torch.tensor([r.nfe for r in rows], dtype=torch.int64, device=self.device)
                 nxt = bound_next_level(level, nxt, nfe, min_nfe, max_nfe)
-            batch.x = denoise_once(self.policy.model, self._tables, batch.obs, batch.x, level, nxt, eta=0.0)
+            batch.x = denoise_once(self.policy.model, self.tables, batch.obs, batch.x, level, nxt, eta=0.0)
             next_levels = nxt.tolist()
-            trails = self._keep_trails(rows, batch, next_levels) if batch.falcon else {}
+            answers: dict[str, dict[str, Any]] = {}
+            for mode, at in batch.hooked.items():
+                answers.update(self.hooks[mode].after_step([rows[i] for i in at], batch.x[at], [next_levels[i] for i in at]))
             done = [i for i, j in enumerate(next_levels) if j == 0]
             finished: dict[str, np.ndarray] = {}
             if done:  # finished rows leave with their chunks, unnormalised together
@@ -203,24 +175,23 @@ class PolicyRunner:
                 for n, i in enumerate(done):
                     finished[rows[i].key] = actions[n]
                     self._states.pop(rows[i].key, None)
-            return StepOutcome(next_levels=next_levels, actions=finished, starts=starts, trails=trails)
+            return StepOutcome(next_levels=next_levels, actions=finished, starts=starts, answers=answers)
         except Exception as e:  # a bad batch fails its rows, never the engine
             self._batch = None
             self.forget(r.key for r in rows)
             return StepOutcome(next_levels=[], error=f"{type(e).__name__}: {e}")
 
-    def _keep_trails(self, rows: list, batch: _Batch, next_levels: list[int]) -> dict[str, tuple[list[int], bytes]]:
-        """Keep the chunk each falcon row just reached; a row that reached level 0 leaves with its
-        trail, the chunks it passed and its clean chunk, normalised float32 bytes."""
-        out: dict[str, tuple[list[int], bytes]] = {}
-        for i in batch.falcon:
-            key, j = rows[i].key, next_levels[i]
-            trail = self._trails.setdefault(key, [])
-            trail.append((j, batch.x[i].clamp(-1, 1) if j == 0 else batch.x[i].clone()))
-            if j == 0:
-                del self._trails[key]
-                out[key] = ([lv for lv, _ in trail], torch.stack([c for _, c in trail]).cpu().numpy().astype("<f4").tobytes())
-        return out
+    def _prepare(self, new: list, obs: torch.Tensor, x: torch.Tensor) -> dict[str, int]:
+        """Each hooked mode's new rows, with their tensors: the levels those hooks start them at."""
+        starts: dict[str, int] = {}
+        for mode, hooks in self.hooks.items():
+            at = [i for i, r in enumerate(new) if r.mode == mode]
+            if at:
+                idx = torch.tensor(at, dtype=torch.int64, device=self.device)
+                sub_x = x[idx]
+                starts.update(hooks.prepare([new[i] for i in at], obs[idx], sub_x))
+                x[idx] = sub_x  # a hook may have replaced a row's noise
+        return starts
 
     def _propose(self, batch: _Batch, level: torch.Tensor) -> torch.Tensor:
         """Each row's next level from its stride rule (the adaptor, or the fixed-K grid)."""
@@ -296,7 +267,7 @@ class PolicyRunner:
             groups=groups,
             min_nfe=torch.tensor([r.min_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
             max_nfe=torch.tensor([r.max_nfe for r in rows], dtype=torch.int64, device=self.device) if bounded else None,
-            falcon=[i for i, r in enumerate(rows) if r.mode == "falcon"],
+            hooked={m: [i for i, r in enumerate(rows) if r.mode == m] for m in self.hooks if any(r.mode == m for r in rows)},
         )
 
     def warmup(self, batch_sizes: tuple[int, ...] = (1, 8, 64)) -> None:
@@ -307,6 +278,6 @@ class PolicyRunner:
                 x = torch.zeros(b, spec.horizon_steps, spec.action_dim, device=self.device)
                 o = torch.zeros(b, spec.obs_dim, device=self.device)
                 lv = torch.full((b,), self.num_levels, dtype=torch.int64, device=self.device)
-                denoise_once(self.policy.model, self._tables, o, x, lv, lv - 1)
+                denoise_once(self.policy.model, self.tables, o, x, lv, lv - 1)
                 if self._adaptor is not None:
                     self._adaptor(o, x, lv)

@@ -1,49 +1,39 @@
-"""``d3p-server``: gRPC and HTTP in this process (the frontend, which never imports torch) over one
-engine in a process of its own (scheduler, networks, torch), talking over a Unix socket pair (``ipc``).
+"""The frontend's server: every transport bound over one ``PolicyService``, readiness, and the drain.
 
-    d3p-server                                   # the bundled Lift policy on :50051 (gRPC) and :8000 (HTTP)
-    d3p-server --policy lift=checkpoints/lift-bc --policy square=checkpoints/square-bc --max-batch-size 32
-
-Start-up loads every checkpoint, warms the networks up, then reports ready (gRPC health SERVING,
-HTTP /readyz 200). SIGTERM (or SIGINT): readiness turns false, new requests get UNAVAILABLE / 503,
-in-flight requests finish (up to ``--drain-timeout-s``), then the process exits. If the engine
-process dies, in-flight requests fail with UNAVAILABLE at once, readiness turns false and the server
-exits with status 1 (a supervisor restarts it; a half-alive server is never left running).
+``start_transports`` binds gRPC (d3p.v1, KServe v2's gRPC, health, reflection), HTTP (FastAPI:
+/v1, KServe v2's REST, /metrics) and, with ``--openpi-port``, the openpi websocket, then reports
+ready. ``Server.drain_and_stop``: readiness turns false, new requests get UNAVAILABLE / 503,
+in-flight requests finish (up to ``--drain-timeout-s``), the engine is told to stop, the transports
+close. The launcher (``launch.start_server``) builds the engine client and the service first.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import importlib.metadata
 import logging
-import signal
 import socket
 import ssl
-import sys
-from collections.abc import Coroutine, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 import grpc
 import uvicorn
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from pydantic import ValidationError
 
 from d3p.v1 import policy_pb2
 
+from ..settings import ServerSettings
+from ..wire.client import EngineClient
 from . import kserve_grpc, kserve_http, reflection
 from .auth import TokenInterceptor, token_middleware
-from .facts import PolicyFacts
 from .grpc_service import PolicyServicer, add_to_server
 from .http_app import create_app
-from .ipc import EngineClient
 from .metrics import FrontendMetrics
 from .openpi_ws import OpenPIEndpoint
 from .openpi_ws import metadata as openpi_metadata
 from .service import PolicyService
-from .settings import ServerSettings, describe_validation_error
 
 log = logging.getLogger("d3p.server")
 try:
@@ -111,8 +101,8 @@ class Server:
         log.info("stopped")
 
     async def engine_died(self, code: int) -> None:
-        """The engine process is gone (its requests already failed): stop serving, exit non-zero."""
-        log.error("engine process exited with %d: stopping the server", code)
+        """The engine is gone (its requests already failed): stop serving, exit non-zero."""
+        log.error("the engine exited with %d: stopping the server", code)
         self.exit_code = 1
         await self.drain_and_stop()
 
@@ -120,54 +110,12 @@ class Server:
         await self._stopped.wait()
 
 
-def _engine_config(settings: ServerSettings) -> dict:
-    """What the engine process needs to know (JSON: it is its command line)."""
-    return {
-        "policies": {n: str(p) for n, p in settings.policy_map().items()},
-        "device": settings.device,
-        "threads": settings.threads,
-        "max_batch_size": settings.max_batch_size,
-        "max_inflight": settings.max_inflight,
-        "log_level": settings.log_level,
-        "slo_p99_ms": settings.slo_p99_ms,
-        "obs_bound": settings.obs_bound,
-    }
-
-
-async def start_server(settings: ServerSettings, engine_sock: socket.socket | None = None, index: int = 0) -> Server:
-    """Load, warm up, bind both transports and report ready. Ports of 0 pick free ones.
-
-    With ``engine_sock`` this is frontend ``index`` of several (``--frontends N``): it attaches to
-    the engine process the supervisor started, and shares the ports with the other frontends."""
-    metrics = FrontendMetrics()
-    holder: dict = {}
-
-    def on_death(code: int) -> None:
-        if "server" in holder:
-            asyncio.ensure_future(holder["server"].engine_died(code))
-
-    prefix = f"{index}." if engine_sock is not None else ""
-    engine = EngineClient(_engine_config(settings), settings.max_inflight, metrics, on_death, sock=engine_sock, key_prefix=prefix)
-    await engine.start()
-    try:
-        policies = {
-            n: PolicyFacts.from_manifest(n, m, settings.obs_bound, engine.descriptions.get(n, "")) for n, m in engine.manifests.items()
-        }
-        service = PolicyService(engine, settings.default_policy or next(iter(policies)), policies)
-        metrics.set_build(VERSION, {n: f.digest for n, f in policies.items()})
-    except BaseException:
-        engine.kill()
-        raise
-    try:
-        return await _start_transports(settings, engine, service, metrics, holder)
-    except BaseException:
-        await engine.aclose()  # a port that cannot be bound must not leave the engine behind
-        raise
-
-
-async def _start_transports(
+async def start_transports(
     settings: ServerSettings, engine: EngineClient, service: PolicyService, metrics: FrontendMetrics, holder: dict
 ) -> Server:
+    """Bind every transport over ``service`` and report ready; ``holder["server"]`` is set to the
+    result before any request can arrive."""
+
     def denied(transport: str) -> None:
         metrics.count(transport, "", "", "unauthenticated")
 
@@ -192,8 +140,8 @@ async def _start_transports(
             ("grpc.http2.min_ping_interval_without_data_ms", 5_000),
         ],
     )
-    add_to_server(PolicyServicer(service, settings.max_request_bytes), grpc_server)
-    kserve_grpc.add_to_server(kserve_grpc.InferenceServicer(service, settings.max_request_bytes, ready, VERSION), grpc_server)
+    add_to_server(PolicyServicer(service), grpc_server)
+    kserve_grpc.add_to_server(kserve_grpc.InferenceServicer(service, ready, VERSION), grpc_server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, grpc_server)
     reflection.enable(grpc_server, {SERVICE_NAME: policy_pb2.DESCRIPTOR, health.SERVICE_NAME: health_pb2.DESCRIPTOR}, kserve_grpc.SERVICE)
@@ -208,12 +156,11 @@ async def _start_transports(
     app = create_app(
         service,
         metrics.exposition,
-        settings.max_request_bytes,
         settings.default_timeout_s,
         ready=ready,
         engine_metrics=engine.metrics_text,
     )
-    kserve_http.add_routes(app, service, settings.max_request_bytes, settings.default_timeout_s, ready, VERSION)
+    kserve_http.add_routes(app, service, settings.default_timeout_s, ready, VERSION)
     if settings.token:
         app.middleware("http")(token_middleware(settings.token, denied))
     config = uvicorn.Config(
@@ -269,73 +216,3 @@ def _shared_listener(host: str, port: int) -> socket.socket:
     and the kernel spreads connections over them."""
     family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
     return socket.create_server((host, port), family=family, backlog=2048, reuse_port=True)
-
-
-def parse_args(argv: list[str] | None = None) -> ServerSettings:
-    defaults = ServerSettings()
-    p = argparse.ArgumentParser(prog="d3p-server", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "--policy",
-        dest="policies",
-        action="append",
-        help=f"NAME=CHECKPOINT_DIR, repeatable (env D3P_POLICIES, comma-separated; default {defaults.policies})",
-    )
-    for name, f in ServerSettings.model_fields.items():
-        if name == "policies":
-            continue
-        flag = "--" + name.replace("_", "-")
-        text = f"{f.description} (env D3P_{name.upper()}, default {getattr(defaults, name)!r})"
-        p.add_argument(flag, dest=name, default=None, help=text)
-    args = p.parse_args(argv)
-    overrides = {k: v for k, v in vars(args).items() if v is not None}
-    return ServerSettings(**overrides)  # flags over D3P_* environment variables over defaults
-
-
-async def serve(settings: ServerSettings) -> int:
-    server = await start_server(settings)
-    _drain_on_signals(server)
-    print(f"d3p-server ready: grpc :{server.grpc_port}  http :{server.http_port}  engine pid {server.engine.pid}", flush=True)
-    await server.wait_stopped()
-    return server.exit_code
-
-
-def _drain_on_signals(server: Server) -> None:
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, lambda: asyncio.ensure_future(server.drain_and_stop()))
-
-
-def _run(main: Coroutine[Any, Any, int]) -> int:
-    """Run on uvloop where it is installed: the frontend's cost per request is mostly event-loop and
-    gRPC machinery, and uvloop's loop costs about a third less CPU per call (docs/serving.md)."""
-    try:
-        import uvloop
-    except ImportError:
-        return asyncio.run(main)
-    return uvloop.run(main)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Serve until SIGTERM. A configuration problem is one line on stderr and exit status 2."""
-    try:
-        settings = parse_args(argv)  # checkpoints and the device are the engine process's to check
-    except ValidationError as e:
-        print(f"d3p-server: {describe_validation_error(e)}", file=sys.stderr)
-        return 2
-    except ValueError as e:
-        print(f"d3p-server: {e}", file=sys.stderr)
-        return 2
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        if settings.frontends > 1:
-            from .supervisor import supervise
-
-            return supervise(settings)
-        return _run(serve(settings))
-    except (ValueError, OSError) as e:
-        print(f"d3p-server: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

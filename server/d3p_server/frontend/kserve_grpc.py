@@ -16,12 +16,13 @@ from google.protobuf.message import Message
 
 from d3p.kserve.v2 import inference_pb2 as kpb
 
+from ..wire.errors import InvalidArgument, NotFound, ServerError
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import EngineRequest
 from . import kserve
 from .convert import parse
-from .errors import InvalidArgument, NotFound, ServerError
 from .grpc_service import abort, serialize
-from .logutil import RateLimitedLog
-from .service import PolicyService
+from .service import Answer, PolicyService
 
 log = logging.getLogger("d3p.kserve")
 SERVICE = "inference.GRPCInferenceService"  # the protocol's name, whatever package our messages have
@@ -65,12 +66,11 @@ def _inputs(request: kpb.ModelInferRequest) -> list[kserve.InputTensor]:
 class InferenceServicer:
     """The protocol's six methods. ``ready()`` is the server's readiness (warm, not draining)."""
 
-    def __init__(self, service: PolicyService, max_request_bytes: int, ready: Callable[[], bool], version: str):
+    def __init__(self, service: PolicyService, ready: Callable[[], bool], version: str):
         self.service = service
-        self.max_request_bytes = max_request_bytes
         self.ready = ready
         self.version = version
-        self.metrics = service.engine.metrics
+        self.metrics = service.metrics
         self.limited = RateLimitedLog(log)
 
     def _parse(self, message_type: type[Message], data: bytes) -> Any:
@@ -116,10 +116,9 @@ class InferenceServicer:
             raise AssertionError("unreachable") from None  # context.abort raises
 
     async def _infer(self, data: bytes, context: grpc.aio.ServicerContext) -> kpb.ModelInferResponse:
-        with self.service.answering(TRANSPORT, "ModelInfer") as answer:
-            if len(data) > self.max_request_bytes:
-                raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
-            self.service.shed()
+        parsed: dict[str, Any] = {}
+
+        async def decode(answer: Answer) -> tuple[EngineRequest, float | None]:
             request = self._parse(kpb.ModelInferRequest, data)
             f = kserve.model(self.service, request.model_name, request.model_version)
             params = {k: _parameter(v) for k, v in request.parameters.items()}
@@ -132,15 +131,18 @@ class InferenceServicer:
             remaining = context.time_remaining()
             if timeout_s is not None:
                 remaining = timeout_s if remaining is None else min(remaining, timeout_s)
-            result = await self.service.act(req, timeout_s=remaining)
-            outputs = kserve.outputs(result, batched, requested)
-            response = kpb.ModelInferResponse(model_name=f.name, model_version=kserve.MODEL_VERSION, id=request.id)
-            for k, v in kserve.response_parameters(result).items():
-                _set_parameter(response.parameters[k], v)
-            for o in outputs:
-                response.outputs.add(name=o.name, datatype=o.datatype, shape=o.shape)
-                response.raw_output_contents.append(o.array.tobytes())
-            return response
+            parsed.update(name=f.name, id=request.id, batched=batched, requested=requested)
+            return req, remaining
+
+        result = await self.service.call(TRANSPORT, decode, size=len(data))
+        outputs = kserve.outputs(result, parsed["batched"], parsed["requested"])
+        response = kpb.ModelInferResponse(model_name=parsed["name"], model_version=kserve.MODEL_VERSION, id=parsed["id"])
+        for k, v in kserve.response_parameters(result).items():
+            _set_parameter(response.parameters[k], v)
+        for o in outputs:
+            response.outputs.add(name=o.name, datatype=o.datatype, shape=o.shape)
+            response.raw_output_contents.append(o.array.tobytes())
+        return response
 
 
 def add_to_server(servicer: InferenceServicer, server: grpc.aio.Server) -> None:

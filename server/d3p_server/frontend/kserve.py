@@ -24,9 +24,9 @@ import numpy as np
 
 from d3p.v1.codec import clip, show_shape
 
-from .errors import InvalidArgument, NotFound
-from .facts import PolicyFacts
-from .messages import ChunkResult, EngineRequest
+from ..wire.errors import InvalidArgument, NotFound
+from ..wire.facts import PolicyFacts
+from ..wire.messages import ChunkResult, EngineRequest
 from .service import Options, PolicyService
 
 SERVER_NAME = "d3p"
@@ -192,7 +192,7 @@ def check_outputs(requested: Sequence[str]) -> None:
 def outputs(result: ChunkResult, batched: bool, requested: Sequence[str] | None = None) -> list[OutputTensor]:
     """The answer's output tensors, those ``requested`` (None or empty: all, in ``OUTPUTS`` order)."""
     check_outputs(requested or ())
-    actions = np.ascontiguousarray(result.actions, dtype="<f4")
+    actions = result.chunk
     tensors = {
         "actions": OutputTensor("actions", "FP32", [1, *actions.shape] if batched else list(actions.shape), actions),
         "nfe": OutputTensor("nfe", "INT32", [1], np.array([result.nfe], dtype="<i4")),

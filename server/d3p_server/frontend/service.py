@@ -1,7 +1,10 @@
-"""Transport-independent request handling: resolve the policy and mode, check options, submit, await.
+"""Transport-independent request handling: the one envelope every transport's Act goes through.
 
-gRPC and HTTP both call ``PolicyService.act`` with decoded observations, so their requests meet in
-one engine and are batched together, and they report the same errors.
+``PolicyService.call`` counts the answer however it ends, checks the size limit, sheds load
+before anything is decoded, calls the transport's decode, applies the deadline, admits the request
+and awaits its chunk, and keeps the stream's mode state. A transport supplies only its decode (its
+bytes to an ``EngineRequest``) and its encoding of the ``ChunkResult`` or the error, so requests
+from every transport meet in one engine, are batched together and report the same errors.
 """
 
 from __future__ import annotations
@@ -9,42 +12,27 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from d3p.v1 import modes
 from d3p.v1.codec import clip
 
-from .errors import DeadlineExceeded, Internal, InvalidArgument, NotFound, Overloaded, ServerError, Unavailable, outcome_of
-from .facts import MODES, PolicyFacts
-from .falcon import FalconHistory
-from .messages import ChunkResult, EngineRequest
-from .scheduler import QueueFull
-
-if TYPE_CHECKING:  # the request path imports no torch; the engine is passed in
-    from .metrics import FrontendMetrics
-
-
-class EngineLike(Protocol):
-    """What the service needs of an engine: ``ipc.EngineClient``, or a test's stand-in."""
-
-    metrics: FrontendMetrics
-    max_inflight: int
-
-    def submit(self, req: EngineRequest) -> tuple[str, asyncio.Future]: ...
-
-    def cancel(self, policy: str, key: str) -> None: ...
-
-    def full(self) -> bool: ...
+from ..wire.client import EngineClient
+from ..wire.errors import DeadlineExceeded, Internal, InvalidArgument, NotFound, Overloaded, ServerError, Unavailable, outcome_of
+from ..wire.facts import PolicyFacts
+from ..wire.messages import ChunkResult, EngineRequest
+from .metrics import FrontendMetrics
+from .streams import FalconHistory
 
 
 @dataclass
 class Options:
     policy: str = ""
-    mode: str = ""  # "", "d3p", "fixed", "cp", "falcon"
+    mode: str = ""  # "" (the policy's default) or a d3p.v1.modes name
     steps: int = 0
     max_nfe: int = 0
     min_nfe: int = 0
@@ -61,19 +49,34 @@ class Answer:
     options: Options | None = None
 
 
+# A transport's decode: its request as the engine's, with the request's own timeout in seconds
+# (None: the transport's default). It sets ``Answer.options`` as soon as it has them.
+Decode = Callable[[Answer], Awaitable[tuple[EngineRequest, float | None]]]
+
+
 class PolicyService:
     """Requests from every transport: validation against each policy's facts, admission, the await.
 
-    ``policies`` are the loaded policies' facts (from their manifests); ``engine`` is anything with
-    ``submit``, ``cancel``, ``full``, ``metrics`` and ``max_inflight`` (``EngineLike``).
+    ``policies`` are the loaded policies' facts (from their manifests); ``engine`` is either engine
+    layout (``wire.client.EngineClient``), or a test's stand-in with ``submit``, ``cancel``, ``full``
+    and ``max_inflight``.
     """
 
-    def __init__(self, engine: EngineLike, default_policy: str, policies: dict[str, PolicyFacts]):
+    def __init__(
+        self,
+        engine: EngineClient,
+        default_policy: str,
+        policies: dict[str, PolicyFacts],
+        metrics: FrontendMetrics | None = None,
+        max_request_bytes: int = 1 << 20,
+    ):
         self.policies = policies
         if default_policy not in self.policies:
             raise ValueError(f"default policy {default_policy!r} is not loaded; loaded: {sorted(self.policies)}")
         self.engine = engine
         self.default_policy = default_policy
+        self.metrics = metrics or FrontendMetrics()
+        self.max_request_bytes = max_request_bytes
         self.accepting = True
 
     # --- policies ---------------------------------------------------------------------------------
@@ -94,7 +97,7 @@ class PolicyService:
         if facts is None:
             return "", ""
         mode = opts.mode or facts.default_mode
-        return facts.name, mode if mode in MODES else ""
+        return facts.name, mode if mode in modes.MODES else ""
 
     def info(self, name: str = "") -> dict:
         f = self.facts(name)
@@ -109,30 +112,31 @@ class PolicyService:
         raises InvalidArgument for an option out of range. Values are the engine's to screen.
         ``history``: the stream's Falcon history, which only a stream has (mode falcon needs it)."""
         n = f.num_levels
-        mode = opts.mode or f.default_mode
-        if mode not in MODES:
-            raise InvalidArgument("options.mode", f"must be 'd3p', 'fixed', 'cp' or 'falcon', got {clip(mode)!r}")
-        if why := f.mode_misfit(mode):
+        name = opts.mode or f.default_mode
+        mode = modes.MODES.get(name)
+        if mode is None:
+            raise InvalidArgument("options.mode", f"must be {modes.listed()}, got {clip(name)!r}")
+        if why := f.mode_misfit(name):
             raise InvalidArgument("options.mode", why)
-        steps = opts.steps or f.default_steps(mode)
-        if mode in ("fixed", "cp") and not 1 <= steps <= n:
-            raise InvalidArgument("options.steps", f"must be in 1..{n} for mode {mode!r}, got {steps}")
+        steps = opts.steps or modes.default_steps(name, n)
+        if mode.takes_steps and not 1 <= steps <= n:
+            raise InvalidArgument("options.steps", f"must be in 1..{n} for mode {name!r}, got {steps}")
+        if mode.needs_stream and history is None:
+            raise InvalidArgument(
+                "options.mode", f"mode {name!r} continues from the stream's earlier chains: use StreamAct or the openpi websocket"
+            )
+        if not mode.bounded and (opts.max_nfe or opts.min_nfe):
+            raise InvalidArgument("options.max_nfe" if opts.max_nfe else "options.min_nfe", f"NFE bounds do not apply to mode {name!r}")
         prior = None
-        if mode == "falcon":
-            if history is None:
-                raise InvalidArgument(
-                    "options.mode", "mode 'falcon' continues from the stream's earlier chains: use StreamAct or the openpi websocket"
-                )
-            if opts.max_nfe or opts.min_nfe:
-                raise InvalidArgument("options.max_nfe" if opts.max_nfe else "options.min_nfe", "NFE bounds do not apply to mode 'falcon'")
+        if history is not None and mode.needs_stream:
             if not (math.isfinite(opts.falcon_epsilon) and opts.falcon_epsilon >= 0):
                 raise InvalidArgument("options.falcon_epsilon", f"must be a number >= 0, got {opts.falcon_epsilon}")
             if not (math.isfinite(opts.falcon_kappa) and opts.falcon_kappa >= 0):
                 raise InvalidArgument("options.falcon_kappa", f"must be a number > 0 (0 = 1), got {opts.falcon_kappa}")
             prior = history.prior(f.name, opts.falcon_epsilon, opts.falcon_kappa or 1.0)
-        for name, v in (("options.max_nfe", opts.max_nfe), ("options.min_nfe", opts.min_nfe)):
+        for field, v in (("options.max_nfe", opts.max_nfe), ("options.min_nfe", opts.min_nfe)):
             if not 0 <= v <= n:
-                raise InvalidArgument(name, f"must be in 0..{n} (0 = no bound), got {v}")
+                raise InvalidArgument(field, f"must be in 0..{n} (0 = no bound), got {v}")
         if opts.max_nfe and opts.min_nfe > opts.max_nfe:
             raise InvalidArgument("options.min_nfe", f"min_nfe {opts.min_nfe} exceeds max_nfe {opts.max_nfe}")
         if opts.seed is not None and not 0 <= opts.seed < 2**63:
@@ -142,13 +146,13 @@ class PolicyService:
         return EngineRequest(
             policy=f.name,
             obs=obs,
-            mode=mode,
-            steps=steps if mode in ("fixed", "cp") else n,
+            mode=name,
+            steps=steps if mode.takes_steps else n,
             min_nfe=opts.min_nfe,
             max_nfe=opts.max_nfe,
             seed=opts.seed,
             request_id=opts.request_id,
-            falcon=prior,
+            prior=prior,
         )
 
     def validate(self, obs: dict[str, np.ndarray], opts: Options, history: FalconHistory | None = None) -> EngineRequest:
@@ -185,10 +189,10 @@ class PolicyService:
         """
         name = policy if policy in self.policies else self.default_policy
         if not self.accepting:
-            self.engine.metrics.rejected.labels(policy=name, reason="draining").inc()
+            self.metrics.rejected.labels(policy=name, reason="draining").inc()
             raise Unavailable("server is shutting down")
         if self.engine.full():
-            self.engine.metrics.rejected.labels(policy=name, reason="queue_full").inc()
+            self.metrics.rejected.labels(policy=name, reason="queue_full").inc()
             raise Overloaded(f"server at its limit of {self.engine.max_inflight} requests in flight")
 
     @contextmanager
@@ -213,9 +217,38 @@ class PolicyService:
             raise Internal("internal error") from e
         finally:
             policy, mode = self.labels(answer.options)
-            self.engine.metrics.count(transport, policy, mode, outcome_of(error))
+            self.metrics.count(transport, policy, mode, outcome_of(error))
 
-    # --- the call -------------------------------------------------------------------------------
+    def check_size(self, size: int) -> None:
+        """Refuse a body over the limit (a declared length before reading it, or the body's own)."""
+        if size > self.max_request_bytes:
+            raise InvalidArgument("request", f"{size} bytes exceeds the limit of {self.max_request_bytes}")
+
+    async def call(
+        self,
+        transport: str,
+        decode: Decode,
+        *,
+        size: int | None = None,
+        policy: str = "",
+        default_timeout_s: float | None = None,
+        history: FalconHistory | None = None,
+    ) -> ChunkResult:
+        """One Act call on any transport, the envelope written once: counted however it ends, the
+        size limit (``size``: the body's bytes, when known before decoding), load shed before
+        anything is decoded (``policy``: the name the request's path gives, for the label), the
+        transport's ``decode``, the deadline (the request's own, else ``default_timeout_s``), the
+        admission and the await, and the stream's mode state (``history``) kept from the answer."""
+        with self.answering(transport, f"{transport} act") as answer:
+            if size is not None:
+                self.check_size(size)
+            self.shed(policy)
+            req, timeout_s = await decode(answer)
+            result = await self.act(req, timeout_s=timeout_s if timeout_s is not None else default_timeout_s)
+            if history is not None:
+                history.record(result)
+            return result
+
     async def act(self, req: EngineRequest, timeout_s: float | None = None) -> ChunkResult:
         """Admit and await one chunk. Raises Overloaded, DeadlineExceeded or Unavailable, or the
         engine's InvalidArgument (an observation value out of range), DeadlineExceeded or Internal;
@@ -228,9 +261,9 @@ class PolicyService:
             req.timeout_s = timeout_s
         try:
             key, fut = self.engine.submit(req)
-        except QueueFull as e:
-            self.engine.metrics.rejected.labels(policy=req.policy, reason="queue_full").inc()
-            raise Overloaded(str(e)) from None
+        except Overloaded:
+            self.metrics.rejected.labels(policy=req.policy, reason="queue_full").inc()
+            raise
         try:
             return await fut  # ChunkResult, or the engine's DeadlineExceeded / Internal
         except asyncio.CancelledError:

@@ -55,6 +55,7 @@ class InvalidArgument(ServerError):
 
     def __init__(self, field: str, message: str):
         super().__init__(f"{field}: {message}", field)
+        self.reason = message
 
 
 class UnsupportedMediaType(ServerError):
@@ -66,7 +67,8 @@ class NotFound(ServerError):
 
 
 class Overloaded(ServerError):
-    """Admission refused: too many requests in flight. Retry after ``retry_after_s``."""
+    """Admission refused: too many requests in flight (in the frontend's count or the engine's).
+    Retry after ``retry_after_s``."""
 
     status = "resource_exhausted"
 
@@ -97,10 +99,18 @@ class Internal(ServerError):
     status = "internal"
 
 
-# The error class of each status that travels as an answer (the engine process sends the status).
+# The error class of each status that travels as an answer (the engine sends the status).
 BY_STATUS: dict[str, type[ServerError]] = {
     c.status: c for c in (InvalidArgument, UnsupportedMediaType, NotFound, Overloaded, DeadlineExceeded, Unavailable, Cancelled, Internal)
 }
+
+
+def error_from(status: str, message: str, field: str = "") -> ServerError:
+    """The exception an answer's status names (an unknown status is Internal)."""
+    cls = BY_STATUS.get(status, Internal)
+    if cls is InvalidArgument:
+        return InvalidArgument(field or "request", message)
+    return cls(message)
 
 
 def outcome_of(error: BaseException | None) -> str:

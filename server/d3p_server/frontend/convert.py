@@ -12,11 +12,11 @@ from google.protobuf.message import DecodeError, Message
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
-from .errors import InvalidArgument
-from .falcon import FalconHistory
-from .logutil import RateLimitedLog
-from .messages import ChunkResult, EngineRequest
+from ..wire.errors import InvalidArgument
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import ChunkResult, EngineRequest
 from .service import Options, PolicyService
+from .streams import FalconHistory
 
 _F32 = np.dtype("<f4")
 
@@ -87,11 +87,8 @@ def parse(message_type: type[Message], data: bytes, transport: str, metrics=None
 
 
 def response_to_pb(r: ChunkResult) -> pb.ActResponse:
-    a = r.actions
-    if a.dtype != _F32 or not a.flags.c_contiguous:
-        a = np.ascontiguousarray(a, dtype=_F32)
     return pb.ActResponse(
-        actions=pb.Tensor(name="actions", shape=a.shape, dtype=pb.DTYPE_FLOAT32, data=a.tobytes()),
+        actions=pb.Tensor(name="actions", shape=r.shape, dtype=pb.DTYPE_FLOAT32, data=r.actions),
         nfe=r.nfe,
         levels=r.levels,
         timing=pb.Timing(queue_ms=r.queue_ms, compute_ms=r.compute_ms, total_ms=r.total_ms),

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from ..wire.errors import Overloaded
+
 
 class Status(StrEnum):
     RUNNING = "running"
@@ -36,7 +38,7 @@ class Row:
 
     key: str  # the engine's unique key for the row (not the client's request_id)
     policy: str
-    mode: str  # "d3p" | "fixed" | "cp"
+    mode: str  # a d3p.v1.modes name
     steps: int  # K for fixed and cp modes
     top_level: int  # N of the policy
     min_nfe: int = 0
@@ -57,7 +59,7 @@ class Row:
     request_id: str = ""  # the client's id, echoed in the answer
     nfe_cap: int = 0  # the latency objective's cap on this d3p row's NFE now (0 = none)
     cap_applied: int = 0  # the lowest cap applied over the chain, echoed in the answer (0 = none)
-    falcon: Any = None  # mode falcon: the stream's messages.FalconPrior, read by the runner on the first step
+    prior: Any = None  # the stream's mode state (wire.messages.ModePrior), read by the mode's hooks on the first step
 
     def __post_init__(self) -> None:
         if self.level < 0:
@@ -84,14 +86,10 @@ class StepOutcome:
     next_levels: list[int]
     error: str | None = None  # a failed forward fails the planned rows, not the engine
     actions: dict[str, Any] = field(default_factory=dict)  # key -> (Tp, Da) chunk in environment units
-    # Falcon rows on their first step: the level the runner's selection started them at (the top
-    # level when no buffered chunk qualified); the selection's evaluation counts in their NFE
+    # Rows on their first step that a mode's hooks started below the top level (Falcon's selection;
+    # the top level when nothing qualified): the level, and that the start cost one evaluation
     starts: dict[str, int] = field(default_factory=dict)
-    trails: dict[str, Any] = field(default_factory=dict)  # finished Falcon rows: (levels, chunks bytes)
-
-
-class QueueFull(Exception):
-    """The server holds as many in-flight requests as it admits."""
+    answers: dict[str, dict[str, Any]] = field(default_factory=dict)  # finished rows: what their mode adds to the answer
 
 
 class NfeGovernor:
@@ -191,9 +189,9 @@ class Scheduler:
         return [r for rows in self._running.values() for r in rows.values()]
 
     def add(self, row: Row) -> None:
-        """Admit a row; raises QueueFull beyond ``max_inflight`` (never queues without bound)."""
+        """Admit a row; raises Overloaded beyond ``max_inflight`` (never queues without bound)."""
         if self.inflight >= self.max_inflight:
-            raise QueueFull(f"{self.inflight} requests in flight (limit {self.max_inflight})")
+            raise Overloaded(f"{self.inflight} requests in flight (limit {self.max_inflight})")
         row.seq = next(self._seq)
         rows = self._running.setdefault(row.policy, OrderedDict())
         if row.key in rows:

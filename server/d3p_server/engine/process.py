@@ -1,8 +1,8 @@
-"""The engine process: ``EngineCore`` fed over one socket pair per frontend process. It is started
-by the frontend (``ipc.EngineClient``) or, with ``--frontends N``, by the supervisor, which pass the
-sockets' descriptors in the config.
+"""The engine process: ``EngineCore`` fed over one socket pair per frontend process. Only
+``launch.spawn_engine`` starts it, for the single server and the ``--frontends N`` supervisor
+alike, passing the sockets' descriptors in the config (``wire.messages.EngineConfig``, as JSON).
 
-    python -m d3p_server.engine_proc CONFIG_JSON
+    python -m d3p_server.engine.process CONFIG_JSON
 
 The loop: drain every message waiting on the sockets, run one step, send that step's answers as one
 ``Done`` per frontend. While rows are in flight it polls without sleeping; when idle it blocks on
@@ -10,6 +10,10 @@ the sockets (up to 100 ms at a time, to notice a parent that died), so a lone re
 first step as soon as it arrives. The engine exits once every frontend has sent ``Stop`` (after
 answering what it holds) or closed its end. A load error is one line on stderr and exit status 2,
 which the frontend reports.
+
+Signals: the engine ignores SIGTERM and SIGINT. A signal to the whole process group (systemd's
+``KillMode=control-group``, a closing terminal, ``kill -- -PGID``) reaches it with its frontends;
+they drain, and it stops when they have, so no admitted request is lost to the signal.
 """
 
 from __future__ import annotations
@@ -26,11 +30,9 @@ import time
 from typing import Any
 
 import msgspec
-import numpy as np
 
-from .core import Answer, EngineCore
-from .errors import InvalidArgument, ServerError
-from .ipc import (
+from ..wire.errors import InvalidArgument
+from ..wire.ipc import (
     SOCKET_BUFFER,
     Done,
     Inspect,
@@ -39,36 +41,18 @@ from .ipc import (
     Pause,
     Ready,
     Resume,
-    RowIn,
-    RowOut,
     State,
     Stop,
     Submit,
     encode,
     to_engine,
 )
-from .logutil import RateLimitedLog
-from .messages import EngineRequest, FalconPrior
-from .metrics import EngineMetrics
-from .runner import PolicyRunner
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import ChunkResult, EngineConfig, EngineRequest, decode_config
+from .core import EngineCore
 
 log = logging.getLogger("d3p.engine")
 IDLE_POLL_MS = 100
-
-
-def _row_out(a: Answer) -> RowOut:
-    r = a.result
-    if r is None:
-        assert a.error is not None
-        return RowOut(
-            a.row.key, a.error.status, str(a.error), a.row.policy, a.row.mode, a.row.request_id, nfe=a.row.nfe, levels=list(a.row.levels)
-        )
-    actions = np.ascontiguousarray(r.actions, dtype="<f4")
-    return RowOut(
-        a.row.key, "ok", "", r.policy, r.mode, r.request_id, actions=actions.tobytes(), shape=(int(actions.shape[0]), int(actions.shape[1])),
-        nfe=r.nfe, levels=r.levels, act_steps=r.act_steps, checkpoint_digest=r.checkpoint_digest, queue_ms=r.queue_ms,
-        compute_ms=r.compute_ms, total_ms=r.total_ms, nfe_cap=r.nfe_cap, trail_levels=r.trail_levels, trail=r.trail,
-    )  # fmt: skip
 
 
 class EngineProcess:
@@ -90,7 +74,7 @@ class EngineProcess:
     def handle(self, conn: int, *frames: bytes) -> None:
         """Act on frames that arrived together from one frontend. The rows of all their ``Submit``
         messages are admitted at once (one screening pass per policy), then their cancels applied."""
-        rows: list[RowIn] = []
+        rows: list[EngineRequest] = []
         cancels: list[tuple[str, str]] = []
         for frame in frames:
             try:
@@ -118,49 +102,29 @@ class EngineProcess:
             if self.owner.get(key, (None, ""))[0] == conn:  # a frontend cancels only its own rows
                 self.core.cancel(policy, key)
 
-    def _admit(self, conn: int, rows: list[RowIn]) -> None:
-        refused: dict[str, ServerError] = {}
-        arrivals = []
+    def _admit(self, conn: int, rows: list[EngineRequest]) -> None:
+        refused: list[ChunkResult] = []
+        fresh = []
         for r in rows:
             if r.key in self.owner:  # a frontend's bug: never let two rows share an answer
-                refused[r.key] = InvalidArgument("key", f"{r.key!r} is already in flight")
+                refused.append(ChunkResult.failed(r, InvalidArgument("key", f"{r.key!r} is already in flight")))
                 self.limited.warning("duplicate-key", f"refused row key {r.key!r}: already in flight")
                 continue
             self.owner[r.key] = (conn, r.policy)
-            arrivals.append(
-                (
-                    r.key,
-                    EngineRequest(
-                        r.policy,
-                        r.obs,
-                        r.mode,
-                        r.steps,
-                        r.min_nfe,
-                        r.max_nfe,
-                        r.seed,
-                        r.request_id,
-                        r.timeout_s,
-                        None if r.falcon is None else FalconPrior(**msgspec.structs.asdict(r.falcon)),
-                    ),
-                    r.arrival,
-                )  # fmt: skip
-            )
-        for key, error in self.core.admit(arrivals):
-            del self.owner[key]
-            refused[key] = error
+            fresh.append(r)
+        for answer in self.core.admit(fresh):
+            del self.owner[answer.key]
+            refused.append(answer)
         if refused:
-            out = [
-                RowOut(r.key, refused[r.key].status, str(refused[r.key]), r.policy, r.mode, r.request_id) for r in rows if r.key in refused
-            ]
-            self._send(conn, Done(out))
+            self._send(conn, Done(refused))
 
-    def _answer(self, answers: list[Answer]) -> bool:
+    def _answer(self, answers: list[ChunkResult]) -> bool:
         """Send a step's answers, one ``Done`` per frontend; False if one cannot be sent."""
-        by_conn: dict[int, list[RowOut]] = {}
+        by_conn: dict[int, list[ChunkResult]] = {}
         for a in answers:
-            conn, _ = self.owner.pop(a.row.key, (-1, ""))
+            conn, _ = self.owner.pop(a.key, (-1, ""))
             if conn >= 0:
-                by_conn.setdefault(conn, []).append(_row_out(a))
+                by_conn.setdefault(conn, []).append(a)
         for conn, out in by_conn.items():
             if self.socks[conn].fileno() >= 0 and not self._send(conn, Done(out)):
                 return False
@@ -232,48 +196,50 @@ class EngineProcess:
                 return
 
 
+def load_core(cfg: EngineConfig) -> EngineCore:
+    """Load and warm every policy of ``cfg`` into an engine core (either layout); raises ValueError
+    naming the policy that failed."""
+    import torch
+
+    from d3p_policy import CheckpointError, resolve_device
+
+    from .metrics import EngineMetrics
+    from .runner import PolicyRunner
+
+    torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    runners = {}
+    for name, path in cfg.policies.items():
+        try:
+            runners[name] = PolicyRunner(name, path, device=device)
+        except (CheckpointError, ValueError, OSError) as e:
+            raise ValueError(f"policy {name}: {e}") from None
+        log.info("loaded policy %s from %s on %s (sha256 %s…)", name, path, device, runners[name].digest[:12])
+    for r in runners.values():
+        r.warmup()
+    return EngineCore(runners, cfg.max_batch_size, cfg.max_inflight, EngineMetrics(), cfg.slo_p99_ms, cfg.obs_bound)
+
+
 def main(argv: list[str] | None = None) -> int:
-    cfg = json.loads((argv or sys.argv[1:])[0])
-    # Ctrl-C reaches the whole process group: the frontends drain and then stop the engine.
+    # The group's SIGTERM / SIGINT reach the frontends too: they drain, then stop the engine.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    logging.basicConfig(level=cfg.get("log_level", "info").upper(), format="%(asctime)s %(levelname)s %(name)s[engine]: %(message)s")
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    cfg = decode_config((argv or sys.argv[1:])[0])
+    logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s[engine]: %(message)s")
     try:
-        import torch
-
-        from d3p_policy import CheckpointError, resolve_device
-
-        torch.set_num_threads(int(cfg.get("threads", 1)))
-        device = resolve_device(cfg.get("device", "auto"))
-        runners = {}
-        for name, path in cfg["policies"].items():
-            try:
-                runners[name] = PolicyRunner(name, path, device=device)
-            except (CheckpointError, ValueError, OSError) as e:
-                raise ValueError(f"policy {name}: {e}") from None
-            log.info("loaded policy %s from %s on %s (sha256 %s…)", name, path, device, runners[name].digest[:12])
-        for r in runners.values():
-            r.warmup()
-    except (CheckpointError, ValueError, OSError) as e:
+        core = load_core(cfg)
+    except (ValueError, OSError) as e:
         print(f"d3p-server: {e}", file=sys.stderr, flush=True)
         return 2
-    core = EngineCore(
-        runners,
-        int(cfg["max_batch_size"]),
-        int(cfg["max_inflight"]),
-        EngineMetrics(),
-        cfg.get("slo_p99_ms"),
-        float(cfg.get("obs_bound", 20.0)),
-    )
-    socks = [socket.socket(fileno=int(fd)) for fd in cfg["fds"]]
-    proc = EngineProcess(core, socks, int(cfg["parent"]))
-    ready = encode(
-        Ready(os.getpid(), {n: json.dumps(r.manifest) for n, r in runners.items()}, {n: r.description for n, r in runners.items()})
-    )
+    socks = [socket.socket(fileno=fd) for fd in cfg.fds]
+    proc = EngineProcess(core, socks, cfg.parent)
+    manifests, descriptions = core.describe()
+    ready = encode(Ready(os.getpid(), {n: json.dumps(m) for n, m in manifests.items()}, descriptions))
     for sock in socks:
         sock.setblocking(True)
         sock.send(ready)
     t0 = time.monotonic()
-    log.info("engine process %d ready (%d policies, %d frontends)", os.getpid(), len(runners), len(socks))
+    log.info("engine process %d ready (%d policies, %d frontends)", os.getpid(), len(core.runners), len(socks))
     proc.run()
     log.info("engine process %d stopping after %.0f s", os.getpid(), time.monotonic() - t0)
     for sock in socks:

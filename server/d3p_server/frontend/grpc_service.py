@@ -15,11 +15,12 @@ from google.protobuf.message import Message
 from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 
+from ..wire.errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
+from ..wire.logutil import RateLimitedLog
+from ..wire.messages import EngineRequest
 from .convert import info_to_pb, options_from_pb, parse, request_from_pb, response_to_pb
-from .errors import OUTCOMES, InvalidArgument, NotFound, Overloaded, ServerError, outcome_of, public_message
-from .falcon import FalconHistory
-from .logutil import RateLimitedLog
-from .service import PolicyService
+from .service import Answer, PolicyService
+from .streams import FalconHistory
 
 log = logging.getLogger("d3p.grpc")
 SERVICE = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
@@ -29,10 +30,9 @@ MAX_MESSAGE = 1000  # characters of a status message: well under gRPC's 16 KB me
 class PolicyServicer:
     """``d3p.v1.PolicyService`` over ``PolicyService``. Register it with ``add_to_server``."""
 
-    def __init__(self, service: PolicyService, max_request_bytes: int):
+    def __init__(self, service: PolicyService):
         self.service = service
-        self.max_request_bytes = max_request_bytes
-        self.metrics = service.engine.metrics
+        self.metrics = service.metrics
         self.limited = RateLimitedLog(log)
 
     async def _act(self, data: bytes, context: grpc.aio.ServicerContext) -> pb.ActResponse:
@@ -44,19 +44,15 @@ class PolicyServicer:
             raise AssertionError("unreachable") from None  # context.abort raises
 
     async def _answer(self, data: bytes, context: grpc.aio.ServicerContext, history: FalconHistory | None = None) -> pb.ActResponse:
-        """One request's answer, counted; raises its ServerError (a bug is a counted Internal).
+        """One request's answer, through the service's envelope; raises its ServerError.
         ``history``: the stream's Falcon history (StreamAct only)."""
-        with self.service.answering("grpc", "Act") as answer:
-            if len(data) > self.max_request_bytes:
-                raise InvalidArgument("request", f"{len(data)} bytes exceeds the limit of {self.max_request_bytes}")
-            self.service.shed()
+
+        async def decode(answer: Answer) -> tuple[EngineRequest, float | None]:
             request = parse(pb.ActRequest, data, "grpc", self.metrics, self.limited)
             answer.options = options_from_pb(request.options)
-            req = request_from_pb(self.service, request, answer.options, history)
-            result = await self.service.act(req, timeout_s=context.time_remaining())
-            if history is not None:
-                history.record(result)
-            return response_to_pb(result)
+            return request_from_pb(self.service, request, answer.options, history), context.time_remaining()
+
+        return response_to_pb(await self.service.call("grpc", decode, size=len(data), history=history))
 
     async def Act(self, request: bytes, context):  # noqa: N802 (gRPC method names)
         return await self._act(request, context)
