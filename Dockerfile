@@ -2,12 +2,12 @@
 #   docker build -t d3p-server .
 #   docker run -p 50051:50051 -p 8000:8000 d3p-server
 # Build arguments:
-#   BASE_IMAGE   a Debian bookworm image (default the public one; scripts/docker_smoke.sh can build a local one)
+#   BASE_IMAGE   a Debian bookworm image (default the public one; docker/smoke.sh can build a local one)
 #   TORCH_SPEC   the torch requirement; a wheel placed in docker/wheels/ is preferred over any index
 #   TORCH_INDEX  an extra package index for torch, e.g. PyTorch's CPU wheel index (default empty: torch
 #                comes from docker/wheels/ or the default index, where it is the large CUDA build)
 # pip may need the machine's CA bundle to reach the registry: put it at docker/certs/ca.crt before
-# building (scripts/docker_smoke.sh does); it is a public certificate list, used only by pip.
+# building (docker/smoke.sh does); it is a public certificate list, used only by pip.
 ARG BASE_IMAGE=debian:bookworm-slim
 FROM ${BASE_IMAGE}
 ARG BASE_IMAGE

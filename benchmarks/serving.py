@@ -3,9 +3,12 @@
     .venv/bin/python benchmarks/serving.py --out results/serving            # all three
     .venv/bin/python benchmarks/serving.py --only latency --repeats 5
 
-1. ``latency``: one client, ``act`` over gRPC and HTTP, d3p and fixed-10, against the compute floor
-   (NFE × the batch-1 forward + DDIM step time measured in-process) and each transport's own round
-   trip (an echo server on the same library, same run). Median of ``--repeats`` runs.
+1. ``latency``: one client, ``act`` over gRPC and HTTP, d3p and fixed-10, in each engine layout
+   (``--engine process`` and ``inprocess``, side by side in one run), against the in-process sample
+   (``DiffusionPolicy.sample`` at batch 1, the same observations and sampler), the compute floor
+   (NFE × the batch-1 forward + DDIM step) and each transport's own round trip: an echo server on
+   the same library, answering at once (hot) and, for gRPC, after the in-process sample's time
+   (delayed). Median of ``--repeats`` runs.
 2. ``throughput``: closed-loop clients (back to back) at 1, 8, 32, 64, 128, against the same
    server with continuous batching and with batching off (max batch 1: one request at a time).
 3. ``overload``: open-loop Poisson arrivals at 2× the sustainable rate measured in (2); admitted
@@ -96,6 +99,24 @@ def compute_floor_ms(repeats: int = 7, inner: int = 200) -> float:
     return statistics.median(times)
 
 
+def sample_ms(repeats: int, calls: int) -> dict[str, float]:
+    """Median p50 of one in-process ``DiffusionPolicy.sample`` at batch 1, torch threads 1, for
+    each latency row's policy and sampler: what a robot computing its chunks itself pays."""
+    torch.set_num_threads(1)
+    obs = load_observations(DEFAULT_OBS)
+    out = {}
+    for label, path, sampler in (("d3p", LIFT, "d3p"), ("fixed-10", ROOT / "checkpoints" / "lift-bc", "fixed:10")):
+        policy = load_checkpoint(path)
+        flats = [np.concatenate([o[k].ravel() for k in policy.spec.obs_keys])[None].astype(np.float32) for o in obs]
+        it = iter(range(10**9))
+
+        def call(policy=policy, flats=flats, sampler=sampler, it=it) -> None:
+            policy.sample(flats[next(it) % len(flats)], sampler)
+
+        out[label] = _median_p50_ms(call, repeats, calls)
+    return out
+
+
 def _empty_call_ms(c: PolicyClient, repeats: int, calls: int) -> float:
     """Median round trip of the cheapest call on the same server and client (gRPC GetPolicyInfo,
     HTTP GET /healthz): what the transport costs before any request handling."""
@@ -145,15 +166,27 @@ uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[1]), log_level="warning", l
 """
 
 
-def echo_rtt_ms(repeats: int, calls: int) -> dict[str, float]:
+# grpc_load's echo, answering after a delay (ms, argv[2]): what any gRPC server pays for an answer
+# that comes late (the client's and server's threads go idle in between), with no hand-off at all.
+GRPC_DELAYED_ECHO = GRPC_ECHO.replace(
+    "async def act(request, context):\n    return request",
+    "async def act(request, context):\n    await asyncio.sleep(float(sys.argv[2]) / 1000)\n    return request",
+)
+
+
+def echo_rtt_ms(repeats: int, calls: int, grpc_delay_ms: float | None = None) -> dict[str, float]:
     """Each transport's own round trip, p50: the Act request's bytes sent to an echo server on the
     same library and event loop as d3p-server (grpc.aio; uvicorn), from the same client library
-    (a grpcio channel; httpx). What a served call cannot go below."""
+    (a grpcio channel; httpx). What a served call cannot go below. With ``grpc_delay_ms``, only
+    the gRPC echo, answering that long after each request arrives (the delay included)."""
     obs = load_observations(DEFAULT_OBS)[0]
     body = pb.ActRequest(observation=[codec.encode(k, v) for k, v in obs.items()]).SerializeToString()
     out = {}
-    for transport, code, port in (("grpc", GRPC_ECHO, 50089), ("http", HTTP_ECHO, 8089)):
-        proc = subprocess.Popen([sys.executable, "-c", code, str(port)], stdout=subprocess.PIPE, text=True)
+    servers = [("grpc", GRPC_ECHO, 50089, []), ("http", HTTP_ECHO, 8089, [])]
+    if grpc_delay_ms is not None:
+        servers = [("grpc", GRPC_DELAYED_ECHO, 50088, [f"{grpc_delay_ms:.4f}"])]
+    for transport, code, port, extra in servers:
+        proc = subprocess.Popen([sys.executable, "-c", code, str(port), *extra], stdout=subprocess.PIPE, text=True)
         try:
             assert proc.stdout is not None and "ready" in proc.stdout.readline()
             if transport == "grpc":
@@ -179,46 +212,51 @@ def echo_rtt_ms(repeats: int, calls: int) -> dict[str, float]:
     return out
 
 
-def bench_latency(repeats: int, calls: int) -> dict:
+def bench_latency(repeats: int, calls: int, engines: list[str]) -> dict:
     floor = compute_floor_ms()
+    sample = sample_ms(repeats, calls)
     echo = echo_rtt_ms(repeats, calls)
+    delayed = echo_rtt_ms(repeats, calls, grpc_delay_ms=sample["fixed-10"])["grpc"]
     obs = load_observations(DEFAULT_OBS)
-    srv = ServerProcess(50091, 8091)
     rows = []
-    try:
-        for transport, url in (("grpc", "grpc://127.0.0.1:50091"), ("http", "http://127.0.0.1:8091")):
-            with PolicyClient(url, timeout=5) as c:
-                empty = _empty_call_ms(c, repeats, calls)
-                for label, opts in (
-                    ("d3p", {"policy": "lift"}),
-                    ("fixed-10", {"policy": "lift-bc", "mode": "fixed", "steps": 10}),
-                ):
-                    p50s, p99s, server50, nfe = [], [], [], []
-                    for _ in range(repeats):
-                        for i in range(20):
-                            c.act(obs[i], **opts)  # warm
-                        lat, srv_ms = [], []
-                        for i in range(calls):
-                            r = c.act(obs[i % len(obs)], **opts)
-                            lat.append(r.latency_ms)
-                            srv_ms.append(r.timing.total_ms)
-                            nfe.append(r.nfe)
-                        p50s.append(float(np.percentile(lat, 50)))
-                        p99s.append(float(np.percentile(lat, 99)))
-                        server50.append(float(np.percentile(srv_ms, 50)))
-                    mean_nfe = float(np.mean(nfe))
-                    rows.append({
-                        "transport": transport, "mode": label, "nfe_mean": mean_nfe,
-                        "latency_ms_p50": statistics.median(p50s), "latency_ms_p99": statistics.median(p99s),
-                        "server_ms_p50": statistics.median(server50), "compute_floor_ms": mean_nfe * floor,
-                        "overhead_ms_p50": statistics.median(p50s) - mean_nfe * floor,
-                        "transport_overhead_ms_p50": statistics.median(p50s) - statistics.median(server50),
-                        "empty_call_ms_p50": empty, "echo_rtt_ms_p50": echo[transport],
-                        "overhead_over_echo_ms_p50": statistics.median(p50s) - mean_nfe * floor - echo[transport],
-                    })  # fmt: skip
-    finally:
-        srv.stop()
-    return {"step_floor_ms": floor, "echo_rtt_ms_p50": echo, "repeats": repeats, "calls_per_repeat": calls, "rows": rows}
+    for engine in engines:
+        srv = ServerProcess(50091, 8091, extra=("--engine", engine))
+        try:
+            for transport, url in (("grpc", "grpc://127.0.0.1:50091"), ("http", "http://127.0.0.1:8091")):
+                with PolicyClient(url, timeout=5) as c:
+                    empty = _empty_call_ms(c, repeats, calls)
+                    for label, opts in (
+                        ("d3p", {"policy": "lift"}),
+                        ("fixed-10", {"policy": "lift-bc", "mode": "fixed", "steps": 10}),
+                    ):
+                        p50s, p99s, server50, nfe = [], [], [], []
+                        for _ in range(repeats):
+                            for i in range(20):
+                                c.act(obs[i], **opts)  # warm
+                            lat, srv_ms = [], []
+                            for i in range(calls):
+                                r = c.act(obs[i % len(obs)], **opts)
+                                lat.append(r.latency_ms)
+                                srv_ms.append(r.timing.total_ms)
+                                nfe.append(r.nfe)
+                            p50s.append(float(np.percentile(lat, 50)))
+                            p99s.append(float(np.percentile(lat, 99)))
+                            server50.append(float(np.percentile(srv_ms, 50)))
+                        mean_nfe, p50 = float(np.mean(nfe)), statistics.median(p50s)
+                        rows.append({
+                            "engine": engine, "transport": transport, "mode": label, "nfe_mean": mean_nfe,
+                            "latency_ms_p50": p50, "latency_ms_p99": statistics.median(p99s),
+                            "server_ms_p50": statistics.median(server50), "compute_floor_ms": mean_nfe * floor,
+                            "in_process_sample_ms_p50": sample[label], "overhead_over_sample_ms_p50": p50 - sample[label],
+                            "overhead_ms_p50": p50 - mean_nfe * floor,
+                            "transport_overhead_ms_p50": p50 - statistics.median(server50),
+                            "empty_call_ms_p50": empty, "echo_rtt_ms_p50": echo[transport],
+                            "overhead_over_echo_ms_p50": p50 - sample[label] - echo[transport],
+                        })  # fmt: skip
+        finally:
+            srv.stop()
+    return {"step_floor_ms": floor, "in_process_sample_ms_p50": sample, "echo_rtt_ms_p50": echo, "grpc_delayed_echo_ms_p50": delayed,
+            "grpc_echo_delay_ms": sample["fixed-10"], "repeats": repeats, "calls_per_repeat": calls, "engines": engines, "rows": rows}  # fmt: skip
 
 
 def _closed(url: str, clients: int, duration: float, mode: str = "fixed", steps: int = 10) -> dict:
@@ -343,6 +381,7 @@ def main() -> None:
     ap.add_argument("--slo-ms", type=float, default=50.0, help="overload-slo: the server's --slo-p99-ms")
     ap.add_argument("--repeats", type=int, default=5, help="latency: runs whose medians are reported")
     ap.add_argument("--calls", type=int, default=200, help="latency: calls per run")
+    ap.add_argument("--engine", action="append", choices=["process", "inprocess"], help="latency: engine layouts (default both)")
     ap.add_argument("--duration", type=float, default=8.0, help="throughput/overload: seconds per point")
     ap.add_argument("--runs", type=int, default=3, help="throughput: full sweeps; rows report medians")
     ap.add_argument("--clients", type=int, action="append", default=None, help="throughput: client counts (default 1 8 32 64 128)")
@@ -359,13 +398,18 @@ def main() -> None:
         "server_args": list(args.server_arg),
     }
     if "latency" in only:
-        r = bench_latency(args.repeats, args.calls)
+        r = bench_latency(args.repeats, args.calls, args.engine or ["process", "inprocess"])
         (args.out / "latency.json").write_text(json.dumps({"meta": meta, **r}, indent=2) + "\n")
-        print(f"batch-1 step floor {r['step_floor_ms']:.3f} ms")
+        sample, echo = r["in_process_sample_ms_p50"], r["echo_rtt_ms_p50"]
+        print(
+            f"batch-1 step floor {r['step_floor_ms']:.3f} ms; in-process sample d3p {sample['d3p']:.2f} ms, fixed-10 {sample['fixed-10']:.2f} ms"
+        )
+        print(f"echo p50: gRPC {echo['grpc']:.2f} ms hot, {r['grpc_delayed_echo_ms_p50']:.2f} ms answering after {r['grpc_echo_delay_ms']:.2f} ms"
+              f" ({r['grpc_delayed_echo_ms_p50'] - r['grpc_echo_delay_ms']:.2f} ms beyond the delay); HTTP {echo['http']:.2f} ms")  # fmt: skip
         for row in r["rows"]:
-            print(f"  {row['transport']:>4} {row['mode']:>8}: p50 {row['latency_ms_p50']:.2f} ms  p99 {row['latency_ms_p99']:.2f} ms  floor {row['compute_floor_ms']:.2f} ms  "
-                  f"server p50 {row['server_ms_p50']:.2f} ms  echo {row['echo_rtt_ms_p50']:.2f} ms  p50 - floor - echo {row['overhead_over_echo_ms_p50']:.2f} ms  "
-                  f"(empty call {row['empty_call_ms_p50']:.2f} ms)")  # fmt: skip
+            print(f"  {row['engine']:>9} {row['transport']:>4} {row['mode']:>8}: p50 {row['latency_ms_p50']:.2f} ms  p99 {row['latency_ms_p99']:.2f} ms  "
+                  f"sample {row['in_process_sample_ms_p50']:.2f} ms  overhead {row['overhead_over_sample_ms_p50']:.2f} ms "
+                  f"(minus the hot echo {row['overhead_over_echo_ms_p50']:.2f} ms)  server p50 {row['server_ms_p50']:.2f} ms")  # fmt: skip
     sustainable = None
     if "throughput" in only:
         r = bench_throughput(args.duration, args.clients or [1, 8, 32, 64, 128], args.runs)

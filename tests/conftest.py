@@ -111,7 +111,7 @@ class ServerThread:
         return f"http://127.0.0.1:{self.server.http_port}"
 
     def inspect(self):
-        """What the engine process holds (``ipc.State``: rows, runner state per policy, paused)."""
+        """What the engine holds (``wire.ipc.State``: rows, runner state per policy, paused)."""
         state = asyncio.run_coroutine_threadsafe(self.server.engine.inspect(), self.loop).result(timeout=10)
         assert state is not None, "the engine process did not answer Inspect"
         return state

@@ -124,3 +124,25 @@ def test_quaternion_observations_get_one_sign_and_survive_the_round_trip(tmp_pat
     # A manifest written before quaternion slices existed still loads, with no canonicalisation.
     legacy = {k: v for k, v in norm.to_dict().items() if not k.startswith("obs_quat")}
     assert Normalizer.from_dict(legacy).quat_slices == []
+
+
+# The finished runs whose resume state has not left the tree yet (docs/design.md, "What the
+# repository keeps"): it leaves in the next submission, which empties this set. No other run may
+# hold any, and a run in progress that commits its state adds itself here until it finishes.
+RESUME_STATE_PENDING_REMOVAL = {
+    "can-cp-s0", "can-cp-s1", "can-d3p-s0", "can-d3p-s1", "can-dppo-s0", "can-dppo-s1", "lift-cp-s0", "lift-cp-s1",
+    "lift-d3p-beta0-s0", "lift-d3p-s0", "lift-d3p-s1", "lift-dppo-s0", "lift-dppo-s1", "square-dppo-s0",
+    "square-dppo-t-s0", "square-dppo-t-s1",
+}  # fmt: skip
+TREE_LIMIT_MIB = 360  # 353 MiB (`du -sh checkpoints`: 354M) with the set above; 200 once it is empty
+
+
+def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
+    root = Path(__file__).resolve().parent.parent / "checkpoints"
+    holding = {p.parent.name for p in root.glob("*/resume.*")}
+    assert holding <= RESUME_STATE_PENDING_REMOVAL, sorted(holding - RESUME_STATE_PENDING_REMOVAL)
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 2**20
+    assert size < TREE_LIMIT_MIB, f"checkpoints/ holds {size:.0f} MiB (limit {TREE_LIMIT_MIB} MiB)"
+    for manifest in root.glob("*/manifest.json"):  # what a result needs stays: the weights the manifest names
+        weights = json.loads(manifest.read_text())["weights"]
+        assert (manifest.parent / weights["file"]).stat().st_size == weights["bytes"], manifest.parent.name

@@ -113,8 +113,32 @@ def test_a_served_falcon_stream_equals_in_process(tmp_path: Path) -> None:
             assert session.act(obs[0], **options).nfe == 10
             with pytest.raises(InvalidInput, match="NFE bounds"):
                 session.act(obs[0], **options, max_nfe=3)
+        assert _raw_stream_nfe(server, obs[:2], flat=True) == _raw_stream_nfe(server, obs[:2], flat=False) == [10, 2]
     finally:
         server.stop()
+
+
+def _raw_stream_nfe(server: ServerThread, obs: list, flat: bool) -> list[int]:
+    """A StreamAct whose Falcon parameters travel as ``params.falcon`` or, as clients written
+    before the oneof send them, as the flat fields 8 and 9: the server reads both."""
+    import grpc
+
+    from d3p.v1 import codec
+    from d3p.v1 import policy_pb2 as pb
+    from d3p.v1 import policy_pb2_grpc as pb_grpc
+
+    def request(o: dict) -> pb.ActRequest:
+        opts = pb.ActOptions(mode=pb.MODE_FALCON, seed=5)
+        if flat:
+            opts.falcon_epsilon, opts.falcon_kappa = 1e9, 0.001
+        else:
+            opts.falcon.epsilon, opts.falcon.kappa = 1e9, 0.001
+        return pb.ActRequest(observation=[codec.encode(k, v) for k, v in o.items()], options=opts)
+
+    with grpc.insecure_channel(f"127.0.0.1:{server.server.grpc_port}") as ch:
+        answers = list(pb_grpc.PolicyServiceStub(ch).StreamAct(iter([request(o) for o in obs]), timeout=10))
+    assert not any(a.HasField("error") for a in answers), [a.error for a in answers]
+    return [a.nfe for a in answers]
 
 
 def test_a_stream_history_is_bounded_in_time_and_by_policy() -> None:

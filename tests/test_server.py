@@ -24,6 +24,7 @@ from d3p.v1 import codec
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1 import policy_pb2_grpc as pb_grpc
 from d3p_client import (
+    ActOptions,
     AsyncPolicyClient,
     DeadlineExceeded,
     InvalidInput,
@@ -308,7 +309,7 @@ def test_async_client_has_the_sync_clients_calls(server: ServerThread) -> None:
                 with pytest.raises(TypeError):
                     await session.act(obs, stpes=3)  # type: ignore[call-arg]
             async with AsyncPolicyClient(url, check_inputs=False) as c:
-                req = await c._prepare(as64, "", "fixed", 2, 0, 0, 2, "")
+                req = await c._prepare(as64, ActOptions(mode="fixed", steps=2, seed=2))
                 assert {t.dtype for t in req.observation} == {pb.DTYPE_FLOAT32}  # converted, though not checked
                 unchecked.append((await c.act(as64, mode="fixed", steps=2, seed=2)).actions)
         return streamed, listed, unchecked

@@ -7,6 +7,7 @@ result = client.act(obs)          # result.actions (Tp, Da), result.nfe, result.
 
 from .client import AsyncPolicyClient, AsyncStreamSession, PolicyClient, RetryPolicy, StreamSession
 from .types import (
+    ActOptions,
     ActResult,
     ClientError,
     DeadlineExceeded,
@@ -23,6 +24,7 @@ from .types import (
 
 __version__ = "0.1.0"
 __all__ = [
+    "ActOptions",
     "AsyncStreamSession",
     "ActResult",
     "AsyncPolicyClient",

@@ -4,6 +4,7 @@
     info = client.info()
     result = client.act(obs)                       # obs: {key: np.ndarray} as info().observation says
     result = client.act(obs, mode="fixed", steps=5, max_nfe=4, seed=0)
+    fast = ActOptions(mode="d3p", max_nfe=4); result = client.act(obs, fast, seed=1)   # options + overrides
 
 Every call has a timeout; UNAVAILABLE (server not up yet, draining, connection refused) is retried
 with exponential backoff a bounded number of times; every other failure raises at once as one of
@@ -28,23 +29,22 @@ import grpc
 import httpx
 import numpy as np
 
-from d3p.v1 import codec
+from d3p.v1 import codec, modes
 from d3p.v1 import policy_pb2 as pb
 from d3p.v1 import policy_pb2_grpc as pb_grpc
 
 from .types import (
+    HTTP_STATUS,
+    ActOptions,
     ActResult,
     ClientError,
     DeadlineExceeded,
     InvalidInput,
-    Overloaded,
     PolicyInfo,
-    PolicyNotFound,
-    ServerError,
     TensorSpec,
     Timing,
-    Unauthenticated,
     Unavailable,
+    error_for,
 )
 
 PROTOBUF = "application/x-protobuf"
@@ -152,25 +152,23 @@ def _tensor(name: str, a: np.ndarray, shape: list[int] | None) -> pb.Tensor:
     return pb.Tensor(name=name, shape=shape if shape is not None else a.shape, dtype=pb.DTYPE_FLOAT32, data=a.tobytes())
 
 
-def _options(
-    policy: str,
-    mode: str,
-    steps: int,
-    max_nfe: int,
-    min_nfe: int,
-    seed: int | None,
-    request_id: str,
-    falcon: tuple[float, float] = (0.0, 0.0),
-) -> pb.ActOptions:
-    if mode not in _MODES:
-        raise InvalidInput(f"options.mode: must be 'd3p', 'fixed', 'cp', 'falcon' or '', got {mode!r}", "options.mode")
-    opts = pb.ActOptions(
-        policy=policy, mode=_MODES[mode], steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, request_id=request_id,
-        falcon_epsilon=falcon[0], falcon_kappa=falcon[1],
-    )  # fmt: skip
-    if seed is not None:
-        opts.seed = seed
+def _options(o: ActOptions, request_id: str) -> pb.ActOptions:
+    if o.mode not in _MODES:
+        raise InvalidInput(f"options.mode: must be {modes.listed()} or '', got {o.mode!r}", "options.mode")
+    opts = pb.ActOptions(policy=o.policy, mode=_MODES[o.mode], steps=o.steps, max_nfe=o.max_nfe, min_nfe=o.min_nfe, request_id=request_id)
+    if o.seed is not None:
+        opts.seed = o.seed
+    if o.falcon_epsilon or o.falcon_kappa or o.mode == "falcon":
+        opts.falcon.epsilon, opts.falcon.kappa = o.falcon_epsilon, o.falcon_kappa
     return opts
+
+
+def _options_of(options: ActOptions | None, overrides: dict[str, Any]) -> ActOptions:
+    """``act``'s options: ``options`` (or the defaults) with the named fields replaced."""
+    return (options or _DEFAULT_OPTIONS).with_(**overrides)
+
+
+_DEFAULT_OPTIONS = ActOptions()
 
 
 def http_act_payload(req: pb.ActRequest, timeout_s: float) -> tuple[bytes, dict[str, str]]:
@@ -209,38 +207,20 @@ def result_from_pb(m: pb.ActResponse, latency_ms: float, attempts: int) -> ActRe
 
 def _grpc_error(e: grpc.RpcError) -> ClientError:
     code, details = e.code(), e.details() or ""
-    if code == grpc.StatusCode.INVALID_ARGUMENT:
-        return InvalidInput(details, details.split(":", 1)[0] if ":" in details else None)
-    if code == grpc.StatusCode.NOT_FOUND:
-        return PolicyNotFound(details)
+    retry = None
     if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
-        retry = None
         for k, v in e.trailing_metadata() or ():
             if k == "retry-after-ms":
                 retry = float(v) / 1000
-        return Overloaded(details, retry)
-    if code == grpc.StatusCode.DEADLINE_EXCEEDED:
-        return DeadlineExceeded(details or "deadline exceeded")
-    if code == grpc.StatusCode.UNAVAILABLE:
-        return Unavailable(details or "server unavailable")
-    if code == grpc.StatusCode.UNAUTHENTICATED:
-        return Unauthenticated(details)
-    return ServerError(f"{code.name}: {details}")
+    field = details.split(":", 1)[0] if ":" in details else None
+    defaults = {grpc.StatusCode.DEADLINE_EXCEEDED: "deadline exceeded", grpc.StatusCode.UNAVAILABLE: "server unavailable"}
+    return error_for(code.name.lower(), details or defaults.get(code, ""), field, retry, generic=f"{code.name}: {details}")
 
 
 def _stream_error(e: pb.Error) -> ClientError:
     """A StreamAct message's error as the exception Act would have raised for it."""
-    if e.code == "invalid_argument":
-        return InvalidInput(e.message, e.field or None)
-    if e.code == "not_found":
-        return PolicyNotFound(e.message)
-    if e.code == "resource_exhausted":
-        return Overloaded(e.message, e.retry_after_ms / 1000 if e.retry_after_ms else None)
-    if e.code == "deadline_exceeded":
-        return DeadlineExceeded(e.message)
-    if e.code == "unavailable":
-        return Unavailable(e.message)
-    return ServerError(f"{e.code.upper()}: {e.message}")
+    retry = e.retry_after_ms / 1000 if e.retry_after_ms else None
+    return error_for(e.code, e.message, e.field or None, retry, generic=f"{e.code.upper()}: {e.message}")
 
 
 def _http_error(r: httpx.Response) -> ClientError:
@@ -249,20 +229,11 @@ def _http_error(r: httpx.Response) -> ClientError:
         message, field = err.get("message", r.text), err.get("field")
     except Exception:
         message, field = r.text, None
-    if r.status_code == 422:
-        return InvalidInput(message, field)
-    if r.status_code == 404:
-        return PolicyNotFound(message)
-    if r.status_code == 429:
-        ra = r.headers.get("retry-after")
-        return Overloaded(message, float(ra) if ra else None)
-    if r.status_code == 504:
-        return DeadlineExceeded(message)
-    if r.status_code == 503:
-        return Unavailable(message)
-    if r.status_code == 401:
-        return Unauthenticated(message)
-    return ServerError(f"HTTP {r.status_code}: {message}")
+    ra = r.headers.get("retry-after")
+    status = HTTP_STATUS.get(r.status_code, "")
+    if status == "unsupported_media_type":  # this client sends only what the server takes: a server fault
+        status = ""
+    return error_for(status, message, field, float(ra) if ra else None, generic=f"HTTP {r.status_code}: {message}")
 
 
 def _parse_url(url: str) -> tuple[str, str, bool]:
@@ -352,17 +323,12 @@ class _ClientCore:
         self._info.setdefault(info.name, info)
         return info
 
-    def _request(
-        self, obs: dict[str, Any], info: PolicyInfo | None, policy: str, mode: str, steps: int, max_nfe: int, min_nfe: int,
-        seed: int | None, request_id: str, falcon: tuple[float, float] = (0.0, 0.0),
-    ) -> pb.ActRequest:  # fmt: skip
-        enc = self._encoders.get(policy)
+    def _request(self, obs: dict[str, Any], info: PolicyInfo | None, o: ActOptions) -> pb.ActRequest:
+        enc = self._encoders.get(o.policy)
         if enc is None or enc.info is not info:
-            enc = self._encoders[policy] = ObservationEncoder(info)
-        rid = request_id or f"{self._id_prefix}-{next(self._ids)}"
-        return pb.ActRequest(
-            observation=enc.tensors(obs, self.check_inputs), options=_options(policy, mode, steps, max_nfe, min_nfe, seed, rid, falcon)
-        )
+            enc = self._encoders[o.policy] = ObservationEncoder(info)
+        rid = o.request_id or f"{self._id_prefix}-{next(self._ids)}"
+        return pb.ActRequest(observation=enc.tensors(obs, self.check_inputs), options=_options(o, rid))
 
     def _backoff_s(self, attempt: int) -> float:
         """The wait after failed try ``attempt`` (1-based): doubling from ``backoff_s``, capped."""
@@ -466,28 +432,15 @@ class PolicyClient(_ClientCore):
             return [info_from_pb(p) for p in resp.policies]
         return [info_from_json(p) for p in self._http_call("GET", "/v1/policies").json()["policies"]]
 
-    def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon=(0.0, 0.0)) -> pb.ActRequest:
-        info = self.info(policy) if self.check_inputs else None
-        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon)
+    def _prepare(self, obs: dict[str, Any], o: ActOptions) -> pb.ActRequest:
+        info = self.info(o.policy) if self.check_inputs else None
+        return self._request(obs, info, o)
 
-    def act(
-        self,
-        obs: dict[str, Any],
-        *,
-        policy: str = "",
-        mode: str = "",
-        steps: int = 0,
-        max_nfe: int = 0,
-        min_nfe: int = 0,
-        seed: int | None = None,
-        request_id: str = "",
-        timeout: float | None = None,
-        falcon_epsilon: float = 0.0,
-        falcon_kappa: float = 0.0,
-    ) -> ActResult:
-        """One action chunk for one observation."""
-        req = self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
-        t = self.timeout if timeout is None else timeout
+    def act(self, obs: dict[str, Any], options: ActOptions | None = None, **overrides: Any) -> ActResult:
+        """One action chunk for one observation. ``options`` and/or its fields by name (``ActOptions``)."""
+        o = _options_of(options, overrides)
+        req = self._prepare(obs, o)
+        t = self.timeout if o.timeout is None else o.timeout
         if self.kind == "grpc":
 
             def call(remaining: float):
@@ -533,31 +486,15 @@ class StreamSession:
         except grpc.RpcError as e:
             self._answers.put(_grpc_error(e))
 
-    def act(
-        self,
-        obs: dict[str, Any],
-        *,
-        policy: str = "",
-        mode: str = "",
-        steps: int = 0,
-        max_nfe: int = 0,
-        min_nfe: int = 0,
-        seed: int | None = None,
-        request_id: str = "",
-        timeout: float | None = None,
-        falcon_epsilon: float = 0.0,
-        falcon_kappa: float = 0.0,
-    ) -> ActResult:
+    def act(self, obs: dict[str, Any], options: ActOptions | None = None, **overrides: Any) -> ActResult:
         """The same options as ``PolicyClient.act`` (a misspelt one is a TypeError, not ignored)."""
         if self._closed:
             raise ClientError("stream session is closed")
-        timeout = self.timeout if timeout is None else timeout
+        o = _options_of(options, overrides)
+        timeout = self.timeout if o.timeout is None else o.timeout
         if self.client.kind != "grpc":
-            return self.client.act(
-                obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
-                timeout=timeout, falcon_epsilon=falcon_epsilon, falcon_kappa=falcon_kappa,
-            )  # fmt: skip
-        req = self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
+            return self.client.act(obs, o, timeout=timeout)
+        req = self.client._prepare(obs, o)
         t0 = time.perf_counter()
         self._requests.put(req)
         try:
@@ -679,28 +616,15 @@ class AsyncPolicyClient(_ClientCore):
             return [info_from_pb(p) for p in resp.policies]
         return [info_from_json(p) for p in (await self._http_call("GET", "/v1/policies")).json()["policies"]]
 
-    async def _prepare(self, obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon=(0.0, 0.0)) -> pb.ActRequest:
-        info = await self.info(policy) if self.check_inputs else None
-        return self._request(obs, info, policy, mode, steps, max_nfe, min_nfe, seed, request_id, falcon)
+    async def _prepare(self, obs: dict[str, Any], o: ActOptions) -> pb.ActRequest:
+        info = await self.info(o.policy) if self.check_inputs else None
+        return self._request(obs, info, o)
 
-    async def act(
-        self,
-        obs: dict[str, Any],
-        *,
-        policy: str = "",
-        mode: str = "",
-        steps: int = 0,
-        max_nfe: int = 0,
-        min_nfe: int = 0,
-        seed: int | None = None,
-        request_id: str = "",
-        timeout: float | None = None,
-        falcon_epsilon: float = 0.0,
-        falcon_kappa: float = 0.0,
-    ) -> ActResult:
-        """One action chunk for one observation."""
-        req = await self._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
-        t = self.timeout if timeout is None else timeout
+    async def act(self, obs: dict[str, Any], options: ActOptions | None = None, **overrides: Any) -> ActResult:
+        """One action chunk for one observation. ``options`` and/or its fields by name (``ActOptions``)."""
+        o = _options_of(options, overrides)
+        req = await self._prepare(obs, o)
+        t = self.timeout if o.timeout is None else o.timeout
         if self.kind == "grpc":
 
             async def call(remaining: float):
@@ -735,31 +659,15 @@ class AsyncStreamSession:
         self._closed = False
         self._call = client._stub.StreamAct(metadata=client._metadata) if client.kind == "grpc" else None
 
-    async def act(
-        self,
-        obs: dict[str, Any],
-        *,
-        policy: str = "",
-        mode: str = "",
-        steps: int = 0,
-        max_nfe: int = 0,
-        min_nfe: int = 0,
-        seed: int | None = None,
-        request_id: str = "",
-        timeout: float | None = None,
-        falcon_epsilon: float = 0.0,
-        falcon_kappa: float = 0.0,
-    ) -> ActResult:
+    async def act(self, obs: dict[str, Any], options: ActOptions | None = None, **overrides: Any) -> ActResult:
         """The same options as ``AsyncPolicyClient.act``."""
         if self._closed:
             raise ClientError("stream session is closed")
-        timeout = self.timeout if timeout is None else timeout
+        o = _options_of(options, overrides)
+        timeout = self.timeout if o.timeout is None else o.timeout
         if self._call is None:
-            return await self.client.act(
-                obs, policy=policy, mode=mode, steps=steps, max_nfe=max_nfe, min_nfe=min_nfe, seed=seed, request_id=request_id,
-                timeout=timeout, falcon_epsilon=falcon_epsilon, falcon_kappa=falcon_kappa,
-            )  # fmt: skip
-        req = await self.client._prepare(obs, policy, mode, steps, max_nfe, min_nfe, seed, request_id, (falcon_epsilon, falcon_kappa))
+            return await self.client.act(obs, o, timeout=timeout)
+        req = await self.client._prepare(obs, o)
         t0 = time.perf_counter()
         try:
             await self._call.write(req)

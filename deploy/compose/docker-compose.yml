@@ -1,7 +1,7 @@
 # The server, Prometheus scraping it, and Grafana with the datasource and the d3p dashboard.
 #   docker compose -f deploy/compose/docker-compose.yml up --build
 # then Grafana on http://localhost:3000 (admin / admin), Prometheus on :9090, the server on
-# :50051 (gRPC) and :8000 (HTTP). scripts/compose_smoke.sh brings up the first two offline.
+# :50051 (gRPC) and :8000 (HTTP). deploy/compose/smoke.sh brings up the first two offline.
 services:
   d3p:
     build:

@@ -24,39 +24,45 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13\x64\x33p/v1/policy.proto\x12\x06\x64\x33p.v1\"Q\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1c\n\x05\x64type\x18\x03 \x01(\x0e\x32\r.d3p.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"\xc7\x01\n\nActOptions\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x1a\n\x04mode\x18\x02 \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\r\n\x05steps\x18\x03 \x01(\r\x12\x0f\n\x07max_nfe\x18\x04 \x01(\r\x12\x0f\n\x07min_nfe\x18\x05 \x01(\r\x12\x11\n\x04seed\x18\x06 \x01(\x04H\x00\x88\x01\x01\x12\x12\n\nrequest_id\x18\x07 \x01(\t\x12\x16\n\x0e\x66\x61lcon_epsilon\x18\x08 \x01(\x01\x12\x14\n\x0c\x66\x61lcon_kappa\x18\t \x01(\x01\x42\x07\n\x05_seed\"V\n\nActRequest\x12#\n\x0bobservation\x18\x01 \x03(\x0b\x32\x0e.d3p.v1.Tensor\x12#\n\x07options\x18\x02 \x01(\x0b\x32\x12.d3p.v1.ActOptions\"@\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x12\n\ncompute_ms\x18\x02 \x01(\x01\x12\x10\n\x08total_ms\x18\x03 \x01(\x01\"\x88\x02\n\x0b\x41\x63tResponse\x12\x1f\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0e.d3p.v1.Tensor\x12\x0b\n\x03nfe\x18\x02 \x01(\r\x12\x0e\n\x06levels\x18\x03 \x03(\r\x12\x1e\n\x06timing\x18\x04 \x01(\x0b\x32\x0e.d3p.v1.Timing\x12\x0e\n\x06policy\x18\x05 \x01(\t\x12\x19\n\x11\x63heckpoint_digest\x18\x06 \x01(\t\x12\x12\n\nrequest_id\x18\x07 \x01(\t\x12\x11\n\tact_steps\x18\x08 \x01(\r\x12\x1a\n\x04mode\x18\t \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\x0f\n\x07nfe_cap\x18\n \x01(\r\x12\x1c\n\x05\x65rror\x18\x0b \x01(\x0b\x32\r.d3p.v1.Error\"M\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05\x66ield\x18\x03 \x01(\t\x12\x16\n\x0eretry_after_ms\x18\x04 \x01(\r\"G\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1c\n\x05\x64type\x18\x03 \x01(\x0e\x32\r.d3p.v1.DType\"\xb2\x02\n\nPolicyInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\'\n\x0bobservation\x18\x03 \x03(\x0b\x32\x12.d3p.v1.TensorSpec\x12\"\n\x06\x61\x63tion\x18\x04 \x01(\x0b\x32\x12.d3p.v1.TensorSpec\x12\x11\n\tact_steps\x18\x05 \x01(\r\x12\x12\n\nnum_levels\x18\x06 \x01(\r\x12\x13\n\x0bhas_adaptor\x18\x07 \x01(\x08\x12\x17\n\x0f\x61\x64\x61ptor_trained\x18\x08 \x01(\x08\x12\"\n\x0c\x64\x65\x66\x61ult_mode\x18\t \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\x19\n\x11\x63heckpoint_digest\x18\n \x01(\t\x12\x13\n\x0b\x64\x65scription\x18\x0b \x01(\t\x12\x12\n\nis_default\x18\x0c \x01(\x08\"&\n\x14GetPolicyInfoRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\"\x15\n\x13ListPoliciesRequest\"<\n\x14ListPoliciesResponse\x12$\n\x08policies\x18\x01 \x03(\x0b\x32\x12.d3p.v1.PolicyInfo*D\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x11\n\rDTYPE_FLOAT64\x10\x02*X\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x0c\n\x08MODE_D3P\x10\x01\x12\x0e\n\nMODE_FIXED\x10\x02\x12\x0b\n\x07MODE_CP\x10\x03\x12\x0f\n\x0bMODE_FALCON\x10\x04\x32\x87\x02\n\rPolicyService\x12.\n\x03\x41\x63t\x12\x12.d3p.v1.ActRequest\x1a\x13.d3p.v1.ActResponse\x12\x38\n\tStreamAct\x12\x12.d3p.v1.ActRequest\x1a\x13.d3p.v1.ActResponse(\x01\x30\x01\x12\x41\n\rGetPolicyInfo\x12\x1c.d3p.v1.GetPolicyInfoRequest\x1a\x12.d3p.v1.PolicyInfo\x12I\n\x0cListPolicies\x12\x1b.d3p.v1.ListPoliciesRequest\x1a\x1c.d3p.v1.ListPoliciesResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13\x64\x33p/v1/policy.proto\x12\x06\x64\x33p.v1\"Q\n\x06Tensor\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1c\n\x05\x64type\x18\x03 \x01(\x0e\x32\r.d3p.v1.DType\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\"\x81\x02\n\nActOptions\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12\x1a\n\x04mode\x18\x02 \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\r\n\x05steps\x18\x03 \x01(\r\x12\x0f\n\x07max_nfe\x18\x04 \x01(\r\x12\x0f\n\x07min_nfe\x18\x05 \x01(\r\x12\x11\n\x04seed\x18\x06 \x01(\x04H\x01\x88\x01\x01\x12\x12\n\nrequest_id\x18\x07 \x01(\t\x12\x1a\n\x0e\x66\x61lcon_epsilon\x18\x08 \x01(\x01\x42\x02\x18\x01\x12\x18\n\x0c\x66\x61lcon_kappa\x18\t \x01(\x01\x42\x02\x18\x01\x12&\n\x06\x66\x61lcon\x18\n \x01(\x0b\x32\x14.d3p.v1.FalconParamsH\x00\x42\x08\n\x06paramsB\x07\n\x05_seed\".\n\x0c\x46\x61lconParams\x12\x0f\n\x07\x65psilon\x18\x01 \x01(\x01\x12\r\n\x05kappa\x18\x02 \x01(\x01\"V\n\nActRequest\x12#\n\x0bobservation\x18\x01 \x03(\x0b\x32\x0e.d3p.v1.Tensor\x12#\n\x07options\x18\x02 \x01(\x0b\x32\x12.d3p.v1.ActOptions\"@\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x12\n\ncompute_ms\x18\x02 \x01(\x01\x12\x10\n\x08total_ms\x18\x03 \x01(\x01\"\x88\x02\n\x0b\x41\x63tResponse\x12\x1f\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x0e.d3p.v1.Tensor\x12\x0b\n\x03nfe\x18\x02 \x01(\r\x12\x0e\n\x06levels\x18\x03 \x03(\r\x12\x1e\n\x06timing\x18\x04 \x01(\x0b\x32\x0e.d3p.v1.Timing\x12\x0e\n\x06policy\x18\x05 \x01(\t\x12\x19\n\x11\x63heckpoint_digest\x18\x06 \x01(\t\x12\x12\n\nrequest_id\x18\x07 \x01(\t\x12\x11\n\tact_steps\x18\x08 \x01(\r\x12\x1a\n\x04mode\x18\t \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\x0f\n\x07nfe_cap\x18\n \x01(\r\x12\x1c\n\x05\x65rror\x18\x0b \x01(\x0b\x32\r.d3p.v1.Error\"M\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\r\n\x05\x66ield\x18\x03 \x01(\t\x12\x16\n\x0eretry_after_ms\x18\x04 \x01(\r\"G\n\nTensorSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x1c\n\x05\x64type\x18\x03 \x01(\x0e\x32\r.d3p.v1.DType\"\xb2\x02\n\nPolicyInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\'\n\x0bobservation\x18\x03 \x03(\x0b\x32\x12.d3p.v1.TensorSpec\x12\"\n\x06\x61\x63tion\x18\x04 \x01(\x0b\x32\x12.d3p.v1.TensorSpec\x12\x11\n\tact_steps\x18\x05 \x01(\r\x12\x12\n\nnum_levels\x18\x06 \x01(\r\x12\x13\n\x0bhas_adaptor\x18\x07 \x01(\x08\x12\x17\n\x0f\x61\x64\x61ptor_trained\x18\x08 \x01(\x08\x12\"\n\x0c\x64\x65\x66\x61ult_mode\x18\t \x01(\x0e\x32\x0c.d3p.v1.Mode\x12\x19\n\x11\x63heckpoint_digest\x18\n \x01(\t\x12\x13\n\x0b\x64\x65scription\x18\x0b \x01(\t\x12\x12\n\nis_default\x18\x0c \x01(\x08\"&\n\x14GetPolicyInfoRequest\x12\x0e\n\x06policy\x18\x01 \x01(\t\"\x15\n\x13ListPoliciesRequest\"<\n\x14ListPoliciesResponse\x12$\n\x08policies\x18\x01 \x03(\x0b\x32\x12.d3p.v1.PolicyInfo*D\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x11\n\rDTYPE_FLOAT32\x10\x01\x12\x11\n\rDTYPE_FLOAT64\x10\x02*X\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x0c\n\x08MODE_D3P\x10\x01\x12\x0e\n\nMODE_FIXED\x10\x02\x12\x0b\n\x07MODE_CP\x10\x03\x12\x0f\n\x0bMODE_FALCON\x10\x04\x32\x87\x02\n\rPolicyService\x12.\n\x03\x41\x63t\x12\x12.d3p.v1.ActRequest\x1a\x13.d3p.v1.ActResponse\x12\x38\n\tStreamAct\x12\x12.d3p.v1.ActRequest\x1a\x13.d3p.v1.ActResponse(\x01\x30\x01\x12\x41\n\rGetPolicyInfo\x12\x1c.d3p.v1.GetPolicyInfoRequest\x1a\x12.d3p.v1.PolicyInfo\x12I\n\x0cListPolicies\x12\x1b.d3p.v1.ListPoliciesRequest\x1a\x1c.d3p.v1.ListPoliciesResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'd3p.v1.policy_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_DTYPE']._serialized_start=1323
-  _globals['_DTYPE']._serialized_end=1391
-  _globals['_MODE']._serialized_start=1393
-  _globals['_MODE']._serialized_end=1481
+  _globals['_ACTOPTIONS'].fields_by_name['falcon_epsilon']._loaded_options = None
+  _globals['_ACTOPTIONS'].fields_by_name['falcon_epsilon']._serialized_options = b'\030\001'
+  _globals['_ACTOPTIONS'].fields_by_name['falcon_kappa']._loaded_options = None
+  _globals['_ACTOPTIONS'].fields_by_name['falcon_kappa']._serialized_options = b'\030\001'
+  _globals['_DTYPE']._serialized_start=1429
+  _globals['_DTYPE']._serialized_end=1497
+  _globals['_MODE']._serialized_start=1499
+  _globals['_MODE']._serialized_end=1587
   _globals['_TENSOR']._serialized_start=31
   _globals['_TENSOR']._serialized_end=112
   _globals['_ACTOPTIONS']._serialized_start=115
-  _globals['_ACTOPTIONS']._serialized_end=314
-  _globals['_ACTREQUEST']._serialized_start=316
-  _globals['_ACTREQUEST']._serialized_end=402
-  _globals['_TIMING']._serialized_start=404
-  _globals['_TIMING']._serialized_end=468
-  _globals['_ACTRESPONSE']._serialized_start=471
-  _globals['_ACTRESPONSE']._serialized_end=735
-  _globals['_ERROR']._serialized_start=737
-  _globals['_ERROR']._serialized_end=814
-  _globals['_TENSORSPEC']._serialized_start=816
-  _globals['_TENSORSPEC']._serialized_end=887
-  _globals['_POLICYINFO']._serialized_start=890
-  _globals['_POLICYINFO']._serialized_end=1196
-  _globals['_GETPOLICYINFOREQUEST']._serialized_start=1198
-  _globals['_GETPOLICYINFOREQUEST']._serialized_end=1236
-  _globals['_LISTPOLICIESREQUEST']._serialized_start=1238
-  _globals['_LISTPOLICIESREQUEST']._serialized_end=1259
-  _globals['_LISTPOLICIESRESPONSE']._serialized_start=1261
-  _globals['_LISTPOLICIESRESPONSE']._serialized_end=1321
-  _globals['_POLICYSERVICE']._serialized_start=1484
-  _globals['_POLICYSERVICE']._serialized_end=1747
+  _globals['_ACTOPTIONS']._serialized_end=372
+  _globals['_FALCONPARAMS']._serialized_start=374
+  _globals['_FALCONPARAMS']._serialized_end=420
+  _globals['_ACTREQUEST']._serialized_start=422
+  _globals['_ACTREQUEST']._serialized_end=508
+  _globals['_TIMING']._serialized_start=510
+  _globals['_TIMING']._serialized_end=574
+  _globals['_ACTRESPONSE']._serialized_start=577
+  _globals['_ACTRESPONSE']._serialized_end=841
+  _globals['_ERROR']._serialized_start=843
+  _globals['_ERROR']._serialized_end=920
+  _globals['_TENSORSPEC']._serialized_start=922
+  _globals['_TENSORSPEC']._serialized_end=993
+  _globals['_POLICYINFO']._serialized_start=996
+  _globals['_POLICYINFO']._serialized_end=1302
+  _globals['_GETPOLICYINFOREQUEST']._serialized_start=1304
+  _globals['_GETPOLICYINFOREQUEST']._serialized_end=1342
+  _globals['_LISTPOLICIESREQUEST']._serialized_start=1344
+  _globals['_LISTPOLICIESREQUEST']._serialized_end=1365
+  _globals['_LISTPOLICIESRESPONSE']._serialized_start=1367
+  _globals['_LISTPOLICIESRESPONSE']._serialized_end=1427
+  _globals['_POLICYSERVICE']._serialized_start=1590
+  _globals['_POLICYSERVICE']._serialized_end=1853
 # @@protoc_insertion_point(module_scope)

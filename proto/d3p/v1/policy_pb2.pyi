@@ -42,7 +42,7 @@ class Tensor(_message.Message):
     def __init__(self, name: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[_Union[DType, str]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class ActOptions(_message.Message):
-    __slots__ = ("policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id", "falcon_epsilon", "falcon_kappa")
+    __slots__ = ("policy", "mode", "steps", "max_nfe", "min_nfe", "seed", "request_id", "falcon_epsilon", "falcon_kappa", "falcon")
     POLICY_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -52,6 +52,7 @@ class ActOptions(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     FALCON_EPSILON_FIELD_NUMBER: _ClassVar[int]
     FALCON_KAPPA_FIELD_NUMBER: _ClassVar[int]
+    FALCON_FIELD_NUMBER: _ClassVar[int]
     policy: str
     mode: Mode
     steps: int
@@ -61,7 +62,16 @@ class ActOptions(_message.Message):
     request_id: str
     falcon_epsilon: float
     falcon_kappa: float
-    def __init__(self, policy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., steps: _Optional[int] = ..., max_nfe: _Optional[int] = ..., min_nfe: _Optional[int] = ..., seed: _Optional[int] = ..., request_id: _Optional[str] = ..., falcon_epsilon: _Optional[float] = ..., falcon_kappa: _Optional[float] = ...) -> None: ...
+    falcon: FalconParams
+    def __init__(self, policy: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., steps: _Optional[int] = ..., max_nfe: _Optional[int] = ..., min_nfe: _Optional[int] = ..., seed: _Optional[int] = ..., request_id: _Optional[str] = ..., falcon_epsilon: _Optional[float] = ..., falcon_kappa: _Optional[float] = ..., falcon: _Optional[_Union[FalconParams, _Mapping]] = ...) -> None: ...
+
+class FalconParams(_message.Message):
+    __slots__ = ("epsilon", "kappa")
+    EPSILON_FIELD_NUMBER: _ClassVar[int]
+    KAPPA_FIELD_NUMBER: _ClassVar[int]
+    epsilon: float
+    kappa: float
+    def __init__(self, epsilon: _Optional[float] = ..., kappa: _Optional[float] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("observation", "options")

@@ -32,8 +32,9 @@ def options_from_pb(o: pb.ActOptions) -> Options:
         min_nfe=o.min_nfe,
         seed=o.seed if o.HasField("seed") else None,
         request_id=o.request_id,
-        falcon_epsilon=o.falcon_epsilon,
-        falcon_kappa=o.falcon_kappa,
+        # params.falcon, or the flat fields 8 and 9 of clients written before the oneof
+        falcon_epsilon=o.falcon.epsilon if o.HasField("falcon") else o.falcon_epsilon,
+        falcon_kappa=o.falcon.kappa if o.HasField("falcon") else o.falcon_kappa,
     )
 
 

@@ -4,9 +4,9 @@
 # (86-90%), so RL starts where the base is already cheap and the adaptor learns where to add steps.
 # ζ2 moves to 3 so stage 3 (fewer update epochs) is not entered at once. Everything else is
 # square-d3p-s0's; its equal-data DPPO is square-dppo-s0 (same BC, seed and iterations). Resumes.
-#   nohup scripts/square_d3p_init3.sh > logs/square-d3p-init3-s0.log 2>&1 &
+#   nohup scripts/pipelines/square_d3p_init3.sh > logs/square-d3p-init3-s0.log 2>&1 &
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 out=checkpoints/square-d3p-init3-s0
 .venv/bin/d3p-train rl --task square --mode d3p --checkpoint checkpoints/square-bc-dppo-size --out "$out" --seed 0 --iterations 60 \
   --set adaptor_clip=0.1 --set adaptor_lr=1e-3 --set adaptor_init_log_std=-0.5 --set adaptor_init_stride=3.0 --set beta=0.3 --set zeta2=3.0

@@ -2,16 +2,16 @@
 # Bring up deploy/compose's server and Prometheus with docker-compose (Debian's), check that Prometheus
 # scrapes a d3p metric from the server, tear it down. Offline: Prometheus runs from an image built
 # here from Debian's prometheus package on the same base image as the server (no registry pull),
-# and the server image is the one scripts/docker_smoke.sh built (IMAGE, default d3p-server).
-#   scripts/compose_smoke.sh            (after scripts/docker_smoke.sh; CI runs both)
+# and the server image is the one docker/smoke.sh built (IMAGE, default d3p-server).
+#   deploy/compose/smoke.sh            (after docker/smoke.sh; CI runs both)
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 IMAGE=${IMAGE:-d3p-server}
 PROM_IMAGE=${PROM_IMAGE:-d3p-prometheus:local}
 PROJECT=d3p-smoke-$$
 log() { echo "[compose-smoke] $*"; }
 
-docker image inspect "$IMAGE" >/dev/null 2>&1 || { log "no image $IMAGE: run scripts/docker_smoke.sh first"; exit 1; }
+docker image inspect "$IMAGE" >/dev/null 2>&1 || { log "no image $IMAGE: run docker/smoke.sh first"; exit 1; }
 if ! command -v docker-compose >/dev/null 2>&1; then
   log "installing docker-compose"
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null

@@ -1,6 +1,10 @@
 """Success of a Square evaluation by the nut's initial yaw, and where the expert's grasp jumps.
 
-    .venv/bin/python scripts/square_yaw_breakdown.py results/bc/square-dppo-size/episodes-fixed10.jsonl
+Probe of 2026-12-15. Finding: 13 of square-bc-dppo-size's 14 failures at K = 10 start within
+0.85 rad of the two nut yaws where the expert's choice between its two grasps jumps (+1.50 and
+-1.64 rad); success is 100% in most bins away from them (docs/results-notes.md).
+
+    .venv/bin/python scripts/probes/square_yaw_breakdown.py results/bc/square-dppo-size/episodes-fixed10.jsonl
 
 Each episode's initial state is rebuilt from its seed (a reset, no policy), so any committed
 ``episodes-*.jsonl`` of a Square evaluation can be broken down. The expert takes, of the two grasps

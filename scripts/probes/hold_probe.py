@@ -1,5 +1,12 @@
 """What the adaptor reads when it spends more steps after an episode's first success.
 
+Probe of 2026-12-17. Finding: in the hold after an episode's first success the adaptor reads the
+gripper moving away from the object. On Can (can-d3p-s0) setting back ``Can_to_robot0_eef_pos``
+alone takes back 90% of the hold's extra NFE (5.30 -> 4.16; 4.04 before the success); no other
+part moves it by more than 0.25 (docs/results-notes.md). ``--branch`` needs the run's resume state
+(its critic), which a finished run drops from the tree (docs/design.md, "What the repository keeps"):
+where it is gone, rerun the run first or read it from an earlier commit.
+
 For each seed: one episode with the D3P sampler (as evaluated: eta = 0, the adaptor's mean stride),
 keeping the observation of every chunk. The chunks that start at or after the first successful
 step (the "hold") are then sampled again, each with its own fixed noise: as observed, and with one
@@ -9,7 +16,7 @@ adaptor reads there. Episodes without a success are skipped. With the run's resu
 gives what the run's own critic and eq. 5 make of the same episodes, and with ``--branch`` whether
 a hold chunk played with one denoising step fewer or more would have earned more (see ``branch``).
 
-    .venv/bin/python scripts/hold_probe.py checkpoints/can-d3p-s0 --seeds 100000-100005 --out results/rl/can/d3p-s0/hold-probe.json --branch
+    .venv/bin/python scripts/probes/hold_probe.py checkpoints/can-d3p-s0 --seeds 100000-100005 --out results/rl/can/d3p-s0/hold-probe.json --branch
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 # Build the d3p-server image, run it, call it through the client on both transports, stop it.
 # Works on a bare machine as root: starts a Docker engine if none answers, and builds a local
 # Debian base image with debootstrap when the public one cannot be pulled.
-#   scripts/docker_smoke.sh            (CI runs this)
+#   docker/smoke.sh            (CI runs this)
 # Where packages come from is the machine's own configuration: the Debian mirror of apt's sources
 # (or DEBIAN_MIRROR), the torch wheel pip's find-links hold (or TORCH_INDEX, an extra index).
 set -euo pipefail

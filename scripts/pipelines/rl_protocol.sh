@@ -12,15 +12,15 @@
 # committed: Square's protocol base is square-bc-t (91/100 at K = 10, tag "t"); its first runs,
 # untagged, started from square-bc-dppo-size (86/100). BC=path and TAG=name (TAG= for none)
 # override both, e.g. to finish the earlier base's cells:
-#   BC=checkpoints/square-bc-dppo-size TAG= STAGE=eval scripts/rl_protocol.sh square 0 60 ...
+#   BC=checkpoints/square-bc-dppo-size TAG= STAGE=eval scripts/pipelines/rl_protocol.sh square 0 60 ...
 # Every step resumes: rerun the same line after an interruption (training continues from its last
 # checkpoint, evaluation keeps the finished episodes). Extra arguments go to both training runs
 # (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
-#   nohup scripts/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
+#   nohup scripts/pipelines/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
 # STAGE=train or STAGE=eval runs only that half.
 set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 case $task in
   square) bc=checkpoints/square-bc-t tag=t ;;
   *) bc=checkpoints/$task-bc tag= ;;

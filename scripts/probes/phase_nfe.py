@@ -2,6 +2,13 @@
 evaluation does: does the adaptor spend extra steps after the first success on the states it was
 trained on, or only on the ones the evaluated sampler reaches?
 
+Probe of 2026-12-17. Finding: on can-d3p-s1 the hold's advantages are about five times noisier
+than those before the success (mean |A| 0.055 before, 0.282 in the hold under the rollout sampler),
+while eq. 5 pays about the same for one step fewer in both, so the adaptor keeps the hold's steps
+against a clear but noisy signal (docs/results-notes.md). It reads the run's critic from its resume
+state, which a finished run drops from the tree (docs/design.md, "What the repository keeps"):
+where it is gone, rerun the run first or read it from an earlier commit.
+
 The evaluated D3P sampler runs the base with eta = 0 and the adaptor's mean stride; a training
 rollout runs it with eta = 1 (std floored at ``std_min``) and a stride drawn from the adaptor's
 Gaussian. This plays the same episode seeds with the rollout's own code (``rl.rollout.collect``)
@@ -12,7 +19,7 @@ the run's own critic, gamma, lambda and reward scale) and what eq. 5 pays for on
 fewer at that advantage: the push the adaptor's reward gives toward fewer steps there. A run's
 final state comes from its committed resume state.
 
-    .venv/bin/python scripts/phase_nfe.py checkpoints/can-d3p-s1 --episodes 12 --out results/rl/can/d3p-s1/phase-nfe.json
+    .venv/bin/python scripts/probes/phase_nfe.py checkpoints/can-d3p-s1 --episodes 12 --out results/rl/can/d3p-s1/phase-nfe.json
 """
 
 from __future__ import annotations

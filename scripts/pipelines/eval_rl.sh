@@ -6,10 +6,10 @@
 #   without one, the D3P run's own stage-1 policy checkpoints/TASK-d3p/stage1),
 #   the BC checkpoint at the same K, into results/rl/TASK/bc (the episodes of the earlier BC
 #   evaluation on the same seeds are copied in first, so only the missing ones run).
-#   nohup scripts/eval_rl.sh lift > logs/eval-rl-lift.log 2>&1 &
+#   nohup scripts/pipelines/eval_rl.sh lift > logs/eval-rl-lift.log 2>&1 &
 set -euo pipefail
 task=$1; episodes=${2:-100}; workers=${3:-2}
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 bc=checkpoints/$task-bc
 [ "$task" = square ] && bc=checkpoints/square-bc-canonical
 bc_out=results/bc/$task

@@ -1,8 +1,8 @@
 """Write tests/golden/checkpoints.safetensors: the committed checkpoints' action chunks for fixed
 observations and seeds, which tests/test_golden.py pins.
 
-    .venv/bin/python scripts/make_golden.py                  # every checkpoint
-    .venv/bin/python scripts/make_golden.py can-d3p-s1       # only these; the other pins are kept
+    .venv/bin/python scripts/tooling/make_golden.py                  # every checkpoint
+    .venv/bin/python scripts/tooling/make_golden.py can-d3p-s1       # only these; the other pins are kept
 
 Rerun it only when a checkpoint is added or replaced on purpose (and say so in the commit): any
 other change to these numbers is a regression in the math, the checkpoint format or the
@@ -16,44 +16,18 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import torch
 from safetensors.numpy import load_file, save_file
 
 from d3p_policy import load_checkpoint
+from d3p_policy.golden import checkpoints as checkpoints_under
+from d3p_policy.golden import chunks, golden_observations, samplers_of
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 OUT = ROOT / "tests" / "golden" / "checkpoints.safetensors"
-SAMPLERS = ("fixed:10", "fixed:3", "fixed:1", "d3p")
-STUDENT_SAMPLERS = ("cp:1", "cp:3", "cp:5")  # a consistency student samples only with cp:K
-N_OBS = 4
-SEED = 1234
-
-
-def samplers_of(policy) -> tuple[str, ...]:
-    """The samplers a checkpoint is pinned under: cp:K for a consistency student; fixed:K for any
-    other, and d3p where it has an adaptor."""
-    if policy.model.config.consistency:
-        return STUDENT_SAMPLERS
-    return SAMPLERS if policy.adaptor is not None else SAMPLERS[:3]
-
-
-def golden_observations(policy, n: int = N_OBS, seed: int = 0) -> np.ndarray:
-    """(n, obs_dim) raw observations inside the training range (10–90 % of each dimension)."""
-    lo, hi = policy.normalizer.obs_min.numpy(), policy.normalizer.obs_max.numpy()
-    u = np.random.default_rng(seed).uniform(0.1, 0.9, size=(n, lo.size)).astype(np.float32)
-    return (lo + (hi - lo) * u).astype(np.float32)
-
-
-def chunks(policy, obs: np.ndarray, sampler: str) -> tuple[np.ndarray, np.ndarray]:
-    """(actions (n, Tp, Da), nfe (n,)) for ``sampler``; row i's initial noise comes from seed
-    ``SEED + i``, as a served request with ``seed=SEED + i`` draws it."""
-    out = [policy.sample(o[None], sampler, generator=torch.Generator().manual_seed(SEED + i)) for i, o in enumerate(obs)]
-    actions = np.concatenate([a for a, _ in out]).astype(np.float32)
-    return actions, np.asarray([int(c.nfe[0]) for _, c in out], dtype=np.int64)
 
 
 def checkpoints() -> list[Path]:
-    return sorted(p.parent for p in (ROOT / "checkpoints").glob("*/manifest.json"))
+    return checkpoints_under(ROOT / "checkpoints")
 
 
 def main() -> None:

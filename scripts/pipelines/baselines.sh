@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's other baselines for one protocol seed, both derived from that seed's DPPO policy (as the
-# paper derives them), in the results layout of scripts/rl_protocol.sh:
+# paper derives them), in the results layout of scripts/pipelines/rl_protocol.sh:
 #   1. the demonstrations the task's BC base learned from, regenerated (collection is seeded) when
 #      data/ lacks them: the CP student distils on the same data
 #   2. CP: d3p-train distill --teacher checkpoints/TASK-dppo-RUN -> checkpoints/TASK-cp-RUN
@@ -8,12 +8,12 @@
 #      CP with 1, 3 and 5 jumps              -> results/rl/TASK/cp-RUN/episodes-cpK.jsonl
 #      Falcon on the DPPO policy, EPS swept  -> results/rl/TASK/falcon-RUN/episodes-falconEPS.jsonl
 # RUN is sSEED, or TAG-sSEED on a tagged base (Square: t-sSEED). Every step resumes: rerun the same line.
-#   nohup scripts/baselines.sh lift 0 > logs/baselines-lift-s0.log 2>&1 &
+#   nohup scripts/pipelines/baselines.sh lift 0 > logs/baselines-lift-s0.log 2>&1 &
 # STAGE=cp or STAGE=falcon runs only that baseline; ITERATIONS (default 3000) is the distillation's
 # length, FALCON_EPS (default "0.005 0.01 0.02 0.05 0.1") the thresholds, EPISODES (default 100).
 set -euo pipefail
 task=$1; seed=$2; shift 2
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 case $task in
   lift) data=data/lift.hdf5 collect=(--task lift --num-demos 100) tag= ;;
   can) data=data/can.hdf5 collect=(--task can --num-demos 100) tag= ;;
@@ -27,7 +27,7 @@ dppo=checkpoints/$task-dppo-$run
 cp=checkpoints/$task-cp-$run
 stage=${STAGE:-all}
 episodes=${EPISODES:-100}
-[ -f "$dppo/manifest.json" ] || { echo "no DPPO policy $dppo: run scripts/rl_protocol.sh $task $seed first" >&2; exit 2; }
+[ -f "$dppo/manifest.json" ] || { echo "no DPPO policy $dppo: run scripts/pipelines/rl_protocol.sh $task $seed first" >&2; exit 2; }
 ev() { .venv/bin/d3p-train evaluate --episodes "$episodes" --workers 2 "$@"; }
 
 if [ "$stage" != falcon ]; then
