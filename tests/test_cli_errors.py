@@ -102,10 +102,10 @@ def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
         capsys, train_main(["bc", "--task", "lift", "--dataset", str(missing), "--out", str(tmp_path / "b")]), "dataset", "does not exist"
     )
     rl = ["rl", "--task", "lift", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r")]
-    _one_line_error(capsys, train_main([*rl, "--set", "beta=abc"]), "beta must be a number", "'abc'")
-    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=2.5"]), "update_epochs must be an integer")
-    _one_line_error(capsys, train_main([*rl, "--set", "bootstrap_at_horizon=1"]), "true or false")
-    _one_line_error(capsys, train_main([*rl, "--set", 'critic_hidden=[64, "x"]']), "critic_hidden")
+    _one_line_error(capsys, train_main([*rl, "--set", "beta=abc"]), "beta: input should be a valid number", "'abc'")
+    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=2.5"]), "update_epochs: input should be a valid integer")
+    _one_line_error(capsys, train_main([*rl, "--set", "bootstrap_at_horizon=1"]), "bootstrap_at_horizon: input should be a valid boolean")
+    _one_line_error(capsys, train_main([*rl, "--set", 'critic_hidden=[64, "x"]']), "critic_hidden[1]: input should be a valid integer")
     _one_line_error(capsys, train_main([*rl, "--set", "nonsense=1"]), "FIELD=VALUE")
     _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=0"]), "update_epochs must be >= 1")
     _one_line_error(capsys, train_main([*rl[:4], str(tmp_path / "missing"), *rl[5:]]), "does not exist")

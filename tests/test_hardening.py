@@ -442,32 +442,58 @@ def test_the_request_path_imports_no_torch() -> None:
     assert r.returncode == 0, r.stderr[-2000:]
 
 
-def _server_imports() -> dict[str, set[str]]:
-    """Every module of d3p_server and the d3p_server modules it imports (at any depth of its code,
-    lazy imports included), read with ``ast``."""
+def _imports(package_dir: Path) -> dict[str, set[str]]:
+    """Every module of the package at ``package_dir`` and the modules of the same package it
+    imports (at any depth of its code, lazy imports included), read with ``ast``."""
     import ast
 
-    root = Path(__file__).resolve().parent.parent / "server" / "d3p_server"
+    top = package_dir.name
     graph: dict[str, set[str]] = {}
-    for path in root.rglob("*.py"):
-        parts = path.relative_to(root.parent).with_suffix("").parts
+    for path in package_dir.rglob("*.py"):
+        parts = path.relative_to(package_dir.parent).with_suffix("").parts
         name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
         package = name if parts[-1] == "__init__" else name.rpartition(".")[0]
         deps = set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
-                deps |= {a.name for a in node.names if a.name.startswith("d3p_server")}
+                deps |= {a.name for a in node.names if a.name.startswith(top)}
             elif isinstance(node, ast.ImportFrom):
                 if node.level:
                     base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
                     target = f"{base}.{node.module}" if node.module else base
                 else:
                     target = node.module or ""
-                if target.startswith("d3p_server"):
+                if target.startswith(top):
                     deps.add(target)
                     deps |= {f"{target}.{a.name}" for a in node.names}  # ``from . import kserve``
         graph[name] = deps
     return {m: {d for d in deps if d in graph and d != m} for m, deps in graph.items()}
+
+
+def _circles(graph: dict[str, set[str]]) -> list[str]:
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), list(graph[start])
+        while todo:
+            m = todo.pop()
+            if m not in seen:
+                seen.add(m)
+                todo += graph[m]
+        return seen
+
+    return sorted(m for m in graph if m in reach(m) and not m.endswith("__init__"))
+
+
+def _server_imports() -> dict[str, set[str]]:
+    return _imports(Path(__file__).resolve().parent.parent / "server" / "d3p_server")
+
+
+@pytest.mark.parametrize(
+    "package",
+    ["server/d3p_server", "policy/d3p_policy", "training/d3p_training", "client/d3p_client", "sim/d3p_sim", "loadtest/d3p_loadtest"],
+)
+def test_no_package_imports_itself_in_a_circle(package: str) -> None:
+    graph = _imports(Path(__file__).resolve().parent.parent / package)
+    assert graph and not _circles(graph), _circles(graph)
 
 
 def test_the_wings_import_only_the_wire_layer_and_nothing_circles() -> None:
@@ -493,17 +519,7 @@ def test_the_wings_import_only_the_wire_layer_and_nothing_circles() -> None:
     wrong = sorted((m, d) for m, deps in graph.items() if wing(m) == "frontend" for d in deps if wing(d) == "top" and d not in leaf)
     assert not wrong, wrong
 
-    def reach(start: str) -> set[str]:
-        seen, todo = set(), list(graph[start])
-        while todo:
-            m = todo.pop()
-            if m not in seen:
-                seen.add(m)
-                todo += graph[m]
-        return seen
-
-    circles = sorted(m for m in graph if m in reach(m) and not m.endswith("__init__"))
-    assert not circles, circles
+    assert not _circles(graph), _circles(graph)
 
 
 @pytest.mark.parametrize("name", ["lift-d3p", "square-d3p-long", "can-d3p"])

@@ -186,6 +186,19 @@ class DiffusionPolicy(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
+    def with_adaptor(self, init_stride: float, init_log_std: float | None = None) -> DiffusionPolicy:
+        """A copy of this policy's base network (spec, normaliser, schedule, weights) with a fresh
+        stride adaptor whose initial mean stride is ``init_stride`` (1.5 keeps all N levels, the
+        paper's c = N). Its weights are drawn from torch's global generator: seed it first."""
+        spec = self.spec
+        extra = {} if init_log_std is None else {"init_log_std": init_log_std}
+        config = AdaptorConfig(
+            spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=self.schedule.num_levels, init_stride=init_stride, **extra
+        )
+        policy = DiffusionPolicy(spec, self.model.config, self.normalizer, self.schedule, config)
+        policy.model.load_state_dict(self.model.state_dict())
+        return policy
+
     def stride_rule(self, sampler: str, generator: torch.Generator | None = None) -> StrideRule:
         """The rule for a sampler string ('fixed:K', 'cp:K' or 'd3p')."""
         mode, steps = parse_sampler(sampler)

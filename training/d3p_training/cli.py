@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -238,51 +237,26 @@ def rl_config_from_args(args: argparse.Namespace):
 
 
 def typed_value(name: str, raw: str, hint: Any) -> Any:
-    """``raw`` (JSON, or a bare string for str fields) checked against the field's type ``hint``:
-    int, float, bool, str, tuples of them, ``X | None`` and Literal."""
+    """``raw`` as RLConfig's field ``name`` of type ``hint``: JSON (``0.5``, ``true``, ``null``,
+    ``[64, 64]``), or a bare word for a string field, validated by pydantic against the field's
+    type in strict mode (no 1 for true, no 2.5 for an integer)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    adapter: TypeAdapter[Any] = TypeAdapter(hint)
     try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw  # a bare word: only a str field takes it
-    if not _fits(value, hint):
-        raise UsageError(f"--set {name}={raw}: {name} must be {_type_name(hint)}, got {raw!r}")
-    return tuple(value) if isinstance(value, list) else value
-
-
-def _fits(value: Any, hint: Any) -> bool:
-    origin, params = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        return any(_fits(value, h) for h in params)
-    if origin is typing.Literal:
-        return value in params
-    if origin is tuple:
-        if not isinstance(value, list):
-            return False
-        if len(params) == 2 and params[1] is Ellipsis:
-            return all(_fits(v, params[0]) for v in value)
-        return len(value) == len(params) and all(_fits(v, h) for v, h in zip(value, params))
-    if hint is type(None):
-        return value is None
-    if hint is bool:
-        return isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if hint is str:
-        return isinstance(value, str)
-    return True  # a type this parser does not know: RLConfig's own checks decide
-
-
-def _type_name(hint: Any) -> str:
-    origin, params = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join("null" if h is type(None) else _type_name(h) for h in params)
-    if origin is typing.Literal:
-        return "one of " + ", ".join(repr(p) for p in params)
-    if origin is tuple:
-        return "a JSON list of " + (_type_name(params[0]) + "s" if params and params[-1] is Ellipsis else f"{len(params)} numbers")
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(hint, str(hint))
+        return adapter.validate_json(raw, strict=True)
+    except ValidationError as e:
+        error = e
+    try:
+        json.loads(raw)
+    except json.JSONDecodeError:  # a bare word: only a string field takes it
+        try:
+            return adapter.validate_python(raw, strict=True)
+        except ValidationError as e:
+            error = e
+    first = error.errors()[0]
+    where = "".join(f"[{p}]" for p in first["loc"] if not isinstance(p, str))
+    raise UsageError(f"--set {name}={raw}: {name}{where}: {first['msg'].lower()}, got {raw!r}")
 
 
 def check_evaluate_args(checkpoint: Path, samplers: list[str]) -> None:
@@ -378,23 +352,12 @@ def _run(argv: list[str]) -> int:
     elif args.command == "attach-adaptor":
         import torch
 
-        from d3p_policy import AdaptorConfig, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
+        from d3p_policy import load_checkpoint, read_manifest, save_checkpoint
 
         from .provenance import provenance
 
         torch.manual_seed(args.seed)
-        src = load_checkpoint(args.checkpoint)
-        spec, net = src.spec, src.model.config
-        policy = DiffusionPolicy(
-            spec,
-            net,
-            src.normalizer,
-            src.schedule,
-            AdaptorConfig(
-                spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=src.schedule.num_levels, init_stride=args.init_stride
-            ),
-        )
-        policy.model.load_state_dict(src.model.state_dict())
+        policy = load_checkpoint(args.checkpoint).with_adaptor(args.init_stride)
         prov = provenance(command)
         prov["note"] = (
             f"UNTRAINED adaptor (initial stride {args.init_stride}) on the base policy of {args.checkpoint}: for exercising d3p mode, not a D3P result"

@@ -21,8 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from d3p_policy import DiffusionPolicy, check_sampler, load_checkpoint, read_manifest
-from d3p_sim import Chunk, TaskEnv
-from d3p_sim import run_episode as play
+from d3p_sim import Chunk, TaskEnv, run_episode
 
 EVAL_SEED_BASE = 100_000  # far from the demonstration seeds, so evaluation states are unseen
 
@@ -72,11 +71,12 @@ class LocalPolicy:
         return Chunk(actions[0, : self.policy.spec.act_steps], int(chain.nfe[0]), list(chain.levels[0]))
 
 
-def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
-    """One episode executing Ta actions of each sampled chunk. Returns its per-episode record."""
+def episode_record(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, horizon: int | None = None) -> dict[str, Any]:
+    """One episode (``d3p_sim.run_episode``) executing Ta actions of each sampled chunk, as the
+    per-episode record an evaluation writes."""
     t0 = time.time()
     act = LocalPolicy(policy, sampler, seed)
-    ep = play(env, act, seed=seed, horizon=horizon)
+    ep = run_episode(env, act, seed=seed, horizon=horizon)
     nfe = [c["nfe"] for c in ep.chunks]
     return {
         "seed": seed,
@@ -95,7 +95,7 @@ def run_episode(policy: DiffusionPolicy, env: TaskEnv, sampler: str, seed: int, 
 def _work(args: tuple[str, int, int | None]) -> dict[str, Any]:
     sampler, seed, horizon = args
     assert _POLICY is not None and _ENV is not None
-    return run_episode(_POLICY, _ENV, sampler, seed, horizon)
+    return episode_record(_POLICY, _ENV, sampler, seed, horizon)
 
 
 def _episodes_path(out: Path, sampler: str) -> Path:

@@ -12,6 +12,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from d3p_policy import DiffusionPolicy
+from d3p_policy.diffusion import dppo_log_prob
+from d3p_policy.sampling import transition_distribution
+
+from .config import RLConfig
+
 
 def gae(
     rewards: np.ndarray,
@@ -175,3 +181,18 @@ def adaptor_reward(env_adv: np.ndarray, success: np.ndarray, nfe: np.ndarray, al
     env_adv = np.asarray(env_adv, dtype=np.float64)
     nfe = np.asarray(nfe, dtype=np.float64)
     return alpha * env_adv * gamma_s ** (np.sign(env_adv) * nfe) + beta * np.asarray(success, dtype=np.float64) * gamma_s**nfe
+
+
+def transition_log_prob(
+    policy: DiffusionPolicy,
+    tables: tuple[torch.Tensor, torch.Tensor],
+    obs: torch.Tensor,
+    x_from: torch.Tensor,
+    x_to: torch.Tensor,
+    level_from: torch.Tensor,
+    level_to: torch.Tensor,
+    cfg: RLConfig,
+) -> torch.Tensor:
+    """log π_θ(x_to | x_from, o, i → j) per row, as recorded in rollouts and re-evaluated by DPPO."""
+    mean, std = transition_distribution(policy.model, tables, obs, x_from, level_from, level_to, cfg.eta, cfg.std_min)
+    return dppo_log_prob(x_to, mean, std, rows=policy.spec.act_steps, clamp=cfg.logprob_clamp)

@@ -24,6 +24,7 @@ from d3p_policy.sampling import initial_noise, run_chain, transition_distributio
 
 from .config import RLConfig
 from .critics import AdaptorCritic
+from .ppo import transition_log_prob
 from .vecenv import VecEnv
 
 
@@ -65,21 +66,6 @@ class Rollout:
     adaptive: bool = False
     env_steps: int = 0  # environment steps executed, all envs together (Ta per chunk step, fewer at a horizon)
     wall_s: float = 0.0
-
-
-def transition_log_prob(
-    policy: DiffusionPolicy,
-    tables: tuple[torch.Tensor, torch.Tensor],
-    obs: torch.Tensor,
-    x_from: torch.Tensor,
-    x_to: torch.Tensor,
-    level_from: torch.Tensor,
-    level_to: torch.Tensor,
-    cfg: RLConfig,
-) -> torch.Tensor:
-    """log π_θ(x_to | x_from, o, i → j) per row, as recorded in rollouts and re-evaluated by DPPO."""
-    mean, std = transition_distribution(policy.model, tables, obs, x_from, level_from, level_to, cfg.eta, cfg.std_min)
-    return dppo_log_prob(x_to, mean, std, rows=policy.spec.act_steps, clamp=cfg.logprob_clamp)
 
 
 def chain_log_prob(

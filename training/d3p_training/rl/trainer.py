@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from d3p_policy import AdaptorConfig, AdaptorStrides, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
+from d3p_policy import AdaptorStrides, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
 from d3p_policy.checkpoint import MANIFEST, WEIGHTS
 from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
@@ -52,9 +52,10 @@ from .ppo import (
     gae,
     normalize,
     rollout_gae,
+    transition_log_prob,
 )
 from .ray_envs import RayVecEnv
-from .rollout import Rollout, collect, episode_chunk_steps, transition_log_prob
+from .rollout import Rollout, collect, episode_chunk_steps
 from .vecenv import EnvWorkerLost, VecEnv
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
@@ -157,22 +158,17 @@ class Trainer:
         if src.model.config.consistency:
             raise ValueError(f"checkpoint {base_checkpoint} is a consistency student; RL fine-tunes a diffusion policy (BC or DPPO)")
         spec = src.spec
-        adaptor = None
         if cfg.mode == "d3p":
-            adaptor = AdaptorConfig(
-                spec.obs_dim,
-                spec.action_dim,
-                spec.horizon_steps,
-                num_levels=src.schedule.num_levels,
-                init_stride=cfg.adaptor_init_stride,
-                init_log_std=cfg.adaptor_init_log_std,
-            )
-        self.policy = DiffusionPolicy(spec, src.model.config, src.normalizer, src.schedule, adaptor)
-        self.policy.model.load_state_dict(src.model.state_dict())
+            self.policy = src.with_adaptor(cfg.adaptor_init_stride, cfg.adaptor_init_log_std)
+        else:
+            self.policy = DiffusionPolicy(spec, src.model.config, src.normalizer, src.schedule)
+            self.policy.model.load_state_dict(src.model.state_dict())
         n = self.policy.schedule.num_levels
         self.critic = ObsCritic(spec.obs_dim, cfg.critic_hidden)
         self.adaptor_critic = (
-            AdaptorCritic(spec.obs_dim, spec.horizon_steps, spec.action_dim, n, cfg.adaptor_critic_hidden) if adaptor else None
+            AdaptorCritic(spec.obs_dim, spec.horizon_steps, spec.action_dim, n, cfg.adaptor_critic_hidden)
+            if self.policy.adaptor is not None
+            else None
         )
         self.actor_opt = torch.optim.AdamW(self.policy.model.parameters(), lr=cfg.actor_lr, weight_decay=cfg.actor_weight_decay)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr, weight_decay=cfg.critic_weight_decay)
