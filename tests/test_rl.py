@@ -546,8 +546,9 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
     weights than the checkpoint's is refused, not mixed."""
     from safetensors import safe_open
 
-    from d3p_training.rl import trainer as trainer_mod
-    from d3p_training.rl.trainer import NEXT_DIR, Trainer
+    from d3p_training import resume as resume_mod
+    from d3p_training.resume import NEXT_DIR
+    from d3p_training.rl.trainer import Trainer
 
     base = make_checkpoint(tmp_path / "base", adaptor=False)
     cfg = preset("lift", iterations=3, n_envs=2, env_workers=1, horizon=8, critic_warmup_iterations=1, zeta1=-1.0,
@@ -568,7 +569,7 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
             assert torch.equal(a, b), k
 
     # The third iteration's save stops after its resume state is written.
-    monkeypatch.setattr(trainer_mod.Trainer, "_finish_staged_move", lambda self: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr(resume_mod, "finish_staged_move", lambda out: (_ for _ in ()).throw(KeyboardInterrupt))
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, base, out).run()
     monkeypatch.undo()

@@ -9,8 +9,10 @@ is pickled and a fresh clone of the repository can resume a run. The two files a
 temporary names first and carry the same random generation id, so a save interrupted between the
 two renames is detected and refused instead of being mixed.
 
-Also ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC
-both use it), ``upgrade_log_header``: carry a log begun under fewer columns over to today's, and
+Also ``save_with_state`` / ``load_saved_weights``: an RL run's checkpoint and its resume state saved
+so that an interruption anywhere leaves one whole save, and the weights a resume state names loaded
+back; ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC both
+use it), ``upgrade_log_header``: carry a log begun under fewer columns over to today's, and
 ``SupervisedRun``: the state and log of BC and distillation runs.
 """
 
@@ -28,6 +30,7 @@ from safetensors.torch import load_file, save_file
 
 TENSORS = "resume.safetensors"
 REST = "resume.json"
+NEXT_DIR = ".next"  # a checkpoint being saved, until the resume state naming it is written
 
 
 def _split(value: Any, path: str, tensors: dict[str, torch.Tensor]) -> Any:
@@ -85,6 +88,58 @@ def load_state(directory: Path) -> dict[str, Any] | None:
     if generation != doc.get("generation"):
         raise ValueError(f"{directory}: {TENSORS} and {REST} come from different saves (interrupted); resume from an earlier copy")
     return _join(doc["state"], load_file(str(t)))
+
+
+def save_with_state(out: Path, policy: Any, provenance: dict[str, Any], adaptor_trained: bool, state_of: Any) -> None:
+    """The checkpoint of ``policy`` and the resume state ``state_of(weights_sha256)`` in ``out``,
+    so that an interruption anywhere leaves one whole save: the checkpoint is staged in
+    ``out/.next``, the resume state (naming the staged weights) replaces the old one, then the
+    staged files move into ``out``. ``load_saved_weights`` finishes a move that was cut short."""
+    import shutil
+
+    from d3p_policy import read_manifest, save_checkpoint
+
+    out.mkdir(parents=True, exist_ok=True)
+    staged = out / NEXT_DIR
+    shutil.rmtree(staged, ignore_errors=True)
+    save_checkpoint(policy, staged, provenance=provenance, adaptor_trained=adaptor_trained)
+    save_state(out, state_of(read_manifest(staged)["weights"]["sha256"]))
+    finish_staged_move(out)
+
+
+def finish_staged_move(out: Path) -> None:
+    import shutil
+
+    from d3p_policy.checkpoint import MANIFEST, WEIGHTS
+
+    staged = out / NEXT_DIR
+    for name in (WEIGHTS, MANIFEST):  # the manifest last: it names the weights' sha256
+        if (staged / name).exists():
+            os.replace(staged / name, out / name)
+    shutil.rmtree(staged, ignore_errors=True)
+
+
+def load_saved_weights(out: Path, policy: Any, sha256: str, state_path: Path) -> None:
+    """Load ``policy``'s base network and adaptor from the checkpoint a resume state names: the one
+    in ``out``, or a staged one whose move into ``out`` an interruption cut short. Weights other
+    than the state's are refused, never mixed."""
+    from d3p_policy import load_checkpoint, read_manifest
+    from d3p_policy.checkpoint import MANIFEST, WEIGHTS
+
+    staged = out / NEXT_DIR
+    if (staged / MANIFEST).exists() and read_manifest(staged)["weights"]["sha256"] == sha256:
+        finish_staged_move(out)
+    if read_manifest(out)["weights"]["sha256"] != sha256:
+        raise ValueError(
+            f"{state_path} belongs with weights {sha256[:12]}…, but {out / WEIGHTS} holds others; "
+            "the checkpoint and its resume state come from different saves (restore both from one copy)"
+        )
+    saved = load_checkpoint(out)
+    policy.model.load_state_dict(saved.model.state_dict())
+    if policy.adaptor is not None:
+        if saved.adaptor is None:
+            raise ValueError(f"{out} has no adaptor, but this run trains one")
+        policy.adaptor.load_state_dict(saved.adaptor.state_dict())
 
 
 def truncate_log(path: Path, below: int) -> None:

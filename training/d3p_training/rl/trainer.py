@@ -22,8 +22,6 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,12 +32,11 @@ import torch
 from tqdm import tqdm
 
 from d3p_policy import AdaptorStrides, DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
-from d3p_policy.checkpoint import MANIFEST, WEIGHTS
 from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
 from ..provenance import git_revision, provenance
-from ..resume import load_state, save_state, truncate_log, upgrade_log_header
+from ..resume import load_saved_weights, load_state, save_with_state, truncate_log, upgrade_log_header
 from .config import RESUMABLE_FIELDS, RLConfig
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import (
@@ -60,7 +57,6 @@ from .vecenv import EnvWorkerLost, VecEnv
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
-NEXT_DIR = ".next"  # a checkpoint being saved, until the resume state naming it is written
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
     "adaptor_stride_mean", "adaptor_std", "pg_loss", "v_loss", "explained_variance", "approx_kl", "clipfrac", "ratio",
@@ -225,7 +221,7 @@ class Trainer:
             if self.policy.adaptor is not None:
                 self.policy.adaptor.load_state_dict(s["adaptor"])
         else:
-            self._load_weights(s["weights_sha256"], path)
+            load_saved_weights(self.out, self.policy, s["weights_sha256"], path)
         self.critic.load_state_dict(s["critic"])
         if self.adaptor_critic is not None:
             self.adaptor_critic.load_state_dict(s["adaptor_critic"])
@@ -270,42 +266,10 @@ class Trainer:
         return prov
 
     def save(self) -> None:
-        """The checkpoint and the resume state, so that an interruption anywhere leaves one whole
-        save: the checkpoint is staged in ``out/.next``, the resume state (naming the staged
-        weights) replaces the old one, then the staged files move into ``out``. ``_resume`` finishes
-        a move that was cut short."""
-        self.out.mkdir(parents=True, exist_ok=True)
+        """The checkpoint and the resume state as one save (``resume.save_with_state``)."""
         prov = self._provenance("d3p" if self.cfg.mode == "d3p" else "dppo", self._note())
-        staged = self.out / NEXT_DIR
-        shutil.rmtree(staged, ignore_errors=True)
-        save_checkpoint(self.policy, staged, provenance=prov, adaptor_trained=self.policy.adaptor is not None and self.stage.stage >= 2)
-        save_state(self.out, self._state(read_manifest(staged)["weights"]["sha256"]))
-        self._finish_staged_move()
-
-    def _finish_staged_move(self) -> None:
-        staged = self.out / NEXT_DIR
-        for name in (WEIGHTS, MANIFEST):  # the manifest last: it names the weights' sha256
-            if (staged / name).exists():
-                os.replace(staged / name, self.out / name)
-        shutil.rmtree(staged, ignore_errors=True)
-
-    def _load_weights(self, sha256: str, state_path: Path) -> None:
-        """Load the base network and adaptor from the checkpoint the resume state names: the one in
-        ``out``, or a staged one whose move into ``out`` an interruption cut short."""
-        staged = self.out / NEXT_DIR
-        if (staged / MANIFEST).exists() and read_manifest(staged)["weights"]["sha256"] == sha256:
-            self._finish_staged_move()
-        if read_manifest(self.out)["weights"]["sha256"] != sha256:
-            raise ValueError(
-                f"{state_path} belongs with weights {sha256[:12]}…, but {self.out / WEIGHTS} holds others; "
-                "the checkpoint and its resume state come from different saves (restore both from one copy)"
-            )
-        saved = load_checkpoint(self.out)
-        self.policy.model.load_state_dict(saved.model.state_dict())
-        if self.policy.adaptor is not None:
-            if saved.adaptor is None:
-                raise ValueError(f"{self.out} has no adaptor, but this run trains one")
-            self.policy.adaptor.load_state_dict(saved.adaptor.state_dict())
+        trained = self.policy.adaptor is not None and self.stage.stage >= 2
+        save_with_state(self.out, self.policy, prov, trained, self._state)
 
     def save_stage1(self) -> None:
         """Keep the policy at the end of stage 1 in ``out/stage1``: DPPO with the fixed grid for the
