@@ -1,0 +1,55 @@
+"""The probes' own tests, beside them (``testpaths`` includes this folder): each probe reads the
+layout of what it probes, and a change to that layout would make it measure the wrong thing."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d3p_sim import TASKS, TaskEnv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the probes are scripts, not a package
+import hold_probe  # noqa: E402
+import phase_nfe  # noqa: E402
+import square_yaw_breakdown  # noqa: E402
+
+
+def test_square_breakdown_reads_the_hold_from_an_episode_record() -> None:
+    """The hold starts at the chunk holding the first successful step; its share of successful
+    steps is the return over the steps left to the horizon."""
+    mod = square_yaw_breakdown
+    horizon, ta = TASKS["square"].horizon, TASKS["square"].act_steps
+    row = {"nfe": [10] * 10 + [6, 4] * ((horizon // ta - 10) // 2), "first_success_step": 10 * ta + ta - 1, "return": 150.0}
+    assert mod.hold_nfe(row) == pytest.approx(5.0)  # chunk 10 on: 6, 4, 6, 4, ...
+    assert mod.hold_kept(row) == pytest.approx(150.0 / (horizon - row["first_success_step"]))
+    assert mod.hold_kept({**row, "return": float(horizon - row["first_success_step"])}) == 1.0
+
+
+@pytest.mark.parametrize("task", ["lift", "can", "square"])
+def test_hold_probe_parts_are_the_flat_observation(task: str) -> None:
+    """The probe resets one robosuite key at a time, so its parts must tile the flat observation in
+    d3p_sim's order; a change to the observation layout would make it reset the wrong features."""
+    env = TaskEnv(task)
+    try:
+        flat = env.reset(seed=3)
+        parts = hold_probe.groups(task, env.obs_dict)
+        assert max(b for _, b in parts.values()) == flat.size
+        for key, (a, b) in parts.items():
+            np.testing.assert_array_equal(flat[a:b], np.asarray(env.obs_dict[key], dtype=flat.dtype), err_msg=key)
+    finally:
+        env.close()
+
+
+def test_phase_nfe_splits_each_episode_at_its_first_success() -> None:
+    """Two episodes of four chunks in two envs, one after the other in time: an episode's NFE before
+    its first successful chunk and from it on; one solved in its first chunk or never has no before."""
+    phases = phase_nfe.phases
+    success = np.array([[0, 1], [1, 1], [0, 0], [1, 0], [0, 0], [0, 0], [0, 0], [0, 0]], dtype=bool)
+    nfe = np.array([[4, 10], [6, 2], [6, 2], [8, 2], [3, 3], [3, 3], [3, 3], [3, 3]])
+    out = phases(success, nfe, chunks=4)
+    assert out["success"] == [1.0, 1.0, 0.0, 0.0]  # (episode 0: env 0, env 1), (episode 1: env 0, env 1)
+    assert out["before"] == [4.0]  # env 0's first episode: chunk 0; env 1's was solved in chunk 0
+    assert out["hold"] == [pytest.approx(20 / 3)]  # chunks 1-3 (6, 6, 8), the success lost in chunk 2 included
