@@ -7,7 +7,7 @@ the served policy computes exactly what was trained.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -191,10 +191,11 @@ class DiffusionPolicy(nn.Module):
         stride adaptor whose initial mean stride is ``init_stride`` (1.5 keeps all N levels, the
         paper's c = N). Its weights are drawn from torch's global generator: seed it first."""
         spec = self.spec
-        extra = {} if init_log_std is None else {"init_log_std": init_log_std}
         config = AdaptorConfig(
-            spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=self.schedule.num_levels, init_stride=init_stride, **extra
+            spec.obs_dim, spec.action_dim, spec.horizon_steps, num_levels=self.schedule.num_levels, init_stride=init_stride
         )
+        if init_log_std is not None:
+            config = replace(config, init_log_std=init_log_std)
         policy = DiffusionPolicy(spec, self.model.config, self.normalizer, self.schedule, config)
         policy.model.load_state_dict(self.model.state_dict())
         return policy
