@@ -82,3 +82,17 @@ def test_compose_and_grafana_provisioning_name_real_files() -> None:
     board_dir = yaml.safe_load((prov / "dashboards" / "d3p.yaml").read_text())["providers"][0]["options"]["path"]
     mounts = {v.split(":")[1]: v.split(":")[0] for v in compose["services"]["grafana"]["volumes"]}
     assert (compose_dir / mounts[board_dir] / "d3p-dashboard.json").exists()
+
+
+@pytest.mark.parametrize("package", ["proto", "policy", "sim", "client", "server", "training", "loadtest"])
+def test_every_subpackage_is_packaged(package: str) -> None:
+    """A wheel (the Docker image installs them, not editable) holds only the packages a pyproject
+    lists: every folder with an __init__.py must be among them, or the installed server cannot
+    import its own wings."""
+    import tomllib
+
+    root = Path(__file__).resolve().parent.parent / package
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in root.glob("**/__init__.py") if "build" not in p.parts}
+    assert found <= listed, sorted(found - listed)
+    assert all((root / name.replace(".", "/")).is_dir() for name in listed), sorted(listed)
