@@ -22,6 +22,8 @@ import sys
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+import msgspec
+
 from .frontend.metrics import FrontendMetrics
 from .frontend.server import VERSION, Server, start_transports
 from .frontend.service import PolicyService
@@ -52,7 +54,7 @@ def spawn_engine(config: EngineConfig, socks: list[socket.socket], capture_stder
     caller closes its copies of those ends once this returns. ``capture_stderr``: the caller reads
     the engine's stderr (a load error is its last line) and copies it on (``ProcessEngine``)."""
     fds = [s.fileno() for s in socks]
-    cfg = EngineConfig(**{**{f: getattr(config, f) for f in config.__struct_fields__}, "fds": fds, "parent": os.getpid()})
+    cfg = msgspec.structs.replace(config, fds=fds, parent=os.getpid())
     return subprocess.Popen(
         [sys.executable, "-m", "d3p_server.engine.process", encode_config(cfg)],
         stdin=subprocess.DEVNULL,
