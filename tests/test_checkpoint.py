@@ -126,21 +126,20 @@ def test_quaternion_observations_get_one_sign_and_survive_the_round_trip(tmp_pat
     assert Normalizer.from_dict(legacy).quat_slices == []
 
 
-# The finished runs whose resume state has not left the tree yet (docs/design.md, "What the
-# repository keeps"): it leaves in the next submission, which empties this set. No other run may
-# hold any, and a run in progress that commits its state adds itself here until it finishes.
-RESUME_STATE_PENDING_REMOVAL = {
-    "can-cp-s0", "can-cp-s1", "can-d3p-s0", "can-d3p-s1", "can-dppo-s0", "can-dppo-s1", "lift-cp-s0", "lift-cp-s1",
-    "lift-d3p-beta0-s0", "lift-d3p-s0", "lift-d3p-s1", "lift-dppo-s0", "lift-dppo-s1", "square-dppo-s0",
-    "square-dppo-t-s0", "square-dppo-t-s1",
-}  # fmt: skip
-TREE_LIMIT_MIB = 360  # 353 MiB (`du -sh checkpoints`: 354M) with the set above; 200 once it is empty
+# What the repository keeps (docs/design.md): a finished run keeps its weights, manifest and logs;
+# its resume state and stage snapshots leave the tree. A run in progress that commits its resume
+# state names itself here until it finishes.
+IN_PROGRESS: set[str] = set()
+SNAPSHOTS_RESULTS_USE = {"can-d3p/stage1", "square-d3p/stage1"}  # the fixed-K DPPO rows were evaluated on them
+TREE_LIMIT_MIB = 200  # 159 MB by `du -sh checkpoints` on 2026-12-21
 
 
 def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
     root = Path(__file__).resolve().parent.parent / "checkpoints"
     holding = {p.parent.name for p in root.glob("*/resume.*")}
-    assert holding <= RESUME_STATE_PENDING_REMOVAL, sorted(holding - RESUME_STATE_PENDING_REMOVAL)
+    assert holding <= IN_PROGRESS, sorted(holding - IN_PROGRESS)
+    snapshots = {str(p.parent.relative_to(root)) for p in root.glob("*/stage*/manifest.json")}
+    assert snapshots <= SNAPSHOTS_RESULTS_USE | {f"{r}/stage1" for r in IN_PROGRESS}, sorted(snapshots - SNAPSHOTS_RESULTS_USE)
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 2**20
     assert size < TREE_LIMIT_MIB, f"checkpoints/ holds {size:.0f} MiB (limit {TREE_LIMIT_MIB} MiB)"
     for manifest in root.glob("*/manifest.json"):  # what a result needs stays: the weights the manifest names
