@@ -102,28 +102,43 @@ def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
         capsys, train_main(["bc", "--task", "lift", "--dataset", str(missing), "--out", str(tmp_path / "b")]), "dataset", "does not exist"
     )
     rl = ["rl", "--task", "lift", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "r")]
-    _one_line_error(capsys, train_main([*rl, "--set", "beta=abc"]), "beta: input should be a valid number", "'abc'")
-    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=2.5"]), "update_epochs: input should be a valid integer")
-    _one_line_error(capsys, train_main([*rl, "--set", "bootstrap_at_horizon=1"]), "bootstrap_at_horizon: input should be a valid boolean")
-    _one_line_error(capsys, train_main([*rl, "--set", 'critic_hidden=[64, "x"]']), "critic_hidden[1]: input should be a valid integer")
+    _one_line_error(capsys, train_main([*rl, "--set", "beta=abc"]), "--beta", "'abc'")
+    _one_line_error(capsys, train_main([*rl, "--beta", "abc"]), "--beta", "'abc'")
+    _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=2.5"]), "--update-epochs", "'2.5'")
+    _one_line_error(capsys, train_main([*rl, "--set", "bootstrap_at_horizon=1"]), "bootstrap_at_horizon takes true or false")
+    _one_line_error(capsys, train_main([*rl, "--set", 'critic_hidden=[64, "x"]']), "--critic-hidden", "'x'")
     _one_line_error(capsys, train_main([*rl, "--set", "nonsense=1"]), "FIELD=VALUE")
+    _one_line_error(capsys, train_main([*rl, "--nonsense", "1"]), "--nonsense")
     _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=0"]), "update_epochs must be >= 1")
+    _one_line_error(capsys, train_main([*rl, "--mode", "fast"]), "--mode", "fast")
     _one_line_error(capsys, train_main([*rl[:4], str(tmp_path / "missing"), *rl[5:]]), "does not exist")
+    _one_line_error(capsys, train_main(["rl", *rl[3:]]), "--task is required")
+    _one_line_error(capsys, train_main(["rl", "--task", "kitchen", *rl[3:]]), "kitchen", "lift, can, square")
+    _one_line_error(
+        capsys, train_main([*rl, "--ray-address", "auto", "--env-backend", "processes"]), "--ray-address needs --env-backend ray"
+    )
+    _one_line_error(capsys, train_main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--episodes", "x"]), "--episodes", "'x'")
+    _one_line_error(capsys, train_main(["evaluate", "--episodes", "3"]), "--checkpoint", "required")
+    _one_line_error(capsys, train_main(["bogus"]), "unknown command 'bogus'", "collect")
+    _one_line_error(capsys, train_main([]), "no command")
     assert not (tmp_path / "r").exists()
 
 
 def test_typed_set_values_are_parsed(tiny_checkpoint: Path) -> None:
-    import argparse
+    """``--set FIELD=VALUE`` (JSON values) and the field's own flag reach the same RLConfig."""
+    from d3p_training.cli import parse
 
-    from d3p_training.cli import rl_config_from_args
-
-    ns = argparse.Namespace(
-        task="lift", mode="d3p", iterations=None, n_envs=None, env_workers=None, seed=None, horizon=None,
-        set=["beta=0.5", "update_epochs=3", "critic_hidden=[32, 32]", "stage1_max_iterations=null", "bootstrap_at_horizon=true", "adaptor_lr=1"],
-    )  # fmt: skip
-    cfg = rl_config_from_args(ns)
+    base = ["rl", "--task", "lift", "--checkpoint", str(tiny_checkpoint), "--out", "o"]
+    legacy = ["beta=0.5", "update_epochs=3", "critic_hidden=[32, 32]", "stage1_max_iterations=null", "bootstrap_at_horizon=true"]
+    cfg = parse([*base, *(a for kv in legacy for a in ("--set", kv)), "--set=adaptor_lr=1"]).config
     assert cfg.beta == 0.5 and cfg.update_epochs == 3 and cfg.critic_hidden == (32, 32)
     assert cfg.stage1_max_iterations is None and cfg.bootstrap_at_horizon is True and cfg.adaptor_lr == 1
+    flags = ["--beta", "0.5", "--update-epochs", "3", "--critic-hidden", "32", "32", "--stage1-max-iterations", "None",
+             "--bootstrap-at-horizon", "--adaptor-lr", "1"]  # fmt: skip
+    assert parse([*base, *flags]).config == cfg
+    untouched = parse(base).config
+    assert untouched.zeta1 == 187.0 and untouched.bootstrap_at_horizon is False  # the lift preset, then the flags
+    assert parse([*base, "--set", "bootstrap_at_horizon=false", "--no-reward-scale-running"]).config.reward_scale_running is False
 
 
 def test_loadtest(capsys, tmp_path: Path) -> None:

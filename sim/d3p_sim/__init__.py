@@ -175,6 +175,7 @@ class Episode:
     total_return: float
     first_success_step: int | None
     chunks: list[dict[str, Any]]  # per chunk: t (its first env step), nfe, levels, and what on_chunk added
+    rewards: list[float] = field(default_factory=list)  # per env step
 
     @property
     def success(self) -> bool:
@@ -187,26 +188,32 @@ def run_episode(
     seed: int | None = None,
     horizon: int | None = None,
     on_chunk: Callable[[int, np.ndarray, bool], dict[str, Any]] | None = None,
+    on_action: Callable[[int, np.ndarray, np.ndarray, bool], np.ndarray] | None = None,
 ) -> Episode:
     """One episode to the horizon: ask ``act`` for a chunk on the current flat observation, execute
     its rows, repeat. ``act`` is any policy, in-process or behind the server. ``on_chunk(t, obs,
     solved_so_far)`` runs before each chunk is asked for, and what it returns is kept in that
-    chunk's record (the NFE trace labels task phases with it)."""
+    chunk's record (the NFE trace labels task phases with it). ``on_action(t, obs, action,
+    solved_so_far)`` runs before each env step and returns the action to execute (the criticality
+    study perturbs one)."""
     horizon = horizon or env.spec.horizon
     obs = env.reset(seed=seed)
-    t, total, first = 0, 0.0, None
+    t, first = 0, None
     chunks: list[dict[str, Any]] = []
+    rewards: list[float] = []
     while t < horizon:
         record: dict[str, Any] = {"t": t, **(on_chunk(t, obs, first is not None) if on_chunk else {})}
         chunk = act(obs)
         record.update(nfe=chunk.nfe, levels=chunk.levels)
         chunks.append(record)
         for a in chunk.actions:
+            if on_action is not None:
+                a = on_action(t, obs, a, first is not None)
             obs, reward, success = env.step(a)
-            total += reward
+            rewards.append(reward)
             if success and first is None:
                 first = t
             t += 1
             if t >= horizon:
                 break
-    return Episode(seed, t, total, first, chunks)
+    return Episode(seed, t, float(sum(rewards)), first, chunks, rewards)

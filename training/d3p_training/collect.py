@@ -5,43 +5,28 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from d3p_sim import OBS_KEYS, TaskEnv, get_task
 
+from .configs import CheckExpertConfig, CollectConfig
 from .data import Episode, write_dataset
 from .experts import ExpertConfig, make_expert
 
 _ENV: TaskEnv | None = None
 
 
-@dataclass(frozen=True)
-class CollectConfig:
-    task: str
-    num_demos: int
-    out: Path
-    workers: int = 2
-    action_noise: float = 0.1
-    jitter: float = 0.01
-    fault_rate: float = 0.0  # share of episodes with one executed gripper fault (Square; see experts.py)
-    grasp_yaw: str = "home"  # Square's choice between its two grasps (see ExpertConfig)
-    turn_fault_rate: float = 0.0  # share of episodes whose first wrist turn goes the wrong way (Square)
-    seed: int = 0
-    post_success_steps: int = 20  # steps kept after the first success (holding, releasing)
-
-    def expert(self) -> ExpertConfig:
-        """The expert's settings; raises ValueError naming the first one out of range."""
-        return ExpertConfig(
-            action_noise=self.action_noise,
-            jitter=self.jitter,
-            fault_rate=self.fault_rate,
-            grasp_yaw=self.grasp_yaw,
-            turn_fault_rate=self.turn_fault_rate,
-        )
+def expert_settings(cfg: CollectConfig) -> ExpertConfig:
+    """The expert's settings of a collection; raises ValueError naming the first one out of range."""
+    return ExpertConfig(
+        action_noise=cfg.action_noise,
+        jitter=cfg.jitter,
+        fault_rate=cfg.fault_rate,
+        grasp_yaw=cfg.grasp_yaw,
+        turn_fault_rate=cfg.turn_fault_rate,
+    )
 
 
 def _init_worker(task: str) -> None:
@@ -101,7 +86,7 @@ def collect(cfg: CollectConfig) -> dict:
     kept: list[Episode] = []
     tried = succeeded = 0
     recoveries: dict[str, int] = {}  # in the kept episodes
-    expert = cfg.expert()
+    expert = expert_settings(cfg)
     workers = max(1, min(cfg.workers, cfg.num_demos))
     max_tries = cfg.num_demos * 3
     ctx = mp.get_context("spawn")
@@ -146,26 +131,25 @@ def collect(cfg: CollectConfig) -> dict:
     return stats
 
 
-def check_expert(
-    task: str, episodes: int, workers: int = 2, action_noise: float = 0.0, jitter: float = 0.0, seed: int = 0, grasp_yaw: str = "home"
-) -> dict:
-    """Success rate of the scripted expert over exactly ``episodes`` seeded episodes."""
+def check_expert(cfg: CheckExpertConfig) -> dict:
+    """Success rate of the scripted expert over exactly ``cfg.episodes`` seeded episodes."""
     start = time.time()
     ctx = mp.get_context("spawn")
-    config = ExpertConfig(action_noise=action_noise, jitter=jitter, grasp_yaw=grasp_yaw)
-    jobs = [(seed + i, config, 0) for i in range(episodes)]
-    with ProcessPoolExecutor(max(1, min(workers, episodes)), mp_context=ctx, initializer=_init_worker, initargs=(task,)) as pool:
-        results = list(tqdm(pool.map(_work, jobs), total=episodes, desc=f"expert {task}", unit="ep"))
+    config = ExpertConfig(action_noise=cfg.action_noise, jitter=cfg.jitter, grasp_yaw=cfg.grasp_yaw)
+    jobs = [(cfg.seed + i, config, 0) for i in range(cfg.episodes)]
+    workers = max(1, min(cfg.workers, cfg.episodes))
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg.task,)) as pool:
+        results = list(tqdm(pool.map(_work, jobs), total=cfg.episodes, desc=f"expert {cfg.task}", unit="ep"))
     ok = [s for _, s, _ in results]
-    failed = [seed + i for i, s in enumerate(ok) if not s]
+    failed = [cfg.seed + i for i, s in enumerate(ok) if not s]
     return {
-        "task": task,
-        "episodes": episodes,
+        "task": cfg.task,
+        "episodes": cfg.episodes,
         "successes": int(sum(ok)),
         "success_rate": float(np.mean(ok)),
         "failed_seeds": failed,
-        "action_noise": action_noise,
-        "jitter": jitter,
-        "grasp_yaw": grasp_yaw,
+        "action_noise": cfg.action_noise,
+        "jitter": cfg.jitter,
+        "grasp_yaw": cfg.grasp_yaw,
         "wall_time_s": round(time.time() - start, 1),
     }

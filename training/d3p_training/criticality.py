@@ -28,7 +28,7 @@ import json
 import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -37,38 +37,9 @@ from tqdm import tqdm
 
 from d3p_sim import TaskEnv, run_episode
 
+from .configs import CriticalityConfig
 from .evaluate import LocalPolicy, _read_episodes
 from .trace import _COLORS, PHASES, object_and_eef, phase_of, target_xy
-
-CRITICALITY_SEED_BASE = 300_000  # episode seeds, apart from evaluation's (100,000) and training's
-
-
-@dataclass
-class CriticalityConfig:
-    expert: Path  # the expert policy's checkpoint
-    out: Path
-    episodes: int = 1000  # L: Monte-Carlo episodes, one perturbed action each
-    sampler: str = "fixed:10"  # how the expert samples
-    noise_std: float = 0.1  # v
-    gamma: float = 0.99  # γ_ENV of the study
-    workers: int = 2
-    seed: int = CRITICALITY_SEED_BASE
-    hidden: int = 256
-    epochs: int = 300
-    batch_size: int = 256
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    d3p: Path | None = None  # the D3P policy whose episodes the figure reads (None: no figure)
-    trace_seeds: list[int] = field(default_factory=lambda: [100_000 + i for i in range(6)])
-    horizon: int | None = None  # episode length (default: the task's)
-    paired: bool = False  # also run every seed unperturbed: the slip's cost is the difference
-    command: list[str] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        if self.episodes < 10 or self.workers < 1 or self.epochs < 1:
-            raise ValueError("episodes must be >= 10, workers and epochs >= 1")
-        if not (self.noise_std > 0 and 0 < self.gamma <= 1):
-            raise ValueError(f"noise_std must be > 0 and gamma in (0, 1], got {self.noise_std}, {self.gamma}")
 
 
 # --- the Monte-Carlo episodes ---------------------------------------------------------------------
@@ -90,27 +61,23 @@ def perturbed_episode(
     horizon = horizon or env.spec.horizon
     t_pert = int(rng.integers(0, horizon))
     xi = rng.normal(0.0, noise_std, policy.spec.action_dim)
-    act = LocalPolicy(policy, sampler, seed)
-    obs = env.reset(seed=seed)
-    z0, target = float(object_and_eef(env.spec.name, obs)[0][2]), target_xy(env)
-    rewards: list[float] = []
-    solved, record = False, {}
-    t = 0
-    while t < horizon:
-        chunk = act(obs)
-        for a in chunk.actions:
-            if t == t_pert:
-                record = {"obs": obs.tolist(), "action": np.asarray(a).tolist(), "phase": phase_of(env.spec.name, obs, z0, target, solved)}
-                a = a + xi if perturb else a
-            obs, reward, success = env.step(a)
-            solved = solved or success
-            rewards.append(reward)
-            t += 1
-            if t >= horizon:
-                break
-    r = np.asarray(rewards[t_pert:])
+    record: dict[str, Any] = {}
+    start: dict[str, Any] = {}
+
+    def slip(t: int, obs: np.ndarray, a: np.ndarray, solved: bool) -> np.ndarray:
+        if t == 0:  # the reset's observation: where the object starts and where it goes
+            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
+        if t != t_pert:
+            return a
+        record.update(
+            obs=obs.tolist(), action=np.asarray(a).tolist(), phase=phase_of(env.spec.name, obs, start["z0"], start["target"], solved)
+        )
+        return a + xi if perturb else a
+
+    ep = run_episode(env, LocalPolicy(policy, sampler, seed), seed=seed, horizon=horizon, on_action=slip)
+    r = np.asarray(ep.rewards[t_pert:])
     ret = float((r * gamma ** np.arange(len(r))).sum())
-    return {"seed": seed, "t": t_pert, "return": ret, "success": solved, **record}
+    return {"seed": seed, "t": t_pert, "return": ret, "success": ep.success, **record}
 
 
 _POLICY = None

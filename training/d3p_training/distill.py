@@ -16,57 +16,20 @@ from __future__ import annotations
 
 import copy
 import math
-import time
-from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
+from dataclasses import asdict, replace
 
-import numpy as np
 import torch
-from tqdm import tqdm
 
-from d3p_policy import DiffusionPolicy, load_checkpoint, read_manifest, save_checkpoint
+from d3p_policy import DiffusionPolicy, load_checkpoint, read_manifest, resolve_device, save_checkpoint
 from d3p_policy.consistency import Levels, ctm_loss, default_huber_c, dsm_loss, sample_levels, student_from_teacher
 from d3p_sim import OBS_KEYS
 
 from .bc import _jsonable
+from .configs import DistillConfig
 from .data import make_chunks, read_dataset
 from .provenance import git_revision, provenance
 from .resume import SupervisedRun
-
-
-@dataclass
-class DistillConfig:
-    """Every knob of a distillation run (defaults: the paper's CP table, but for its length)."""
-
-    teacher: Path  # the diffusion policy to distil (the paper: the DPPO-fine-tuned one)
-    dataset: Path  # robomimic-layout HDF5 file of the teacher's task
-    out: Path  # checkpoint directory (also the resume state and log.csv)
-    iterations: int = 3_000  # gradient steps
-    batch_size: int = 512
-    lr: float = 1e-4  # peak learning rate of each cycle
-    lr_min: float = 1e-5
-    warmup: int = 100  # iterations of linear warm-up at the start of each cycle
-    cycle: int = 0  # iterations per cosine cycle; 0 = one cycle over the whole run
-    weight_decay: float = 1e-6
-    w_dsm: float = 1.0
-    w_ctm: float = 1.0
-    huber_c: float = 0.0  # pseudo-Huber constant; 0 = 0.00054·√(Tp·Da)
-    ema_decay: float = 0.999  # the checkpoint ships this EMA of the weights
-    checkpoint_every: int = 500
-    log_every: int = 50
-    seed: int = 0
-    threads: int = 1
-    device: str = "cpu"
-    command: list[str] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.lr_min <= self.lr:
-            raise ValueError(f"need 0 < lr_min <= lr, got lr {self.lr}, lr_min {self.lr_min}")
-        if self.warmup < 0 or self.cycle < 0 or self.huber_c < 0 or not 0 <= self.ema_decay < 1:
-            raise ValueError("warmup, cycle and huber_c must be >= 0 and ema_decay in [0, 1)")
+from .supervised import fit
 
 
 def lr_at(cfg: DistillConfig, step: int) -> float:
@@ -86,6 +49,7 @@ def _student_policy(teacher: DiffusionPolicy) -> DiffusionPolicy:
 
 def distill(cfg: DistillConfig) -> dict:
     """Distil (or resume distilling) ``cfg.teacher``; returns a summary dict."""
+    cfg = replace(cfg, device=resolve_device(cfg.device))
     torch.set_num_threads(cfg.threads)
     revision = git_revision()
     teacher_digest = read_manifest(cfg.teacher)["weights"]["sha256"]
@@ -113,10 +77,20 @@ def distill(cfg: DistillConfig) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     run = SupervisedRun(cfg.out, model, ema, opt, gen)
-    step, elapsed = run.step, run.elapsed
-    log_f, log = run.open_log(["iteration", "loss", "dsm", "ctm", "lr", "elapsed_s"])
+    n = obs_t.shape[0]
 
-    def checkpoint(final: bool = False) -> None:
+    def step_loss() -> dict[str, torch.Tensor]:
+        idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).to(cfg.device)
+        obs, x0 = obs_t[idx], act_t[idx]
+        i_dsm = torch.randint(1, n_levels + 1, (cfg.batch_size,), generator=gen).to(cfg.device)
+        i, s = (v.to(cfg.device) for v in sample_levels(n_levels, cfg.batch_size, gen))
+        noise_dsm = torch.randn(x0.shape, generator=gen).to(cfg.device)
+        noise_ctm = torch.randn(x0.shape, generator=gen).to(cfg.device)
+        dsm = dsm_loss(model, levels, obs, x0, i_dsm, noise_dsm, c)
+        ctm = ctm_loss(model, model, teacher, levels, obs, x0, i, s, noise_ctm, c)  # target: the student, no gradient
+        return {"loss": cfg.w_dsm * dsm + cfg.w_ctm * ctm, "dsm": dsm, "ctm": ctm}
+
+    def save(step: int, elapsed: float, final: bool) -> None:
         student = _student_policy(teacher_policy)
         student.model.load_state_dict(ema.state_dict())
         prov = provenance(cfg.command, wall_time_s=elapsed, revision=revision)
@@ -127,47 +101,4 @@ def distill(cfg: DistillConfig) -> dict:
         save_checkpoint(student, cfg.out, provenance=prov)
         run.save(step, elapsed)
 
-    n = obs_t.shape[0]
-    window: list[tuple[float, float]] = []
-    last: dict[str, float] = {}
-    bar = tqdm(total=cfg.iterations, initial=step, desc=f"distill {spec.task}", unit="it", mininterval=2.0)
-    t_last = time.time()
-    try:
-        while step < cfg.iterations:
-            for g in opt.param_groups:
-                g["lr"] = lr_at(cfg, step)
-            idx = torch.randint(0, n, (cfg.batch_size,), generator=gen).to(cfg.device)
-            obs, x0 = obs_t[idx], act_t[idx]
-            i_dsm = torch.randint(1, n_levels + 1, (cfg.batch_size,), generator=gen).to(cfg.device)
-            i, s = (v.to(cfg.device) for v in sample_levels(n_levels, cfg.batch_size, gen))
-            noise_dsm = torch.randn(x0.shape, generator=gen).to(cfg.device)
-            noise_ctm = torch.randn(x0.shape, generator=gen).to(cfg.device)
-            dsm = dsm_loss(model, levels, obs, x0, i_dsm, noise_dsm, c)
-            ctm = ctm_loss(model, model, teacher, levels, obs, x0, i, s, noise_ctm, c)  # target: the student, no gradient
-            loss = cfg.w_dsm * dsm + cfg.w_ctm * ctm
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            with torch.no_grad():
-                for pe, pm in zip(ema.parameters(), model.parameters()):
-                    pe.lerp_(pm, 1 - cfg.ema_decay)
-            window.append((dsm.item(), ctm.item()))
-            now = time.time()
-            elapsed += now - t_last
-            t_last = now
-            bar.update(1)
-            if step % cfg.log_every == 0:
-                d, t = (float(v) for v in np.mean(window, axis=0))
-                window.clear()
-                last = {"loss": cfg.w_dsm * d + cfg.w_ctm * t, "dsm": d, "ctm": t}
-                log.writerow([step, f"{last['loss']:.6f}", f"{d:.6f}", f"{t:.6f}", f"{lr_at(cfg, step):.2e}", f"{elapsed:.1f}"])
-                log_f.flush()
-                bar.set_postfix(dsm=f"{d:.4f}", ctm=f"{t:.5f}")
-            if step % cfg.checkpoint_every == 0 and step < cfg.iterations:
-                checkpoint()
-        checkpoint(final=True)
-    finally:
-        bar.close()
-        log_f.close()
-    return {"iterations": step, **last, "wall_time_s": round(elapsed, 1), "out": str(cfg.out)}
+    return fit(cfg, run, step_loss, lambda step: lr_at(cfg, step), save, ["loss", "dsm", "ctm"], f"distill {spec.task}")

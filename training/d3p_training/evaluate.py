@@ -13,7 +13,6 @@ import json
 import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,23 +22,10 @@ from tqdm import tqdm
 from d3p_policy import DiffusionPolicy, check_sampler, load_checkpoint, read_manifest
 from d3p_sim import Chunk, TaskEnv, run_episode
 
-EVAL_SEED_BASE = 100_000  # far from the demonstration seeds, so evaluation states are unseen
+from .configs import EvalConfig
 
 _POLICY: DiffusionPolicy | None = None
 _ENV: TaskEnv | None = None
-
-
-@dataclass
-class EvalConfig:
-    checkpoint: Path
-    out: Path
-    samplers: list[str] = field(default_factory=lambda: ["fixed:10"])
-    episodes: int = 50
-    workers: int = 2
-    seed: int = EVAL_SEED_BASE
-    horizon: int | None = None  # default: the task's horizon
-    device: str = "cpu"
-    command: list[str] = field(default_factory=list)  # recorded in summary.json
 
 
 def _init_worker(checkpoint: str, device: str) -> None:
@@ -199,11 +185,12 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     manifest = read_manifest(cfg.checkpoint)
     for s in cfg.samplers:
         check_sampler(s, manifest)
-    _claim(cfg.out, cfg.checkpoint, manifest["weights"]["sha256"], cfg.horizon)
+    out = cfg.results
+    _claim(out, cfg.checkpoint, manifest["weights"]["sha256"], cfg.horizon)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     todo = []
     for s in cfg.samplers:
-        done = {r["seed"] for r in _read_episodes(_episodes_path(cfg.out, s))}
+        done = {r["seed"] for r in _read_episodes(_episodes_path(out, s))}
         todo += [(s, seed, cfg.horizon) for seed in seeds if seed not in done]
     start = time.time()
     if todo:
@@ -214,13 +201,13 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             with tqdm(total=len(todo), desc=f"evaluate {manifest['task']}", unit="ep") as bar:
                 for fut in as_completed(futures):
                     row = fut.result()
-                    with open(_episodes_path(cfg.out, row["sampler"]), "a") as f:
+                    with open(_episodes_path(out, row["sampler"]), "a") as f:
                         f.write(json.dumps(row) + "\n")
                     bar.update(1)
     wall = time.time() - start
     summaries = {}
     for s in cfg.samplers:
-        rows = [r for r in _read_episodes(_episodes_path(cfg.out, s)) if r["seed"] in set(seeds)]
+        rows = [r for r in _read_episodes(_episodes_path(out, s)) if r["seed"] in set(seeds)]
         summaries[s] = summarize(rows)
     result = {
         "task": manifest["task"],
@@ -233,7 +220,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         "wall_time_s_this_run": round(wall, 1),
         "samplers": summaries,
     }
-    previous = cfg.out / "summary.json"
+    previous = out / "summary.json"
     if previous.exists():
         try:
             old = json.loads(previous.read_text())
@@ -244,6 +231,6 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
             result["wall_time_s_total"] = round(wall, 1)
     else:
         result["wall_time_s_total"] = round(wall, 1)
-    (cfg.out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
-    plot_summary(summaries, cfg.out / "plot.png", f"{manifest['task']}: {cfg.episodes} episodes per sampler")
+    (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_summary(summaries, out / "plot.png", f"{manifest['task']}: {cfg.episodes} episodes per sampler")
     return result

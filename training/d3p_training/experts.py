@@ -19,11 +19,14 @@ never the fault itself.
 from __future__ import annotations
 
 import math
+import typing
 from dataclasses import dataclass
 
 import numpy as np
 
 from d3p_sim import TaskEnv
+
+from .configs import GraspYaw
 
 # Panda under OSC_POSE: an action of 1 asks for a 5 cm / 0.5 rad offset of the goal.
 _POS_GAIN = 12.0  # action per metre of position error
@@ -62,7 +65,7 @@ def _yaw_of(mat: np.ndarray) -> float:
     return math.atan2(mat[1, 0], mat[0, 0])
 
 
-GRASP_YAW_CHOICES = ("home", "current")
+GRASP_YAW_CHOICES: tuple[str, ...] = typing.get_args(GraspYaw)
 
 
 @dataclass

@@ -22,10 +22,10 @@ Mode = Literal["d3p", "dppo"]
 
 @dataclass
 class RLConfig:
-    task: str
+    task: str  # the task, and with it the preset (PRESETS) that gives the other defaults
     mode: Mode = "d3p"  # "dppo": the fixed-step baseline (stage 1 for the whole run)
-    iterations: int = 60
-    seed: int = 0
+    iterations: int = 60  # total iterations (rollout + updates) over all stages
+    seed: int = 0  # training seed: initial critics, minibatch order, rollout noise
 
     # --- rollouts -------------------------------------------------------------------------------
     n_envs: int = 16  # environments stepped in parallel (paper: 40)
@@ -37,7 +37,7 @@ class RLConfig:
     # --- base policy: DPPO ------------------------------------------------------------------------
     fixed_steps: int = 10  # c: the stage-1 (and baseline) number of denoising steps
     gamma_env: float = 0.999  # γ_ENV, per chunk step
-    gae_lambda: float = 0.95
+    gae_lambda: float = 0.95  # GAE λ over chunk steps
     gamma_denoise: float = 0.99  # γ_DENOISE: a transition's advantage × γ^(steps left in its chain)
     eta: float = 1.0  # DDIM η in rollouts (0 at inference)
     std_min: float = 0.1  # floor on the transition std, for sampling and likelihoods
@@ -45,33 +45,33 @@ class RLConfig:
     clip_base: float = 0.001  # ε_base: clip at the noisiest transition
     clip_coef: float = 0.01  # ε_coef: clip at the last transition
     clip_rate: float = 3.0  # ε_rate: exponential interpolation between them (paper eq. 12)
-    actor_lr: float = 1e-4
-    actor_weight_decay: float = 0.0
-    critic_lr: float = 1e-3
-    critic_weight_decay: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 10.0
+    actor_lr: float = 1e-4  # AdamW learning rate of the base policy
+    actor_weight_decay: float = 0.0  # AdamW weight decay of the base policy
+    critic_lr: float = 1e-3  # AdamW learning rate of the critic V(o)
+    critic_weight_decay: float = 0.0  # AdamW weight decay of the critic
+    vf_coef: float = 0.5  # weight of the critic loss
+    max_grad_norm: float = 10.0  # gradient-norm clip of the base policy and its critic
     update_epochs: int = 10  # e
     batch_size: int = 10_000  # denoising transitions per minibatch for the reference rollout (paper: 10000)
     reward_scale_running: bool = True  # divide rewards by the running std of the discounted return (DPPO)
     critic_warmup_iterations: int = 2  # first iterations update only the critic
-    critic_hidden: tuple[int, ...] = (256, 256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256, 256)  # hidden widths of the critic MLP
     # The rollout (chunk steps, envs × steps) the two batch sizes are stated for: the paper's 40 × 400.
     # A rollout of S chunk steps uses batch × S / reference; None uses the batch sizes as given.
     batch_reference_chunk_steps: int | None = 16_000
     bootstrap_at_horizon: bool = False  # False: the horizon ends the return (it counts steps in success)
 
     # --- adaptor: PPO -----------------------------------------------------------------------------
-    adaptor_lr: float = 1e-4
-    adaptor_weight_decay: float = 1e-3
+    adaptor_lr: float = 1e-4  # AdamW learning rate of the adaptor and its critic
+    adaptor_weight_decay: float = 1e-3  # AdamW weight decay of the adaptor
     adaptor_gamma: float = 0.99  # GAE over denoising steps
-    adaptor_lambda: float = 0.95
-    adaptor_clip: float = 0.01
-    adaptor_ent_coef: float = 0.01
-    adaptor_vf_coef: float = 1.0
-    adaptor_max_grad_norm: float = 10.0
+    adaptor_lambda: float = 0.95  # GAE λ over denoising steps
+    adaptor_clip: float = 0.01  # PPO clip ε of the adaptor
+    adaptor_ent_coef: float = 0.01  # entropy bonus of the stride distribution
+    adaptor_vf_coef: float = 1.0  # weight of the adaptor critic loss
+    adaptor_max_grad_norm: float = 10.0  # gradient-norm clip of the adaptor and its critic
     adaptor_batch_size: int = 40_000  # adaptor transitions per minibatch for the reference rollout (paper: 40000)
-    adaptor_critic_hidden: tuple[int, ...] = (128, 128)
+    adaptor_critic_hidden: tuple[int, ...] = (128, 128)  # hidden widths of the adaptor critic MLP
     adaptor_critic_warmup_iterations: int = 1  # first stage-2 iterations update only its critic
     adaptor_init_log_std: float = -1.0  # exploration over strides when stage 2 starts
     adaptor_init_stride: float = 1.5  # initial mean stride; anywhere in [1, 2) starts at NFE = c = N
@@ -94,8 +94,8 @@ class RLConfig:
     # ``eval_episodes_per_env`` episodes in each env from fixed seeds (the same initial states every
     # time). The log then shows the inference-time success beside the rollout's (η = 1). Nothing of
     # it is trained on, and it draws from none of the training random streams.
-    eval_every: int | None = 10  # None: never
-    eval_episodes_per_env: int = 2
+    eval_every: int | None = 10  # iterations between served-policy evaluations; None: never
+    eval_episodes_per_env: int = 2  # served-policy episodes per env at each evaluation
     eval_seed_base: int = 20_000_000  # apart from training, demonstration and evaluation seeds
 
     # --- bookkeeping ------------------------------------------------------------------------------
