@@ -391,3 +391,34 @@ def test_frontends_share_both_ports_and_one_metrics(tiny_checkpoint: Path) -> No
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_failing_engine_thread_fails_its_requests_like_a_dead_engine_process(tiny_checkpoint: Path, monkeypatch) -> None:
+    """The in-process engine's counterpart of a dead engine process: a bug in a step fails every
+    request in flight with UNAVAILABLE, turns the client unavailable and calls ``on_death``."""
+    from d3p_server.engine.core import EngineCore
+    from d3p_server.engine.inprocess import InProcessEngine
+    from d3p_server.wire.errors import Unavailable as EngineUnavailable
+    from d3p_server.wire.messages import EngineConfig, EngineRequest
+
+    def broken(self, plan):
+        raise RuntimeError("a bug in the step")
+
+    monkeypatch.setattr(EngineCore, "execute", broken)
+    deaths: list[int] = []
+
+    async def scenario() -> None:
+        engine = InProcessEngine(EngineConfig(policies={"tiny": str(tiny_checkpoint)}), on_death=deaths.append)
+        await engine.start()
+        obs = np.zeros(19, "<f4").tobytes()
+        futures = [engine.submit(EngineRequest(policy="tiny", mode="fixed", steps=2, obs=obs, seed=i))[1] for i in range(3)]
+        for fut in futures:
+            with pytest.raises(EngineUnavailable, match="RuntimeError: a bug in the step"):
+                await asyncio.wait_for(fut, 30)
+        assert not engine.alive and engine.full()
+        with pytest.raises(EngineUnavailable):
+            engine.submit(EngineRequest(policy="tiny", mode="fixed", steps=2, obs=obs))
+        await engine.aclose()
+
+    asyncio.run(scenario())
+    assert deaths == [1]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -19,14 +20,9 @@ _ENV: TaskEnv | None = None
 
 
 def expert_settings(cfg: CollectConfig) -> ExpertConfig:
-    """The expert's settings of a collection; raises ValueError naming the first one out of range."""
-    return ExpertConfig(
-        action_noise=cfg.action_noise,
-        jitter=cfg.jitter,
-        fault_rate=cfg.fault_rate,
-        grasp_yaw=cfg.grasp_yaw,
-        turn_fault_rate=cfg.turn_fault_rate,
-    )
+    """The expert's settings of a collection (its fields of the same names); raises ValueError
+    naming the first one out of range."""
+    return ExpertConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(ExpertConfig)})
 
 
 def _init_worker(task: str) -> None:

@@ -13,7 +13,8 @@ Also ``save_with_state`` / ``load_saved_weights``: an RL run's checkpoint and it
 so that an interruption anywhere leaves one whole save, and the weights a resume state names loaded
 back; ``truncate_log``: drop the rows a run logged after the state it resumes from (RL and BC both
 use it), ``upgrade_log_header``: carry a log begun under fewer columns over to today's, and
-``SupervisedRun``: the state and log of BC and distillation runs.
+``SupervisedRun``: the state and log of BC and distillation runs; ``rl_state`` /
+``restore_rl_state``: an RL run's state, read back from any earlier version's layout.
 """
 
 from __future__ import annotations
@@ -22,11 +23,14 @@ import csv
 import json
 import os
 import secrets
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from .rl.config import RESUMABLE_FIELDS, RLConfig
 
 TENSORS = "resume.safetensors"
 REST = "resume.json"
@@ -224,3 +228,71 @@ class SupervisedRun:
                 "elapsed": elapsed,
             },
         )
+
+
+# --- an RL run's state ------------------------------------------------------------------------------
+# What an RL run (rl/trainer.py) resumes from, besides its checkpoint's weights: its counters and
+# these parts, each with state_dict()/load_state_dict() (None where the run has none: a DPPO run
+# has no adaptor critic or adaptor optimiser).
+RL_PARTS = ("critic", "adaptor_critic", "actor_opt", "critic_opt", "adaptor_opt", "scaler")
+
+
+@dataclass
+class RLProgress:
+    """Where an RL run stands: iteration, wall time and environment steps so far, its stage
+    tracker's fields, and one entry per sitting (process) that trained it."""
+
+    iteration: int = 0
+    wall_s: float = 0.0
+    env_steps: int = 0
+    stage: dict[str, Any] = field(default_factory=dict)
+    sittings: list[dict[str, Any]] = field(default_factory=list)
+
+
+def rl_state(config: RLConfig, progress: RLProgress, parts: dict[str, Any], weights_sha256: str) -> dict[str, Any]:
+    """The resume state of an RL run. The base network and the adaptor are the checkpoint's
+    weights (model.safetensors), not stored twice: ``weights_sha256`` names the weights the rest
+    of the state belongs with."""
+    state = {"config": config.to_dict(), **asdict(progress), "weights_sha256": weights_sha256}
+    state.update({name: None if parts[name] is None else parts[name].state_dict() for name in RL_PARTS})
+    return state
+
+
+def restore_rl_state(out: Path, config: RLConfig, policy: Any, parts: dict[str, Any]) -> RLProgress | None:
+    """Load ``out``'s resume state into ``policy`` and ``parts`` and return the run's progress, or
+    None on a fresh ``out``. A state written with another configuration (but for the fields a
+    resumed run may change, ``RESUMABLE_FIELDS``) is refused. States of earlier versions are read too: without ``env_steps`` (0),
+    with the weights inside the state (before they were left to the checkpoint), and without
+    ``sittings`` (rebuilt from the checkpoint's manifest)."""
+    s = load_state(out)
+    if s is None:
+        return None
+    path = out / REST
+    saved, mine = RLConfig.from_dict(s["config"]).to_dict(), config.to_dict()  # fields added since: their defaults
+    changed = sorted(k for k in mine if k not in RESUMABLE_FIELDS and mine[k] != saved[k])
+    if changed:
+        raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
+    if "model" in s:  # states saved before the weights were left to the checkpoint
+        policy.model.load_state_dict(s["model"])
+        if policy.adaptor is not None:
+            policy.adaptor.load_state_dict(s["adaptor"])
+    else:
+        load_saved_weights(out, policy, s["weights_sha256"], path)
+    for name in RL_PARTS:
+        if parts[name] is not None:
+            parts[name].load_state_dict(s[name])
+    progress = RLProgress(int(s["iteration"]), float(s["wall_s"]), int(s.get("env_steps", 0)), dict(s["stage"]))
+    progress.sittings = list(s.get("sittings") or _sittings_before_they_were_kept(out, progress.iteration))
+    return progress
+
+
+def _sittings_before_they_were_kept(out: Path, iteration: int) -> list[dict[str, Any]]:
+    """A state saved before sittings were recorded: what its checkpoint's manifest says of the
+    last sitting (its revision); where that sitting and the ones before it started is unknown."""
+    from d3p_policy import read_manifest
+
+    try:
+        revision = read_manifest(out)["provenance"].get("git_revision")
+    except (OSError, ValueError, KeyError):
+        return []
+    return [{"from_iteration": None, "until_iteration": iteration, "git_revision": revision, "started": None}]

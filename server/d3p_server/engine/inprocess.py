@@ -29,9 +29,8 @@ log = logging.getLogger("d3p.engine")
 
 class InProcessEngine(EngineClientBase):
     def __init__(self, config: EngineConfig, on_death: Callable[[int], None] | None = None):
-        super().__init__(config.max_inflight)
+        super().__init__(config.max_inflight, on_death=on_death)
         self.config = config
-        self.on_death = on_death
         self._core: EngineCore | None = None
         self._lock = threading.Lock()
         self._inbox: list[EngineRequest] = []
@@ -125,7 +124,7 @@ class InProcessEngine(EngineClientBase):
         except BaseException as e:  # a bug in the engine: fail what is in flight, as a dead engine process would
             log.exception("the engine thread failed")
             assert self._loop is not None
-            self._loop.call_soon_threadsafe(self._died, f"{type(e).__name__}: {e}")
+            self._loop.call_soon_threadsafe(self._died, 1, "engine thread failed", f"the engine failed ({type(e).__name__}: {e})")
 
     def _loop_steps(self) -> None:
         core = self._core
@@ -155,14 +154,107 @@ class InProcessEngine(EngineClientBase):
             if answers:
                 self._post(answers)
 
-    def _died(self, why: str) -> None:
-        self.alive = False
-        n = self._fail_all(Unavailable(f"the engine failed ({why}); retry when the server is back"))
-        log.error("engine thread failed: failing %d in-flight requests", n)
-        if self.on_death is not None:
-            self.on_death(1)
-
 
 def _settle(fut: asyncio.Future, value: Any) -> None:
     if not fut.done():
         fut.set_result(value)
+
+
+class LoopEngine(EngineClientBase):
+    """PROTOTYPE (A/B against InProcessEngine): the engine core stepped on the event loop itself,
+    one denoising step per loop callback, so a request costs no thread hand-off."""
+
+    FLUSH_AFTER_S = 0.05
+
+    def __init__(self, config: EngineConfig, on_death: Callable[[int], None] | None = None):
+        super().__init__(config.max_inflight, on_death=on_death)
+        self.config = config
+        self._core: EngineCore | None = None
+        self._scheduled = False
+        self._paused = False
+        self._stopping = False
+        self._idle = asyncio.Event()
+        self._flush: asyncio.TimerHandle | None = None
+
+    async def start(self, timeout_s: float = 300.0) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._core = await asyncio.wait_for(asyncio.to_thread(load_core, self.config), timeout=timeout_s)
+        self.manifests, self.descriptions = self._core.describe()
+        self.pid = os.getpid()
+        self.alive = True
+
+    async def aclose(self) -> None:
+        self._stopping = True
+        self._paused = False
+        if self._core is not None and self._core.has_work():
+            self._idle.clear()
+            self._kick()
+            await asyncio.wait_for(self._idle.wait(), 30)
+        self.alive = False
+
+    def kill(self) -> None:
+        self._stopping = True
+
+    def _kick(self) -> None:
+        if not self._scheduled and self._loop is not None:
+            self._scheduled = True
+            self._loop.call_soon(self._step)
+
+    def _send_request(self, req: EngineRequest) -> None:
+        assert self._core is not None
+        refused = self._core.admit([req])
+        if refused:
+            self._loop.call_soon(self._resolve, refused)  # type: ignore[union-attr]
+        self._kick()
+
+    def _send_cancel(self, policy: str, key: str) -> None:
+        assert self._core is not None
+        self._core.cancel(policy, key)
+        self._kick()
+
+    def _step(self) -> None:
+        self._scheduled = False
+        core = self._core
+        assert core is not None and self._loop is not None
+        if not core.has_work() or self._paused:
+            self._idle.set()
+            if self._flush is None:
+                self._flush = self._loop.call_later(self.FLUSH_AFTER_S, self._flush_metrics)
+            return
+        try:
+            plan = core.schedule()
+            answers = core.update(plan, core.execute(plan))
+        except Exception as e:
+            log.exception("an engine step failed")
+            self._died(1, "engine step failed", f"the engine failed ({type(e).__name__}: {e})")
+            return
+        if answers:
+            self._resolve(answers)
+        self._kick()
+
+    def _flush_metrics(self) -> None:
+        self._flush = None
+        if self._core is not None:
+            self._core.flush_metrics()
+
+    async def metrics_text(self) -> str:
+        if self._core is None:
+            return ""
+        self._core.flush_metrics()
+        return self._core.metrics.exposition().decode()
+
+    async def inspect(self) -> State | None:
+        core = self._core
+        if core is None or not self.alive:
+            return None
+        return State(0, core.scheduler.inflight, {n: r.held_rows for n, r in core.runners.items()}, self._paused)
+
+    def pause(self) -> None:
+        if not self.alive:
+            raise Unavailable("the engine is not running")
+        self._paused = True
+
+    def resume(self) -> None:
+        self._paused = False
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._kick)

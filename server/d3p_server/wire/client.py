@@ -13,12 +13,16 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 from .errors import Overloaded, ServerError, Unavailable
 from .ipc import State
 from .messages import ChunkResult, EngineRequest
+
+log = logging.getLogger("d3p.engine")
 
 
 class EngineClient(Protocol):
@@ -59,8 +63,9 @@ class EngineClientBase:
     ``ChunkResult``, or raises the error the answer names. Subclasses send (``_send_request``,
     ``_send_cancel``) and call ``_resolve`` on the event loop with the answers."""
 
-    def __init__(self, max_inflight: int, key_prefix: str = ""):
+    def __init__(self, max_inflight: int, key_prefix: str = "", on_death: Callable[[int], None] | None = None):
         self.max_inflight = max_inflight
+        self.on_death = on_death  # called with an exit status when the engine dies under its requests
         self.key_prefix = key_prefix  # keeps this frontend's keys apart from other frontends'
         self.alive = False
         self.pid = 0
@@ -112,6 +117,14 @@ class EngineClientBase:
                 entry[1].set_result(r)
             else:
                 entry[1].set_exception(error)
+
+    def _died(self, code: int, what: str, why: str) -> None:
+        """The engine is gone: fail every request in flight (UNAVAILABLE), log it, tell ``on_death``."""
+        self.alive = False
+        n = self._fail_all(Unavailable(f"{why}; retry when the server is back"))
+        log.error("%s: failing %d in-flight requests", what, n)
+        if self.on_death is not None:
+            self.on_death(code)
 
     def _fail_all(self, error: ServerError) -> int:
         """Fail every request in flight with ``error``; how many there were."""

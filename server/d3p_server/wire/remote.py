@@ -44,8 +44,7 @@ class ProcessEngine(EngineClientBase):
         """``sock``: this frontend's end of the pair. ``proc``: the engine process when this frontend
         owns it (it then watches it, and its stderr is copied to ours); None when a supervisor
         started it for several frontends."""
-        super().__init__(max_inflight, key_prefix)
-        self.on_death = on_death
+        super().__init__(max_inflight, key_prefix, on_death)
         self._sock = sock
         self._sock.setblocking(False)
         self._proc = proc
@@ -267,12 +266,8 @@ class ProcessEngine(EngineClientBase):
 
     def _exited(self, code: int) -> None:
         self.alive = False
-        if self._stopping and code == 0:
-            return
-        n = self._fail_all(Unavailable("the engine process exited; retry when the server is back"))
-        log.error("engine process %d exited with %d: failing %d in-flight requests", self.pid, code, n)
-        if self.on_death is not None:
-            self.on_death(code)
+        if not (self._stopping and code == 0):
+            self._died(code, f"engine process {self.pid} exited with {code}", "the engine process exited")
 
 
 def _copy_lines(stream) -> None:

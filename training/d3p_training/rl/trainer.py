@@ -36,8 +36,8 @@ from d3p_policy.networks import count_parameters
 from d3p_policy.sampling import sample_chain
 
 from ..provenance import git_revision, provenance
-from ..resume import load_saved_weights, load_state, save_with_state, truncate_log, upgrade_log_header
-from .config import RESUMABLE_FIELDS, RLConfig
+from ..resume import RL_PARTS, RLProgress, restore_rl_state, rl_state, save_with_state, truncate_log, upgrade_log_header
+from .config import RLConfig
 from .critics import AdaptorCritic, ObsCritic
 from .ppo import (
     RunningRewardScaler,
@@ -183,66 +183,26 @@ class Trainer:
         self.sittings: list[dict[str, Any]] = []
         self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
 
-    # --- persistence ------------------------------------------------------------------------------
+    # --- persistence (resume.rl_state / restore_rl_state) --------------------------------------------
+    def _parts(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in RL_PARTS}
+
+    def _progress(self) -> RLProgress:
+        return RLProgress(self.iteration, self.wall_s, self.env_steps, self.stage.__dict__, self.sittings)
+
     def _state(self, weights_sha256: str) -> dict[str, Any]:
-        return {
-            "config": self.cfg.to_dict(),
-            "iteration": self.iteration,
-            "wall_s": self.wall_s,
-            "env_steps": self.env_steps,
-            "stage": self.stage.__dict__,
-            # The base network and the adaptor are the checkpoint's weights (model.safetensors),
-            # not stored twice: this names the weights the rest of the state belongs with.
-            "weights_sha256": weights_sha256,
-            "critic": self.critic.state_dict(),
-            "adaptor_critic": None if self.adaptor_critic is None else self.adaptor_critic.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "adaptor_opt": None if self.adaptor_opt is None else self.adaptor_opt.state_dict(),
-            "scaler": self.scaler.state_dict(),
-            "sittings": self.sittings,
-        }
+        return rl_state(self.cfg, self._progress(), self._parts(), weights_sha256)
 
     def _resume(self) -> bool:
-        s = load_state(self.out)
-        if s is None:
+        progress = restore_rl_state(self.out, self.cfg, self.policy, self._parts())
+        if progress is None:
             return False
-        path = self.out / "resume.json"
-        saved = RLConfig.from_dict(s["config"]).to_dict()
-        mine = self.cfg.to_dict()
-        changed = sorted(k for k in mine if k not in RESUMABLE_FIELDS and mine[k] != saved[k])
-        if changed:
-            raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
-        self.iteration, self.wall_s = int(s["iteration"]), float(s["wall_s"])
-        self.env_steps = int(s.get("env_steps", 0))  # states saved before it was counted: 0
-        self.stage = StageState(**s["stage"])
-        if "model" in s:  # states saved before the weights were left to the checkpoint
-            self.policy.model.load_state_dict(s["model"])
-            if self.policy.adaptor is not None:
-                self.policy.adaptor.load_state_dict(s["adaptor"])
-        else:
-            load_saved_weights(self.out, self.policy, s["weights_sha256"], path)
-        self.critic.load_state_dict(s["critic"])
-        if self.adaptor_critic is not None:
-            self.adaptor_critic.load_state_dict(s["adaptor_critic"])
-        self.actor_opt.load_state_dict(s["actor_opt"])
-        self.critic_opt.load_state_dict(s["critic_opt"])
-        if self.adaptor_opt is not None:
-            self.adaptor_opt.load_state_dict(s["adaptor_opt"])
-        self.scaler.load_state_dict(s["scaler"])
-        self.sittings = list(s.get("sittings") or self._sittings_before_they_were_kept())
+        self.iteration, self.wall_s, self.env_steps = progress.iteration, progress.wall_s, progress.env_steps
+        self.stage = StageState(**progress.stage)
+        self.sittings = progress.sittings
         truncate_log(self.out / "log.csv", self.iteration)
         upgrade_log_header(self.out / "log.csv", LOG_FIELDS)  # logs begun before a column was added
         return True
-
-    def _sittings_before_they_were_kept(self) -> list[dict[str, Any]]:
-        """A state saved before sittings were recorded: what its checkpoint's manifest says of the
-        last sitting (its revision); where that sitting and the ones before it started is unknown."""
-        try:
-            revision = read_manifest(self.out)["provenance"].get("git_revision")
-        except (OSError, ValueError, KeyError):
-            return []
-        return [{"from_iteration": None, "until_iteration": self.iteration, "git_revision": revision, "started": None}]
 
     def _provenance(self, stage: str, note: str) -> dict[str, Any]:
         prov = provenance(self.command, self.wall_s, revision=self.revision)
@@ -614,7 +574,6 @@ def _tensorboard(path: Path) -> Any:
 
 
 def _manifest_provenance(checkpoint: Path) -> dict[str, Any]:
-    from d3p_policy import read_manifest
 
     m = read_manifest(checkpoint)
     p = m.get("provenance", {})
