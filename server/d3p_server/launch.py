@@ -74,10 +74,8 @@ def make_engine(
         return ProcessEngine(engine_sock, settings.max_inflight, None, on_death, key_prefix=f"{index}.")
     config = engine_config(settings)
     if settings.engine == "inprocess":
-        from .engine.inprocess import InProcessEngine, LoopEngine  # imports torch: only this layout loads it here
+        from .engine.inprocess import InProcessEngine  # imports torch: only this layout loads it here
 
-        if os.environ.get("D3P_LOOP_ENGINE") == "1":  # PROTOTYPE A/B
-            return LoopEngine(config, on_death)
         return InProcessEngine(config, on_death)
     ours, theirs = socket_pair()
     try:

@@ -1,7 +1,7 @@
 #!/bin/bash
 # thread vs loop in-process engine, alternating rounds, one-client latency
 mkdir -p /tmp/ab
-cd "$(dirname "$0")/../../../.."  # the repository root; run from the commit that has LoopEngine (see README.md)
+cd "$(dirname "$0")/../../../.."  # the repository root; run at commit 3fd2222, which has LoopEngine
 for r in 1 2 3; do
   for v in thread loop; do
     if [ $v = loop ]; then export D3P_LOOP_ENGINE=1; else unset D3P_LOOP_ENGINE; fi
