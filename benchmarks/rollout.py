@@ -31,9 +31,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def env_steps_per_s(task: str, steps: int) -> float:
-    from d3p_sim import TaskEnv
+    from d3p_sim import make_env
 
-    env = TaskEnv(task)
+    env = make_env(task)
     env.reset(seed=0)
     t = np.arange(steps)[:, None] * 0.05
     actions = 0.3 * np.sin(t + np.arange(7)[None, :])

@@ -17,7 +17,7 @@ import pytest
 from conftest import log_column, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
-from d3p_sim import OBS_KEYS, TASKS, TaskEnv
+from d3p_sim import OBS_KEYS, TASKS, TaskEnv, make_env
 from d3p_training.bc import BCConfig, train_bc
 from d3p_training.cli import main as cli_main
 from d3p_training.collect import rollout_expert
@@ -44,11 +44,11 @@ def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_expert_succeeds_on_a_seeded_episode(task: str) -> None:
-    env = TaskEnv(task)
+    env = make_env(task)
     ep, ok, _ = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
     assert ok, f"{task} expert failed on seed 3"
-    assert ep.flat_obs(OBS_KEYS).shape == (len(ep), TASKS[task].obs_dim)
-    assert ep.actions.shape == (len(ep), 7)
+    assert ep.flat_obs(TASKS[task].obs_keys).shape == (len(ep), TASKS[task].obs_dim)
+    assert ep.actions.shape == (len(ep), TASKS[task].action_dim)
     assert np.all(np.abs(ep.actions) <= 1.0)
     assert ep.rewards[-1] == 1.0  # the last recorded step is in success
     env.close()

@@ -192,12 +192,12 @@ class ControlLoop:
 
 
 class RobosuiteRobot:
-    """A simulated robot: a ``d3p_sim.TaskEnv`` behind the ``Robot`` protocol (``d3p-client[sim]``)."""
+    """A simulated robot: a ``d3p_sim`` task environment behind the ``Robot`` protocol (``d3p-client[sim]``)."""
 
     def __init__(self, task: str, seed: int | None = None):
-        from d3p_sim import TaskEnv
+        from d3p_sim import make_env
 
-        self.env = TaskEnv(task)
+        self.env = make_env(task)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:

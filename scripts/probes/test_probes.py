@@ -12,6 +12,7 @@ import pytest
 from d3p_sim import TASKS, TaskEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the probes are scripts, not a package
+import gate_oracle  # noqa: E402
 import hold_probe  # noqa: E402
 import phase_nfe  # noqa: E402
 import square_yaw_breakdown  # noqa: E402
@@ -53,3 +54,29 @@ def test_phase_nfe_splits_each_episode_at_its_first_success() -> None:
     assert out["success"] == [1.0, 1.0, 0.0, 0.0]  # (episode 0: env 0, env 1), (episode 1: env 0, env 1)
     assert out["before"] == [4.0]  # env 0's first episode: chunk 0; env 1's was solved in chunk 0
     assert out["hold"] == [pytest.approx(20 / 3)]  # chunks 1-3 (6, 6, 8), the success lost in chunk 2 included
+
+
+def test_gate_oracle_spends_the_inside_count_only_in_its_phases() -> None:
+    """The allocation asks for the inside count exactly where the mass is in the named phases."""
+    from d3p_sim import gate
+
+    assert gate_oracle.phase_of(np.array([gate.DECIDE_X - 0.1, 0.0, 1.0, 0.0])) == "decide"
+    assert gate_oracle.phase_of(np.array([gate.DECIDE_X + 0.1, 0.2, 0.3, 1.0])) == "turn"
+    assert gate_oracle.phase_of(np.array([-0.7, 0.0, 1.0, 0.0])) == "approach"
+    asked = []
+
+    class Policy:  # records the sampler each chunk was asked with
+        spec = type("Spec", (), {"act_steps": 4})()
+
+        def stream(self, sampler, generator):
+            def sample(obs):
+                asked.append(sampler)
+                chain = type("Chain", (), {"nfe": np.array([int(sampler.split(":")[1])]), "levels": [[]]})()
+                return np.zeros((1, 4, 2)), chain
+
+            return sample
+
+    act = gate_oracle.allocated(Policy(), 1, 3, ("turn",), seed=0)
+    act(np.array([-0.7, 0.0, 1.0, 0.0]))
+    act(np.array([gate.DECIDE_X + 0.1, 0.2, 0.3, 1.0]))
+    assert asked == ["fixed:1", "fixed:3"]

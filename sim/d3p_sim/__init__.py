@@ -37,6 +37,7 @@ class TaskSpec:
     horizon_steps: int  # Tp, the action chunk length
     act_steps: int  # Ta, the rows of a chunk that are executed
     quat_slices: tuple[tuple[int, int], ...] = ()  # quaternions in the flat observation (x, y, z, w)
+    obs_keys: tuple[str, ...] = OBS_KEYS  # the observation's keys, in the flat order
 
 
 TASKS: dict[str, TaskSpec] = {
@@ -45,6 +46,8 @@ TASKS: dict[str, TaskSpec] = {
     "lift": TaskSpec("lift", "Lift", 300, 19, 7, 4, 4, quat_slices=((3, 7), (13, 17))),
     "can": TaskSpec("can", "PickPlaceCan", 300, 23, 7, 4, 4, quat_slices=((3, 7), (10, 14), (17, 21))),
     "square": TaskSpec("square", "NutAssemblySquare", 400, 23, 7, 4, 4, quat_slices=((3, 7), (10, 14), (17, 21))),
+    # The controlled task (gate.py): a point mass, a wall with two gates; position and velocity observed.
+    "gate": TaskSpec("gate", "PointGate", 80, 4, 2, 4, 4, obs_keys=("agent_pos", "agent_vel")),
 }
 
 
@@ -81,6 +84,18 @@ def observation(obs: dict[str, np.ndarray], keys: tuple[str, ...] = OBS_KEYS) ->
 def flatten_obs(obs: dict[str, np.ndarray], keys: tuple[str, ...] = OBS_KEYS) -> np.ndarray:
     """Concatenate robosuite's observation dict in robomimic order. Returns (obs_dim,) float32."""
     return np.concatenate([v.ravel() for v in observation(obs, keys).values()])
+
+
+def make_env(task: str, seed: int | None = None) -> Any:
+    """The environment of a task: ``TaskEnv`` for a robosuite task, ``gate.GateEnv`` for the
+    controlled task. Both have ``spec``, ``t``, ``reset(seed)``, ``step(action)``,
+    ``observation()``, ``sim_state()``, ``obs_shapes()``, ``env_args()`` and ``close()``."""
+    spec = get_task(task)
+    if spec.env_name == "PointGate":
+        from .gate import GateEnv
+
+        return GateEnv(spec, seed)
+    return TaskEnv(task, seed)
 
 
 class TaskEnv:
@@ -134,9 +149,17 @@ class TaskEnv:
         """The last raw observation dict (robosuite keys)."""
         return self._obs
 
+    def observation(self) -> dict[str, np.ndarray]:
+        """The last observation by the policy's keys (robomimic's names), float32."""
+        return observation(self._obs, self.spec.obs_keys)
+
+    def sim_state(self) -> np.ndarray:
+        """The simulator's flat state (what robomimic stores as ``states``)."""
+        return np.asarray(self.raw.sim.get_state().flatten())
+
     def obs_shapes(self) -> dict[str, list[int]]:
         """Shapes of the observation keys, in order, as stored in checkpoints and datasets."""
-        return {k: list(np.asarray(self._obs[_ROBOSUITE_KEY.get(k, k)]).shape) for k in OBS_KEYS}
+        return {k: list(v.shape) for k, v in self.observation().items()}
 
     def env_args(self) -> dict[str, Any]:
         """robomimic-style ``env_args`` describing how to rebuild this environment."""

@@ -18,7 +18,7 @@ import torch
 
 from d3p_policy import DiffusionPolicy, NetworkConfig, NoiseSchedule, Normalizer, PolicySpec, resolve_device, save_checkpoint
 from d3p_policy.losses import ddpm_loss
-from d3p_sim import OBS_KEYS, get_task
+from d3p_sim import get_task
 
 from .configs import BCConfig
 from .data import make_chunks, read_dataset
@@ -29,7 +29,7 @@ from .supervised import fit
 
 def _build_policy(cfg: BCConfig, normalizer: Normalizer, obs_shapes: dict[str, list[int]]) -> DiffusionPolicy:
     task = get_task(cfg.task)
-    spec = PolicySpec(cfg.task, OBS_KEYS, obs_shapes, task.action_dim, task.horizon_steps, task.act_steps)
+    spec = PolicySpec(cfg.task, task.obs_keys, obs_shapes, task.action_dim, task.horizon_steps, task.act_steps)
     net = NetworkConfig(spec.obs_dim, task.action_dim, task.horizon_steps, cfg.hidden_dim, cfg.num_blocks)
     return DiffusionPolicy(spec, net, normalizer, NoiseSchedule())
 
@@ -44,12 +44,12 @@ def train_bc(cfg: BCConfig) -> dict:
     cfg = replace(cfg, device=resolve_device(cfg.device))
     torch.set_num_threads(cfg.threads)
     revision = git_revision()  # the code this run executes, whatever is committed while it trains
-    episodes, _ = read_dataset(cfg.dataset, OBS_KEYS)
     task = get_task(cfg.task)
-    obs_np, chunks_np = make_chunks(episodes, OBS_KEYS, task.horizon_steps)
+    episodes, _ = read_dataset(cfg.dataset, task.obs_keys)
+    obs_np, chunks_np = make_chunks(episodes, task.obs_keys, task.horizon_steps)
     if obs_np.shape[1] != task.obs_dim:
         raise ValueError(f"dataset observations have {obs_np.shape[1]} dims, task {cfg.task} expects {task.obs_dim}")
-    obs_shapes = {k: list(episodes[0].obs[k].shape[1:]) for k in OBS_KEYS}
+    obs_shapes = {k: list(episodes[0].obs[k].shape[1:]) for k in task.obs_keys}
     quats = list(task.quat_slices) if cfg.canonical_quats else []
     normalizer = Normalizer.fit(obs_np, chunks_np.reshape(-1, task.action_dim), quats)
     policy = _build_policy(cfg, normalizer, obs_shapes).to(cfg.device)

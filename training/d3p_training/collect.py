@@ -10,7 +10,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 from tqdm import tqdm
 
-from d3p_sim import OBS_KEYS, TaskEnv, get_task
+from d3p_sim import TaskEnv, get_task, make_env
 
 from .configs import CheckExpertConfig, CollectConfig
 from .data import Episode, write_dataset
@@ -30,7 +30,7 @@ def _init_worker(task: str) -> None:
     import torch
 
     torch.set_num_threads(1)
-    _ENV = TaskEnv(task)
+    _ENV = make_env(task)
 
 
 def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int) -> tuple[Episode, bool, list[str]]:
@@ -39,14 +39,13 @@ def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_s
     env.reset(seed=seed)
     expert = make_expert(env.spec.name, config, seed=seed)
     expert.reset(env)
-    obs: dict[str, list[np.ndarray]] = {k: [] for k in OBS_KEYS}
+    obs: dict[str, list[np.ndarray]] = {k: [] for k in env.spec.obs_keys}
     actions, rewards, states = [], [], []
     first_success = None
-    raw_key = {"object": "object-state"}
     for t in range(env.spec.horizon):
-        for k in OBS_KEYS:
-            obs[k].append(np.asarray(env.obs_dict[raw_key.get(k, k)], dtype=np.float32))
-        states.append(np.asarray(env.raw.sim.get_state().flatten()))
+        for k, v in env.observation().items():
+            obs[k].append(v)
+        states.append(env.sim_state())
         clean, noisy = expert.act(env)
         _, reward, success = env.step(noisy)
         actions.append(clean.astype(np.float32))
@@ -103,7 +102,7 @@ def collect(cfg: CollectConfig) -> dict:
                 bar.set_postfix(success=f"{len(kept)}/{tried}")
     if len(kept) < cfg.num_demos:
         raise RuntimeError(f"only {len(kept)} of {tried} expert episodes succeeded; wanted {cfg.num_demos}")
-    env = TaskEnv(cfg.task)
+    env = make_env(cfg.task)
     env.reset(seed=0)
     wall = time.time() - start
     stats = {
@@ -119,7 +118,7 @@ def collect(cfg: CollectConfig) -> dict:
         "recoveries_in_demos": recoveries,
         "mean_length": float(np.mean([len(e) for e in kept])),
         "wall_time_s": round(wall, 1),
-        "obs_keys": list(OBS_KEYS),
+        "obs_keys": list(spec.obs_keys),
         "obs_shapes": env.obs_shapes(),
     }
     write_dataset(cfg.out, kept, env.env_args(), extra_attrs={"d3p_collect": stats, "horizon": spec.horizon})

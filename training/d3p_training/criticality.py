@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from d3p_sim import TaskEnv, run_episode
+from d3p_sim import TaskEnv, make_env, run_episode
 
 from .configs import CriticalityConfig
 from .evaluate import LocalPolicy, _read_episodes
@@ -92,7 +92,7 @@ def _init_worker(checkpoint: str) -> None:
 
     torch.set_num_threads(1)
     _POLICY = load_checkpoint(checkpoint)
-    _ENV = TaskEnv(_POLICY.spec.task)
+    _ENV = make_env(_POLICY.spec.task)
 
 
 def _work(args: tuple[int, str, float, float, int | None, bool]) -> dict[str, Any]:
@@ -273,7 +273,7 @@ def d3p_episodes(checkpoint: Path, seeds: list[int], predict, horizon: int | Non
 
     torch.set_num_threads(1)
     policy = load_checkpoint(checkpoint)
-    env = TaskEnv(policy.spec.task)
+    env = make_env(policy.spec.task)
     out = [_d3p_episode(policy, env, seed, predict, horizon) for seed in seeds]
     env.close()
     return out

@@ -22,7 +22,6 @@ import torch
 
 from d3p_policy import DiffusionPolicy, load_checkpoint, read_manifest, resolve_device, save_checkpoint
 from d3p_policy.consistency import Levels, ctm_loss, default_huber_c, dsm_loss, sample_levels, student_from_teacher
-from d3p_sim import OBS_KEYS
 
 from .bc import _jsonable
 from .configs import DistillConfig
@@ -57,8 +56,8 @@ def distill(cfg: DistillConfig) -> dict:
     if teacher_policy.model.config.consistency:
         raise ValueError(f"{cfg.teacher} is already a consistency student; distil its diffusion-policy teacher instead")
     spec = teacher_policy.spec
-    episodes, _ = read_dataset(cfg.dataset, OBS_KEYS)
-    obs_np, chunks_np = make_chunks(episodes, OBS_KEYS, spec.horizon_steps)
+    episodes, _ = read_dataset(cfg.dataset, spec.obs_keys)
+    obs_np, chunks_np = make_chunks(episodes, spec.obs_keys, spec.horizon_steps)
     if obs_np.shape[1] != spec.obs_dim or chunks_np.shape[2] != spec.action_dim:
         raise ValueError(
             f"{cfg.dataset} has observations of {obs_np.shape[1]} dims and actions of {chunks_np.shape[2]}; "

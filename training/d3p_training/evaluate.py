@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from d3p_policy import DiffusionPolicy, check_sampler, load_checkpoint, read_manifest
-from d3p_sim import Chunk, TaskEnv, run_episode
+from d3p_sim import Chunk, TaskEnv, make_env, run_episode
 
 from .configs import EvalConfig
 
@@ -34,7 +34,7 @@ def _init_worker(checkpoint: str, device: str) -> None:
 
     torch.set_num_threads(1)
     _POLICY = load_checkpoint(checkpoint, device=device)
-    _ENV = TaskEnv(_POLICY.spec.task)
+    _ENV = make_env(_POLICY.spec.task)
 
 
 class LocalPolicy:

@@ -398,7 +398,50 @@ class SquareExpert(Expert):
         return self.move(env, target, self.place_yaw, _OPEN, speed=0.5)
 
 
-EXPERTS: dict[str, type[Expert]] = {"lift": LiftExpert, "can": CanExpert, "square": SquareExpert}
+class GateExpert(Expert):
+    """The controlled task (``d3p_sim.gate``): drive straight right to the decision line, turn
+    toward one of the two gates (drawn per episode, 50/50, whatever the start), drive through it
+    to the goal and hold there. Action noise is added to the executed action only; jitter moves
+    the decision line by up to ``jitter``."""
+
+    phases = ("approach", "turn", "through", "hold")
+
+    def reset(self, env: TaskEnv) -> None:
+        from d3p_sim import gate
+
+        self.gate_y = gate.GATE_Y * (1.0 if self.rng.random() < 0.5 else -1.0)
+        self.decide_x = gate.DECIDE_X + float(self._jitter(1)[0])
+        # In front of the gate, far enough out that the last stretch can correct the height in closed loop.
+        self.mouth = np.array([gate.WALL_X - gate.WALL_HALF - 5 * gate.SPEED, self.gate_y])
+        self._advance("approach")
+        self.recoveries = []
+
+    def command(self, env: TaskEnv) -> np.ndarray:
+        from d3p_sim import gate
+
+        pos = np.asarray(env.pos, dtype=np.float64)
+        if self.phase == "approach" and pos[0] >= self.decide_x:
+            self._advance("turn")
+        if self.phase == "turn" and pos[0] >= self.mouth[0] - 0.5 * gate.SPEED:
+            self._advance("through")
+        if self.phase == "through" and pos[0] >= gate.GOAL_X + gate.SPEED:
+            self._advance("hold")
+        if self.phase == "approach":
+            return np.array([1.0, 0.0])
+        if self.phase == "turn":  # straight at the gate's mouth, at full speed on the longer axis
+            d = self.mouth - pos
+            return d / np.abs(d).max()
+        if self.phase == "through":
+            return np.array([1.0, np.clip((self.gate_y - pos[1]) / gate.SPEED, -1.0, 1.0)])
+        return np.zeros(2)
+
+    def act(self, env: TaskEnv) -> tuple[np.ndarray, np.ndarray]:
+        clean = self.command(env)
+        noisy = clean + self.rng.normal(0.0, self.config.action_noise, size=2) if self.config.action_noise > 0 else clean.copy()
+        return clean, np.clip(noisy, -1.0, 1.0)
+
+
+EXPERTS: dict[str, type[Expert]] = {"lift": LiftExpert, "can": CanExpert, "square": SquareExpert, "gate": GateExpert}
 
 
 def make_expert(task: str, config: ExpertConfig | None = None, seed: int | None = None) -> Expert:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from d3p_sim import TaskEnv, run_episode
+from d3p_sim import TaskEnv, make_env, run_episode
 
 from .evaluate import LocalPolicy
 
@@ -63,7 +63,7 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
 
     torch.set_num_threads(1)
     policy = load_checkpoint(checkpoint)
-    env = TaskEnv(policy.spec.task)
+    env = make_env(policy.spec.task)
     start: dict[str, Any] = {}
 
     def phase(t: int, obs: np.ndarray, solved: bool) -> dict[str, Any]:

@@ -27,9 +27,9 @@ class _EnvWorker:
     """One actor: ``count`` envs of one task. (Wrapped with ``ray.remote`` when first used.)"""
 
     def __init__(self, task: str, count: int):
-        from d3p_sim import TaskEnv
+        from d3p_sim import make_env
 
-        self.envs = [TaskEnv(task) for _ in range(count)]
+        self.envs = [make_env(task) for _ in range(count)]
 
     def where(self) -> tuple[str, int]:
         import ray

@@ -53,10 +53,10 @@ def _worker(conn: Connection, task: str, count: int) -> None:
 
 
 def _serve(conn: Connection, task: str, count: int) -> None:
-    from d3p_sim import TaskEnv
+    from d3p_sim import make_env
 
     try:
-        envs = [TaskEnv(task) for _ in range(count)]
+        envs = [make_env(task) for _ in range(count)]
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
