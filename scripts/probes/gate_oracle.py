@@ -10,7 +10,12 @@ steps except one in the turn, gives 50.5%. Ten steps at the decision itself only
 do not help: a one-step sample picks a gate there well enough, and it is the steering after that
 it gets wrong. This is the allocation an adaptor should learn here.
 
+With ``--sampler``, a policy's own allocation instead: its mean NFE in each phase. Finding, same
+day: D3P as implemented does not learn it (gate-d3p-s0, seeds 100000–100099: NFE 3.98 in the
+turn, 3.94 before it, 5.38 in the goal; docs/results-notes.md).
+
     .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-bc --episodes 200 --out results/bc/gate/oracle.json
+    .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-d3p-s0 --sampler d3p --episodes 100 --out results/rl/gate/d3p-s0/nfe-by-phase.json
 """
 
 from __future__ import annotations
@@ -86,13 +91,57 @@ def run(checkpoint: Path, episodes: int, seed: int) -> dict:
     return {"checkpoint": str(checkpoint), "seed": seed, "episodes": episodes, "rows": rows}
 
 
+def nfe_by_phase(checkpoint: Path, sampler: str, episodes: int, seed: int) -> dict:
+    """A policy's own allocation: success, mean NFE, and the mean NFE of the chunks asked for in
+    each phase, with the turn's over the rest's (the ratio item 1 of issue 35 asks to be >= 2)."""
+    import torch
+
+    from d3p_policy import load_checkpoint
+    from d3p_training.evaluate import LocalPolicy
+
+    torch.set_num_threads(1)
+    policy = load_checkpoint(checkpoint)
+    env = make_env(policy.spec.task)
+    eps = [
+        run_episode(env, LocalPolicy(policy, sampler, s), seed=s, on_chunk=lambda t, obs, solved: {"phase": gate.phase(obs)})
+        for s in range(seed, seed + episodes)
+    ]
+    chunks = [c for e in eps for c in e.chunks]
+    by_phase = {
+        p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in gate.PHASES if any(c["phase"] == p for c in chunks)
+    }
+    turn = [c["nfe"] for c in chunks if c["phase"] == "turn"]
+    rest = [c["nfe"] for c in chunks if c["phase"] != "turn"]
+    return {
+        "checkpoint": str(checkpoint),
+        "sampler": sampler,
+        "success_rate": float(np.mean([e.success for e in eps])),
+        "return_mean": float(np.mean([e.total_return for e in eps])),
+        "nfe_mean": float(np.mean([c["nfe"] for c in chunks])),
+        "nfe_by_phase": by_phase,
+        "turn_over_rest": float(np.mean(turn) / np.mean(rest)),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=100_000)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--sampler", default=None, help="instead of the allocations: this sampler's own NFE by phase (e.g. d3p)")
     args = ap.parse_args()
+    if args.sampler:
+        r = nfe_by_phase(args.checkpoint, args.sampler, args.episodes, args.seed)
+        r["command"] = (
+            f"scripts/probes/gate_oracle.py {args.checkpoint} --sampler {args.sampler} --episodes {args.episodes} --seed {args.seed}"
+        )
+        r["command"] += f" --out {args.out}" if args.out else ""
+        print(json.dumps(r, indent=1))
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(r, indent=1) + "\n")
+        return
     result = run(args.checkpoint, args.episodes, args.seed)
     result["command"] = "scripts/probes/gate_oracle.py " + " ".join(
         [str(args.checkpoint), "--episodes", str(args.episodes), "--seed", str(args.seed)] + (["--out", str(args.out)] if args.out else [])

@@ -80,3 +80,11 @@ def test_gate_oracle_spends_the_inside_count_only_in_its_phases() -> None:
     act(np.array([-0.7, 0.0, 1.0, 0.0]))
     act(np.array([gate.DECIDE_X + 0.1, 0.2, 0.3, 1.0]))
     assert asked == ["fixed:1", "fixed:3"]
+
+
+def test_gate_nfe_by_phase_reads_a_fixed_sampler_as_flat() -> None:
+    """A fixed count spends the same NFE in every phase: the turn-over-rest ratio is 1."""
+    root = Path(__file__).resolve().parents[2]
+    r = gate_oracle.nfe_by_phase(root / "checkpoints" / "gate-bc", "fixed:2", episodes=3, seed=100_000)
+    assert r["nfe_mean"] == 2.0 and r["turn_over_rest"] == 1.0
+    assert set(r["nfe_by_phase"]) <= {"approach", "turn", "exit", "goal"} and "turn" in r["nfe_by_phase"]

@@ -171,6 +171,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "lift": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 187.0, "zeta2": 4.0, "beta": 0.2},  # expert return 234
     "can": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 106.0, "zeta2": 4.0, "beta": 0.2},  # expert return 133
     "square": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 187.0, "zeta2": 5.0, "beta": 0.06},  # expert return 233
+    # The controlled task (d3p_sim.gate), not in the paper: the shared defaults, ζ1 by the same rule.
+    "gate": {"update_epochs": 10, "adaptor_lr": 1e-4, "zeta1": 30.0, "zeta2": 4.0, "beta": 0.2},  # expert return 37.6
 }
 
 
