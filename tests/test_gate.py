@@ -74,3 +74,16 @@ def test_going_straight_on_crashes() -> None:
     """The average of the two turns (straight on) fails: what a mode-averaging sampler does."""
     ep = run_episode(make_env("gate"), lambda obs: Chunk(np.tile([1.0, 0.0], (4, 1))), seed=3)
     assert not ep.success and ep.total_return == 0.0
+
+
+def test_trace_labels_gate_chunks_with_gate_phases() -> None:
+    """``d3p-train trace`` (and the criticality study, through the same tracker) read gate's phases."""
+    from pathlib import Path
+
+    from d3p_training.trace import trace_episode
+
+    root = Path(__file__).resolve().parent.parent
+    tr = trace_episode(root / "checkpoints" / "gate-bc", "fixed:2", seed=100_000)
+    phases = [c["phase"] for c in tr["chunks"]]
+    assert set(phases) <= set(gate.PHASES) and phases[0] == "approach" and "turn" in phases
+    assert tr["nfe_by_phase"] == {p: 2.0 for p in dict.fromkeys(phases)}

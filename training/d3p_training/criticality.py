@@ -39,7 +39,7 @@ from d3p_sim import TaskEnv, make_env, run_episode
 
 from .configs import CriticalityConfig
 from .evaluate import LocalPolicy, _read_episodes
-from .trace import _COLORS, PHASES, object_and_eef, phase_of, target_xy
+from .trace import _COLORS, ALL_PHASES, phase_tracker
 
 
 # --- the Monte-Carlo episodes ---------------------------------------------------------------------
@@ -62,16 +62,14 @@ def perturbed_episode(
     t_pert = int(rng.integers(0, horizon))
     xi = rng.normal(0.0, noise_std, policy.spec.action_dim)
     record: dict[str, Any] = {}
-    start: dict[str, Any] = {}
+    phase = phase_tracker(env)
 
     def slip(t: int, obs: np.ndarray, a: np.ndarray, solved: bool) -> np.ndarray:
-        if t == 0:  # the reset's observation: where the object starts and where it goes
-            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
+        if t == 0:
+            phase(obs, solved)  # the tracker reads where the object starts from the reset's observation
         if t != t_pert:
             return a
-        record.update(
-            obs=obs.tolist(), action=np.asarray(a).tolist(), phase=phase_of(env.spec.name, obs, start["z0"], start["target"], solved)
-        )
+        record.update(obs=obs.tolist(), action=np.asarray(a).tolist(), phase=phase(obs, solved))
         return a + xi if perturb else a
 
     ep = run_episode(env, LocalPolicy(policy, sampler, seed), seed=seed, horizon=horizon, on_action=slip)
@@ -224,7 +222,7 @@ def mc_by_phase(rows: list[dict[str, Any]], paired: bool = False) -> dict[str, d
     the share that still succeeded (the return also counts the steps left after the slip; success
     does not) and the mean step; paired, the mean return the slip cost and the twins' success."""
     out = {}
-    for p in PHASES:
+    for p in ALL_PHASES:
         mine = [r for r in rows if r["phase"] == p]
         if not mine:
             continue
@@ -250,7 +248,7 @@ def d3p_by_phase(chunks: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     correlation of criticality (−D_φ) with NFE inside the phase (None below 3 chunks or when
     either is constant)."""
     out = {}
-    for p in PHASES:
+    for p in ALL_PHASES:
         mask = np.array([c["phase"] == p for c in chunks])
         if not mask.any():
             continue
@@ -280,7 +278,6 @@ def d3p_episodes(checkpoint: Path, seeds: list[int], predict, horizon: int | Non
 
 
 def _d3p_episode(policy, env: TaskEnv, seed: int, predict, horizon: int | None) -> dict[str, Any]:
-    start: dict[str, Any] = {}
     act = LocalPolicy(policy, "d3p", seed)
     pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
@@ -289,12 +286,8 @@ def _d3p_episode(policy, env: TaskEnv, seed: int, predict, horizon: int | None) 
         pairs.append((obs.copy(), np.asarray(chunk.actions[0])))
         return chunk
 
-    def phase(t: int, obs: np.ndarray, solved: bool) -> dict[str, Any]:
-        if t == 0:
-            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
-        return {"phase": phase_of(env.spec.name, obs, start["z0"], start["target"], solved)}
-
-    ep = run_episode(env, recording, seed=seed, horizon=horizon, on_chunk=phase)
+    phase = phase_tracker(env)
+    ep = run_episode(env, recording, seed=seed, horizon=horizon, on_chunk=lambda t, obs, solved: {"phase": phase(obs, solved)})
     pred = predict(np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs]))
     chunks = [{"t": c["t"], "nfe": c["nfe"], "phase": c["phase"], "predicted_return": float(v)} for c, v in zip(ep.chunks, pred)]
     return {"seed": seed, "success": ep.success, "first_success_step": ep.first_success_step, "chunks": chunks}
@@ -319,8 +312,8 @@ def plot(task: str, episode: dict[str, Any], path: Path) -> None:
     bottom.step(t, [c["nfe"] for c in chunks], where="post", color="#990000")
     bottom.set_ylabel("D3P NFE")
     bottom.set_xlabel("environment step")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=_COLORS[p]) for p in PHASES if any(c["phase"] == p for c in chunks)]
-    top.legend(handles, [p for p in PHASES if any(c["phase"] == p for c in chunks)], loc="upper left", fontsize=8)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=_COLORS[p]) for p in ALL_PHASES if any(c["phase"] == p for c in chunks)]
+    top.legend(handles, [p for p in ALL_PHASES if any(c["phase"] == p for c in chunks)], loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -16,15 +16,24 @@ from typing import Any
 
 import numpy as np
 
-from d3p_sim import TaskEnv, make_env, run_episode
+from d3p_sim import TaskEnv, gate, make_env, run_episode
 
 from .evaluate import LocalPolicy
 
-PHASES = ("approach", "grasp", "lift", "place")
+PHASES = ("approach", "grasp", "lift", "place")  # the robosuite tasks'; gate's are d3p_sim.gate.PHASES
+ALL_PHASES = PHASES + tuple(p for p in gate.PHASES if p not in PHASES)  # summaries keep this order
 # Distance from the eef to the object's reference point below which the gripper is "at" it (the
 # Square nut's reference point is its centre, a handle's length from where it is grasped).
 GRASP_RADIUS = {"lift": 0.03, "can": 0.04, "square": 0.08}
-_COLORS = {"approach": "#cfe2f3", "grasp": "#f4cccc", "lift": "#d9ead3", "place": "#fff2cc"}
+_COLORS = {
+    "approach": "#cfe2f3",
+    "grasp": "#f4cccc",
+    "lift": "#d9ead3",
+    "place": "#fff2cc",
+    "turn": "#f4cccc",
+    "exit": "#d9ead3",
+    "goal": "#fff2cc",
+}
 
 
 def object_and_eef(task: str, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,6 +64,25 @@ def phase_of(task: str, obs: np.ndarray, z0: float, target: np.ndarray | None, s
     return "lift"
 
 
+def phases_of(task: str) -> tuple[str, ...]:
+    return gate.PHASES if task == "gate" else PHASES
+
+
+def phase_tracker(env: TaskEnv) -> Any:
+    """``phase(obs, solved)`` for one episode of ``env``, the first call on the reset's
+    observation: the robosuite tasks' phases need where the object started and where it goes."""
+    if env.spec.name == "gate":
+        return lambda obs, solved: gate.phase(obs)
+    start: dict[str, Any] = {}
+
+    def phase(obs: np.ndarray, solved: bool) -> str:
+        if not start:
+            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
+        return phase_of(env.spec.name, obs, start["z0"], start["target"], solved)
+
+    return phase
+
+
 def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_000, horizon: int | None = None) -> dict[str, Any]:
     """Run one episode; per chunk: env step, NFE, levels visited, phase."""
     import torch
@@ -64,18 +92,15 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
     torch.set_num_threads(1)
     policy = load_checkpoint(checkpoint)
     env = make_env(policy.spec.task)
-    start: dict[str, Any] = {}
-
-    def phase(t: int, obs: np.ndarray, solved: bool) -> dict[str, Any]:
-        if t == 0:  # the episode's first observation: where the object started, where it goes
-            start.update(z0=float(object_and_eef(env.spec.name, obs)[0][2]), target=target_xy(env))
-        return {"phase": phase_of(env.spec.name, obs, start["z0"], start["target"], solved)}
-
-    ep = run_episode(env, LocalPolicy(policy, sampler, seed), seed=seed, horizon=horizon, on_chunk=phase)
+    phase = phase_tracker(env)
+    ep = run_episode(
+        env, LocalPolicy(policy, sampler, seed), seed=seed, horizon=horizon, on_chunk=lambda t, obs, solved: {"phase": phase(obs, solved)}
+    )
     chunks = ep.chunks
     env.close()
     nfe = np.array([c["nfe"] for c in chunks])
-    by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in PHASES if any(c["phase"] == p for c in chunks)}
+    phases = phases_of(policy.spec.task)
+    by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in phases if any(c["phase"] == p for c in chunks)}
     return {
         "checkpoint": str(checkpoint),
         "sampler": sampler,
@@ -108,8 +133,9 @@ def plot_trace(trace: dict[str, Any], path: Path) -> None:
             ax.axvspan(t[start], end, color=_COLORS[ph], lw=0)
             start = i
     ax.step(t, nfe, where="post", color="k", lw=1.4)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=_COLORS[p]) for p in PHASES]
-    ax.legend(handles, [f"{p} (NFE {trace['nfe_by_phase'][p]:.1f})" if p in trace["nfe_by_phase"] else p for p in PHASES],
+    phases = phases_of(trace["task"])
+    handles = [plt.Rectangle((0, 0), 1, 1, color=_COLORS[p]) for p in phases]
+    ax.legend(handles, [f"{p} (NFE {trace['nfe_by_phase'][p]:.1f})" if p in trace["nfe_by_phase"] else p for p in phases],
               loc="upper right", fontsize=8, ncol=4)  # fmt: skip
     ax.set_ylim(0, 11)
     ax.set_xlabel("environment step")
