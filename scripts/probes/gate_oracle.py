@@ -1,21 +1,23 @@
 """Where the denoising steps matter on the controlled task (``d3p_sim.gate``): fixed step counts
 against allocations that choose the count by the phase the mass is in, on one BC policy.
 
-Probe of 2026-12-21. Finding, on checkpoints/gate-bc (200 episodes per row, seeds 100000–100199):
-one step everywhere succeeds in 60% of episodes. Three steps in the "turn" phase (from the decision
-line to the wall, steering for the chosen gate) and one everywhere else succeed in 93.5% at a mean
-NFE of 1.49, and two there give 89% at 1.27: more than ten steps everywhere (82.5%) or two
-everywhere (88%). The reverse, two
-steps except one in the turn, gives 50.5%. Ten steps at the decision itself only (the bimodal chunk)
-do not help: a one-step sample picks a gate there well enough, and it is the steering after that
-it gets wrong. This is the allocation an adaptor should learn here.
+Probe of 2026-12-21. Finding, on checkpoints/gate-bc, 200 held-out episodes per row (seeds
+400000–400199; the task's design was settled looking at seeds 100000–100199, where the same rows
+read 60 / 93.5 / 82.5 / 50.5%). One step everywhere succeeds in 50.5% of episodes. Two steps in
+the "turn" phase (from the decision line to the wall, steering for the chosen gate) and one
+everywhere else succeed in 88% at a mean NFE of 1.29. That is as many as two or three steps
+everywhere (87.5%, 88.5%) and more than ten (78%). The reverse, two steps except one in the turn,
+gives 44.5%. Ten steps at the decision itself only (the bimodal chunk) give 50%: a one-step sample
+picks a gate there well enough, and it is the steering after that it gets wrong. This is the
+allocation an adaptor should learn here.
 
 With ``--sampler``, a policy's own allocation instead: its mean NFE in each phase. Finding, same
-day: D3P as implemented does not learn it (gate-d3p-s0, seeds 100000–100099: NFE 3.98 in the
-turn, 3.94 before it, 5.38 in the goal; docs/results-notes.md).
+day: D3P as implemented does not learn it (gate-d3p-s0, seeds 400000–400099: NFE 3.98 in the
+turn, 3.92 before it, 5.40 in the goal; docs/results-notes.md).
 
-    .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-bc --episodes 200 --out results/bc/gate/oracle.json
-    .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-d3p-s0 --sampler d3p --episodes 100 --out results/rl/gate/d3p-s0/nfe-by-phase.json
+    .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-bc --episodes 200 --seed 400000 --out results/bc/gate-heldout/oracle.json
+    .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-d3p-s0 --sampler d3p --episodes 100 --seed 400000 \
+        --out results/rl/gate/d3p-s0/nfe-by-phase-heldout.json
 """
 
 from __future__ import annotations

@@ -9,13 +9,15 @@ line x = ``DECIDE_X``. There they turn toward one of the two gates, chosen at ra
 episode, steer for a point in front of it, and drive through it to the goal. The observation is
 the position and the last step's velocity.
 
-Where the steps matter, measured (``scripts/probes/gate_oracle.py``, on the BC policy of
-``checkpoints/gate-bc``): a one-step sample fails in the "turn" phase, from the decision line to
-the wall, where the action must steer precisely for a gate that depends on the state. It is
-harmless everywhere else, where the mass drives straight. With one step everywhere, 60% of
-episodes succeed; with three steps in the turn and one elsewhere (NFE 1.49), 93.5% succeed. That
-is more than with ten steps everywhere (82.5%). The reverse allocation, two steps except one in
-the turn, gives 50.5%. So an adaptor that allocates should spend its steps in the turn.
+Where the steps matter, measured (``scripts/probes/gate_oracle.py`` on the BC policy of
+``checkpoints/gate-bc``, 200 held-out episodes, seeds 400000–400199; the design was settled on
+seeds from 100000): a one-step sample fails in the "turn" phase, from the decision line to the
+wall, where the action must steer precisely for a gate that depends on the state. It is harmless
+everywhere else, where the mass drives straight. One step everywhere succeeds in 50.5% of
+episodes. Two steps in the turn and one elsewhere (NFE 1.29) succeed in 88%, as many as two or
+three steps everywhere (87.5%, 88.5%) and more than ten (78%). The reverse allocation, two steps
+except one in the turn, succeeds in 44.5%. So an adaptor that allocates should spend its steps in
+the turn.
 
 Deterministic given the episode seed: the start height is drawn from it, and nothing else is
 random. Pure numpy, microseconds a step. The reward is 1 on every step in the goal band, and
