@@ -85,5 +85,5 @@ def test_trace_labels_gate_chunks_with_gate_phases() -> None:
     root = Path(__file__).resolve().parent.parent
     tr = trace_episode(root / "checkpoints" / "gate-bc", "fixed:2", seed=100_000)
     phases = [c["phase"] for c in tr["chunks"]]
-    assert set(phases) <= set(gate.PHASES) and phases[0] == "approach" and "turn" in phases
+    assert set(phases) <= set(gate.PHASES) and phases[:2] == ["start", "approach"] and "turn" in phases
     assert tr["nfe_by_phase"] == {p: 2.0 for p in dict.fromkeys(phases)}

@@ -470,6 +470,53 @@ def test_warm_up_iterations_train_only_the_critics(tmp_path: Path) -> None:
     assert _moved(adaptor, tr.policy.adaptor) and np.isfinite(stats["adaptor_pg_loss"])
 
 
+def test_a_held_base_stays_as_loaded_while_its_critic_and_the_adaptor_learn(tmp_path: Path) -> None:
+    """``train_base=False``: stage 2 trains the critics and the adaptor and leaves the base's weights
+    bit for bit as loaded."""
+    from d3p_training.rl.rollout import collect
+    from d3p_training.rl.trainer import StageState, Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", n_envs=2, env_workers=1, episodes_per_iteration=1, horizon=16, update_epochs=2, critic_warmup_iterations=0,
+                 adaptor_critic_warmup_iterations=0, batch_size=32, adaptor_batch_size=32, batch_reference_chunk_steps=None,
+                 threads=1, train_base=False)  # fmt: skip
+    tr = Trainer(cfg, base, tmp_path / "out")
+    assert tr.policy.adaptor is not None
+    envs = _FakeEnvs(cfg.n_envs, tr.policy.spec.obs_dim)
+    tr.stage = StageState(stage=2, stage2_iteration=0)
+    ro = collect(envs, tr.policy, cfg, 0, True, tr.adaptor_critic, torch.Generator().manual_seed(0))  # type: ignore[arg-type]
+    model, critic, adaptor = _params(tr.policy.model), _params(tr.critic), _params(tr.policy.adaptor)
+    stats = tr.update(ro, stage=2, epochs=2, rng=np.random.default_rng(0))
+    assert not _moved(model, tr.policy.model) and "pg_loss" not in stats
+    assert _moved(critic, tr.critic) and _moved(adaptor, tr.policy.adaptor) and np.isfinite(stats["adaptor_pg_loss"])
+
+
+@pytest.mark.parametrize("credit", ["episode", "chain"])
+def test_adaptor_credit_stops_at_the_chain_or_at_the_episode(tmp_path: Path, credit: str) -> None:
+    """With ``adaptor_credit="chain"`` a stride's advantage is independent of the rewards of the
+    chains after its own; with "episode" a later chain's reward flows back into it."""
+    from d3p_training.rl.rollout import collect
+    from d3p_training.rl.trainer import Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", n_envs=2, env_workers=1, episodes_per_iteration=1, horizon=16, threads=1, adaptor_credit=credit)
+    tr = Trainer(cfg, base, tmp_path / "out")
+    ro = collect(
+        _FakeEnvs(cfg.n_envs, tr.policy.spec.obs_dim), tr.policy, cfg, 0, True, tr.adaptor_critic, torch.Generator().manual_seed(0)
+    )  # type: ignore[arg-type]
+    env_adv = np.random.default_rng(1).normal(size=ro.rewards.shape)
+    first = tr._adaptor_targets(ro, env_adv).adv
+    env_adv[-1] += 10.0  # only the last chains' rewards change
+    second = tr._adaptor_targets(ro, env_adv).adv
+    t = ro.transitions
+    earlier = (t.step < ro.rewards.shape[0] - 1).numpy()
+    changed = ~np.isclose(first.numpy(), second.numpy())
+    assert changed[~earlier].all()
+    assert (not changed[earlier].any()) if credit == "chain" else changed[earlier & (t.step == ro.rewards.shape[0] - 2).numpy()].all()
+    with pytest.raises(ValueError, match="adaptor_credit"):
+        preset("lift", adaptor_credit="sequence")
+
+
 def test_resume_state_round_trips_an_optimiser_and_refuses_a_mixed_save(tmp_path: Path) -> None:
     from d3p_training.resume import REST, TENSORS, load_state, save_state
 

@@ -9,11 +9,14 @@ everywhere else succeed in 88% at a mean NFE of 1.29. That is as many as two or 
 everywhere (87.5%, 88.5%) and more than ten (78%). The reverse, two steps except one in the turn,
 gives 44.5%. Ten steps at the decision itself only (the bimodal chunk) give 50%: a one-step sample
 picks a gate there well enough, and it is the steering after that it gets wrong. This is the
-allocation an adaptor should learn here.
+allocation an adaptor should learn here. A later probe (``gate_signal.py``, same day) found a
+second critical phase, the first chunk ("start"), and measures the allocations under both
+samplers; its table is the one docs/training.md quotes.
 
 With ``--sampler``, a policy's own allocation instead: its mean NFE in each phase. Finding, same
 day: D3P as implemented does not learn it (gate-d3p-s0, seeds 400000–400099: NFE 3.98 in the
-turn, 3.92 before it, 5.40 in the goal; docs/results-notes.md).
+turn, 3.92 before it, 5.40 in the goal); the recipe of docs/training.md ("An adaptor that
+allocates") does (critical over rest 2.62 and 2.11; docs/results-notes.md).
 
     .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-bc --episodes 200 --seed 400000 --out results/bc/gate-heldout/oracle.json
     .venv/bin/python scripts/probes/gate_oracle.py checkpoints/gate-d3p-s0 --sampler d3p --episodes 100 --seed 400000 \
@@ -41,6 +44,7 @@ ALLOCATIONS: list[tuple[str, int, int, tuple[str, ...]]] = [
     ("1, 10 at the decision", 1, 10, ("decide",)),
     ("1, 2 in the turn", 1, 2, ("turn",)),
     ("1, 3 in the turn", 1, 3, ("turn",)),
+    ("1, 2 at the start and in the turn", 1, 2, gate.CRITICAL),
     ("2, 1 in the turn (reversed)", 2, 1, ("turn",)),
 ]
 
@@ -94,35 +98,10 @@ def run(checkpoint: Path, episodes: int, seed: int) -> dict:
 
 
 def nfe_by_phase(checkpoint: Path, sampler: str, episodes: int, seed: int) -> dict:
-    """A policy's own allocation: success, mean NFE, and the mean NFE of the chunks asked for in
-    each phase, with the turn's over the rest's (the ratio item 1 of issue 35 asks to be >= 2)."""
-    import torch
+    """A policy's own allocation: ``d3p_training.trace.phase_allocation``."""
+    from d3p_training.trace import phase_allocation
 
-    from d3p_policy import load_checkpoint
-    from d3p_training.evaluate import LocalPolicy
-
-    torch.set_num_threads(1)
-    policy = load_checkpoint(checkpoint)
-    env = make_env(policy.spec.task)
-    eps = [
-        run_episode(env, LocalPolicy(policy, sampler, s), seed=s, on_chunk=lambda t, obs, solved: {"phase": gate.phase(obs)})
-        for s in range(seed, seed + episodes)
-    ]
-    chunks = [c for e in eps for c in e.chunks]
-    by_phase = {
-        p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in gate.PHASES if any(c["phase"] == p for c in chunks)
-    }
-    turn = [c["nfe"] for c in chunks if c["phase"] == "turn"]
-    rest = [c["nfe"] for c in chunks if c["phase"] != "turn"]
-    return {
-        "checkpoint": str(checkpoint),
-        "sampler": sampler,
-        "success_rate": float(np.mean([e.success for e in eps])),
-        "return_mean": float(np.mean([e.total_return for e in eps])),
-        "nfe_mean": float(np.mean([c["nfe"] for c in chunks])),
-        "nfe_by_phase": by_phase,
-        "turn_over_rest": float(np.mean(turn) / np.mean(rest)),
-    }
+    return phase_allocation(checkpoint, sampler, episodes, seed)
 
 
 def main() -> None:

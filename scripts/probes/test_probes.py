@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from d3p_sim import TASKS, TaskEnv
+from d3p_sim import TASKS, TaskEnv, gate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the probes are scripts, not a package
 import gate_oracle  # noqa: E402
+import gate_signal  # noqa: E402
 import hold_probe  # noqa: E402
 import phase_nfe  # noqa: E402
 import square_yaw_breakdown  # noqa: E402
@@ -58,7 +59,6 @@ def test_phase_nfe_splits_each_episode_at_its_first_success() -> None:
 
 def test_gate_oracle_spends_the_inside_count_only_in_its_phases() -> None:
     """The allocation asks for the inside count exactly where the mass is in the named phases."""
-    from d3p_sim import gate
 
     assert gate_oracle.phase_of(np.array([gate.DECIDE_X - 0.1, 0.0, 1.0, 0.0])) == "decide"
     assert gate_oracle.phase_of(np.array([gate.DECIDE_X + 0.1, 0.2, 0.3, 1.0])) == "turn"
@@ -83,8 +83,26 @@ def test_gate_oracle_spends_the_inside_count_only_in_its_phases() -> None:
 
 
 def test_gate_nfe_by_phase_reads_a_fixed_sampler_as_flat() -> None:
-    """A fixed count spends the same NFE in every phase: the turn-over-rest ratio is 1."""
+    """A fixed count spends the same NFE in every phase: both ratios are 1."""
     root = Path(__file__).resolve().parents[2]
     r = gate_oracle.nfe_by_phase(root / "checkpoints" / "gate-bc", "fixed:2", episodes=3, seed=100_000)
-    assert r["nfe_mean"] == 2.0 and r["turn_over_rest"] == 1.0
-    assert set(r["nfe_by_phase"]) <= {"approach", "turn", "exit", "goal"} and "turn" in r["nfe_by_phase"]
+    assert r["nfe_mean"] == 2.0 and r["turn_over_rest"] == 1.0 and r["critical_over_rest"] == 1.0
+    assert set(r["nfe_by_phase"]) <= set(gate.PHASES) and {"start", "turn"} <= set(r["nfe_by_phase"])
+
+
+def test_gate_signal_allocates_steps_by_phase() -> None:
+    """gate_signal's allocations give each chunk the count of the phase it is asked for in, one
+    elsewhere, and its batched sampler returns one chunk per row for mixed counts."""
+    import torch
+
+    from d3p_policy import load_checkpoint
+
+    choose = gate_signal.allocation({"start": 2, "turn": 3})
+    assert list(choose(None, ["start", "approach", "turn", "goal"], None)) == [2, 1, 3, 1]
+    root = Path(__file__).resolve().parents[2]
+    policy = load_checkpoint(root / "checkpoints" / "gate-bc")
+    obs = np.array([[-0.8, 0.0, 0.0, 0.0], [-0.3, 0.2, 1.0, 0.5]], np.float32)
+    a = gate_signal.sample(policy, obs, np.array([1, 10]), 0.0, 0.0, torch.Generator().manual_seed(0))
+    assert a.shape == (2, 4, 2) and np.all(np.abs(a) <= 1.0)
+    r = gate_signal.episodes(policy, gate_signal.allocation({}), 4, 100_000, "inference")
+    assert r["ks"].shape == (20, 4) and np.all(r["ks"] == 1) and r["phases"][0].tolist() == ["start"] * 4

@@ -628,6 +628,123 @@ def _criticality_section() -> list[str]:
     return out
 
 
+GATE_RUNS = [  # (folder under results/rl/gate, what it is)
+    ("bc-k10", "BC (gate-bc), 10 fixed steps"),
+    ("bc-k1", "BC (gate-bc), 1 fixed step"),
+    ("d3p-s0", "D3P, the paper's recipe (adaptor from 10 steps, std 0.6), base trained, 150 iterations"),
+    ("d3p-s1", "D3P, the paper's recipe (adaptor from 10 steps, std 0.6), base trained, 150 iterations"),
+    ("d3p-held-s0", "D3P, the allocation recipe (docs/training.md), base held, 600 iterations"),
+    ("d3p-held-s1", "D3P, the allocation recipe (docs/training.md), base held, 600 iterations"),
+    ("d3p-held-lr0-s0", "the same with the adaptor's learning rate at 0"),
+    ("d3p-joint-s0", "D3P, the allocation recipe with the base trained, 600 iterations"),
+    ("d3p-joint-s1", "D3P, the allocation recipe with the base trained, 600 iterations"),
+    ("dppo-k1-s0", "DPPO, 1 fixed step, 600 iterations"),
+    ("dppo-k10-s0", "DPPO, 10 fixed steps, 150 iterations"),
+]
+
+
+def _gate_section() -> list[str]:
+    """The controlled task: what the allocations are worth, and what each adaptor learned."""
+    base = ROOT / "results" / "rl" / "gate"
+    probe = _load(base / "probes" / "signal-bc-heldout.json")
+    if not probe:
+        return []
+    out = ["## The controlled task (gate): where the steps matter, and where the adaptor puts them", ""]
+    out += [
+        f"Allocations by phase on `{probe['checkpoint']}`, {probe['episodes']} episodes each (held-out seeds from {probe['seed']}), "
+        "under the inference sampler (DDIM, η = 0) and the sampler RL rollouts use (η = 1, std floored at 0.1). "
+        f"Command: `{probe['command']}`.",
+        "",
+        "| allocation | NFE | success (inference) | success (rollout sampler) |",
+        "|---|---|---|---|",
+    ]
+    rows: dict[str, dict[str, dict]] = {}
+    for r in probe["rows"]:
+        rows.setdefault(r["allocation"], {})[r["sampler"]] = r
+    for name, by in rows.items():
+        inf, roll = by.get("inference"), by.get("rollout")
+        nfe = (inf or roll)["nfe_mean"]
+        out.append(
+            f"| {name} | {nfe:.2f} | {inf['success_rate']:.1%} | {roll['success_rate']:.1%} |"
+            if inf and roll
+            else f"| {name} | {nfe:.2f} | | |"
+        )
+    phases = ["start", "approach", "turn", "exit", "goal"]
+    table = []
+    for run, what in GATE_RUNS:
+        r = _load(base / run / "allocation-heldout.json")
+        if not r:
+            continue
+        by = r["nfe_by_phase"]
+        table.append(
+            f"| {run} | {what} | {r['success_rate']:.0%} | {r['nfe_mean']:.2f} | "
+            + " | ".join(f"{by[p]:.2f}" if p in by else "—" for p in phases)
+            + f" | {r.get('critical_over_rest', float('nan')):.2f} |"
+        )
+    if table:
+        out += [
+            "",
+            "What each policy does, on 100 held-out episodes (seeds from 400000; `d3p-train rl` commands in each checkpoint's manifest, "
+            "`scripts/probes/gate_oracle.py CKPT --sampler d3p` or `fixed:K` for these numbers). The critical phases are the start "
+            "and the turn (`d3p_sim.gate.CRITICAL`); the ratio is their mean NFE over the other phases'.",
+            "",
+            "| run | what | success | NFE | " + " | ".join(phases) + " | critical / rest |",
+            "|---|---|---|---|" + "---|" * len(phases) + "---|",
+            *table,
+        ]
+    png = base / "training.png"
+    if _plot_gate_training(png):
+        out += [
+            "",
+            "Over training (`log.csv` of each checkpoint, 20-iteration rolling means): the correlation between the stride taken and "
+            "the adaptor's advantage for it, and the NFE at inference on the rollout's observations. The correlation stays near "
+            "zero in the runs that allocate as well: one stride moves an episode's outcome by a few points, so the per-decision "
+            "correlation is small even when the allocation is learned, and it does not tell the two kinds of run apart.",
+            "",
+            "![gate training](../results/rl/gate/training.png)",
+        ]
+    return out + [""]
+
+
+GATE_CURVES = [
+    "gate-d3p-s0", "gate-d3p-s1", "gate-d3p-held-s0", "gate-d3p-held-s1", "gate-d3p-held-lr0-s0", "gate-d3p-joint-s0", "gate-d3p-joint-s1"
+]  # fmt: skip
+
+
+def _plot_gate_training(path: Path) -> bool:
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [(n, _log_rows(ROOT / "checkpoints" / n / "log.csv")) for n in GATE_CURVES]
+    runs = [(n, rows) for n, rows in runs if rows]
+    if not runs:
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for n, rows in runs:
+        for ax, key in zip(axes, ("stride_adv_corr", "nfe_deterministic")):
+            pts = [(int(r["iteration"]), float(r[key])) for r in rows if r.get(key) not in (None, "", "nan")]
+            if not pts:
+                continue
+            it, v = np.array(pts).T
+            w = min(20, len(v))
+            smooth = np.convolve(v, np.ones(w) / w, mode="valid")
+            ax.plot(it[w - 1 :], smooth, label=n.removeprefix("gate-"))
+    axes[0].set_ylabel("stride–advantage correlation")
+    axes[1].set_ylabel("NFE at inference")
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle("gate: D3P over training", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def main() -> None:
     out = [
         "# Results",
@@ -719,6 +836,7 @@ def main() -> None:
     out += _protocol_section()
     out += _rl_section()
     out += _criticality_section()
+    out += _gate_section()
     b = _load(ROOT / "results" / "bench" / "forward.json")
     if b:
         meta = b["meta"]

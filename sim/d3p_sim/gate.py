@@ -9,15 +9,15 @@ line x = ``DECIDE_X``. There they turn toward one of the two gates, chosen at ra
 episode, steer for a point in front of it, and drive through it to the goal. The observation is
 the position and the last step's velocity.
 
-Where the steps matter, measured (``scripts/probes/gate_oracle.py`` on the BC policy of
-``checkpoints/gate-bc``, 200 held-out episodes, seeds 400000–400199; the design was settled on
-seeds from 100000): a one-step sample fails in the "turn" phase, from the decision line to the
-wall, where the action must steer precisely for a gate that depends on the state. It is harmless
-everywhere else, where the mass drives straight. One step everywhere succeeds in 50.5% of
-episodes. Two steps in the turn and one elsewhere (NFE 1.29) succeed in 88%, as many as two or
-three steps everywhere (87.5%, 88.5%) and more than ten (78%). The reverse allocation, two steps
-except one in the turn, succeeds in 44.5%. So an adaptor that allocates should spend its steps in
-the turn.
+Where the steps matter, measured (``scripts/probes/gate_signal.py`` on the BC policy of
+``checkpoints/gate-bc``, 400 held-out episodes from seed 400000; the design was settled on seeds
+from 100000): a one-step sample costs success in two places, ``CRITICAL``. One is the "turn",
+from the decision line to the wall, where the action must steer for a gate that depends on the
+state. The other is the "start", the first chunk, asked for at rest, where a one-step sample
+zig-zags. It is harmless elsewhere, where the mass drives straight. One step everywhere succeeds
+in 53% of episodes. Two steps at the start and in the turn and one elsewhere (NFE 1.31) succeed
+in 92%, more than two steps everywhere (86.5%) or ten (81%). The reverse, two steps except at the
+start and in the turn, gives 46.5%. So an adaptor that allocates spends its steps there.
 
 Deterministic given the episode seed: the start height is drawn from it, and nothing else is
 random. Pure numpy, microseconds a step. The reward is 1 on every step in the goal band, and
@@ -50,14 +50,20 @@ def free(pos: np.ndarray) -> bool:
     return not (abs(pos[0] - WALL_X) <= WALL_HALF and not in_gate(pos[1]))
 
 
-PHASES = ("approach", "turn", "exit", "goal")
+PHASES = ("start", "approach", "turn", "exit", "goal")
+# The phases where a one-step sample costs success, measured by ``scripts/probes/gate_signal.py``
+# (see the module docstring): an adaptor that allocates spends its steps here.
+CRITICAL = ("start", "turn")
 
 
 def phase(obs: np.ndarray) -> str:
-    """Where the mass is, from a flat observation (x, y, vx, vy): "approach" (before the
-    decision line), "turn" (from the decision line to the wall: steering for a gate, where the
-    steps matter), "exit" (through the wall) or "goal" (in the goal band)."""
+    """Where the mass is, from a flat observation (x, y, vx, vy): "start" (at rest on the start
+    line: the episode's first chunk), "approach" (before the decision line), "turn" (from the
+    decision line to the wall: steering for a gate), "exit" (through the wall) or "goal" (in the
+    goal band)."""
     x = float(obs[0])
+    if x <= START_X + 1e-6 and not np.any(obs[2:4]):
+        return "start"
     if x >= GOAL_X:
         return "goal"
     if x > WALL_X + WALL_HALF:

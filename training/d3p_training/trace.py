@@ -30,6 +30,7 @@ _COLORS = {
     "grasp": "#f4cccc",
     "lift": "#d9ead3",
     "place": "#fff2cc",
+    "start": "#ead1dc",
     "turn": "#f4cccc",
     "exit": "#d9ead3",
     "goal": "#fff2cc",
@@ -113,6 +114,49 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
         "nfe_by_phase": by_phase,
         "chunks": chunks,
     }
+
+
+def phase_allocation(checkpoint: str | Path, sampler: str = "d3p", episodes: int = 100, seed: int = 100_000) -> dict[str, Any]:
+    """Where a policy spends its steps over ``episodes`` episodes (seeds ``seed``, ``seed + 1``, …):
+    success, mean NFE, the mean NFE of the chunks asked for in each phase, and, on a task whose
+    critical phases are known (gate: ``d3p_sim.gate.CRITICAL``), the critical phases' mean NFE over
+    the other phases' (``critical_over_rest``: 2 or more is an adaptor that allocates) and the
+    turn's over the rest's (``turn_over_rest``, the ratio first measured)."""
+    import torch
+
+    from d3p_policy import load_checkpoint
+
+    torch.set_num_threads(1)
+    policy = load_checkpoint(checkpoint)
+    env = make_env(policy.spec.task)
+    chunks, success, returns = [], [], []
+    for s in range(seed, seed + episodes):
+        phase = phase_tracker(env)
+        ep = run_episode(
+            env, LocalPolicy(policy, sampler, s), seed=s, on_chunk=lambda t, obs, solved, phase=phase: {"phase": phase(obs, solved)}
+        )
+        chunks += ep.chunks
+        success.append(ep.success)
+        returns.append(ep.total_return)
+    env.close()
+    by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in phases_of(policy.spec.task)}
+    out: dict[str, Any] = {
+        "checkpoint": str(checkpoint),
+        "sampler": sampler,
+        "episodes": episodes,
+        "seed": seed,
+        "success_rate": float(np.mean(success)),
+        "return_mean": float(np.mean(returns)),
+        "nfe_mean": float(np.mean([c["nfe"] for c in chunks])),
+        "nfe_by_phase": {p: v for p, v in by_phase.items() if not np.isnan(v)},
+    }
+    if policy.spec.task == "gate":
+        critical = [c["nfe"] for c in chunks if c["phase"] in gate.CRITICAL]
+        other = [c["nfe"] for c in chunks if c["phase"] not in gate.CRITICAL]
+        out["critical_over_rest"] = float(np.mean(critical) / np.mean(other))
+        turn, rest = ([c["nfe"] for c in chunks if (c["phase"] == "turn") == inside] for inside in (True, False))
+        out["turn_over_rest"] = float(np.mean(turn) / np.mean(rest))
+    return out
 
 
 def plot_trace(trace: dict[str, Any], path: Path) -> None:

@@ -36,6 +36,9 @@ class RLConfig:
 
     # --- base policy: DPPO ------------------------------------------------------------------------
     fixed_steps: int = 10  # c: the stage-1 (and baseline) number of denoising steps
+    # False: the base policy stays as loaded and only the critics and the adaptor learn (not the
+    # paper's: an adaptor fitted to a fixed base, which isolates what the adaptor learns).
+    train_base: bool = True
     gamma_env: float = 0.999  # γ_ENV, per chunk step
     gae_lambda: float = 0.95  # GAE λ over chunk steps
     gamma_denoise: float = 0.99  # γ_DENOISE: a transition's advantage × γ^(steps left in its chain)
@@ -66,6 +69,15 @@ class RLConfig:
     adaptor_weight_decay: float = 1e-3  # AdamW weight decay of the adaptor
     adaptor_gamma: float = 0.99  # GAE over denoising steps
     adaptor_lambda: float = 0.95  # GAE λ over denoising steps
+    # Where the adaptor's GAE stops. "episode": at an episode's end, so a chain's reward also flows
+    # back into the strides of the chains before it (the denoising steps of an episode as one
+    # sequence). "chain": at every chain's end, so a stride is credited only with the reward of the
+    # chain it shortened; Â in eq. 5 already carries the environment's future.
+    adaptor_credit: Literal["episode", "chain"] = "episode"
+    # The GAE λ of the environment advantage Â in eq. 5. None: the base's (``gae_lambda``). Smaller
+    # values give the adaptor a lower-variance Â that leans on the critic: at λ = 0 a chunk's Â is
+    # its one-step TD error, which does not carry the outcome of later chunks it could not change.
+    adaptor_env_lambda: float | None = None
     adaptor_clip: float = 0.01  # PPO clip ε of the adaptor
     adaptor_ent_coef: float = 0.01  # entropy bonus of the stride distribution
     adaptor_vf_coef: float = 1.0  # weight of the adaptor critic loss
@@ -105,6 +117,10 @@ class RLConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("d3p", "dppo"):
             raise ValueError(f"mode must be 'd3p' or 'dppo', got {self.mode!r}")
+        if self.adaptor_env_lambda is not None and not 0.0 <= self.adaptor_env_lambda <= 1.0:
+            raise ValueError(f"adaptor_env_lambda must be in [0, 1] or null, got {self.adaptor_env_lambda}")
+        if self.adaptor_credit not in ("episode", "chain"):
+            raise ValueError(f"adaptor_credit must be 'episode' or 'chain', got {self.adaptor_credit!r}")
         for name in (
             "iterations",
             "n_envs",

@@ -435,12 +435,17 @@ class Trainer:
         ret_t = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)[flat]
         discount = denoise_discount(t.length, t.pos, cfg.gamma_denoise).float()
         clip = clip_coefficient(t.level_from.float(), self.policy.schedule.num_levels, cfg.clip_base, cfg.clip_coef, cfg.clip_rate)
-        train_actor = self.iteration >= cfg.critic_warmup_iterations
+        train_actor = cfg.train_base and self.iteration >= cfg.critic_warmup_iterations
         minibatch = cfg.minibatch_size(cfg.batch_size, s_len * n_env)
 
         adaptor = None
         if stage >= 2 and self.policy.adaptor is not None:
-            adaptor = self._adaptor_targets(ro, adv)
+            adaptor_adv = adv
+            if cfg.adaptor_env_lambda is not None and cfg.adaptor_env_lambda != cfg.gae_lambda:
+                adaptor_adv, _ = rollout_gae(
+                    rewards, values, last_values, ro.dones, cfg.gamma_env, cfg.adaptor_env_lambda, cfg.bootstrap_at_horizon
+                )
+            adaptor = self._adaptor_targets(ro, adaptor_adv)
         train_adaptor_policy = (
             stage >= 2
             and self.stage.stage2_iteration is not None
@@ -485,7 +490,8 @@ class Trainer:
 
     def _adaptor_targets(self, ro: Rollout, env_adv: np.ndarray) -> AdaptorBatch:
         """The adaptor's reward (eq. 5) at each chain's last transition, then GAE over the denoising
-        steps of each env in time order; an episode's end is terminal."""
+        steps of each env in time order; an episode's end is terminal, and with ``adaptor_credit =
+        "chain"`` every chain's end is."""
         cfg = self.cfg
         t = ro.transitions
         s_idx, e_idx = t.step.numpy(), t.env.numpy()
@@ -494,7 +500,7 @@ class Trainer:
             env_adv[s_idx, e_idx], ro.episode_success[s_idx, e_idx], ro.nfe[s_idx, e_idx], cfg.alpha, cfg.beta, cfg.gamma_s
         )
         reward = np.where(last, r_chain, 0.0)
-        done = last & ro.dones[s_idx, e_idx]
+        done = last if cfg.adaptor_credit == "chain" else last & ro.dones[s_idx, e_idx]
         order = np.lexsort((t.pos.numpy(), s_idx, e_idx))  # env, then step, then position
         v = t.value_stride.numpy().astype(np.float64)[order]
         d = done[order]
