@@ -100,8 +100,7 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
     chunks = ep.chunks
     env.close()
     nfe = np.array([c["nfe"] for c in chunks])
-    phases = phases_of(policy.spec.task)
-    by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in phases if any(c["phase"] == p for c in chunks)}
+    by_phase = nfe_by_phase(chunks, phases_of(policy.spec.task))
     return {
         "checkpoint": str(checkpoint),
         "sampler": sampler,
@@ -114,6 +113,11 @@ def trace_episode(checkpoint: str | Path, sampler: str = "d3p", seed: int = 100_
         "nfe_by_phase": by_phase,
         "chunks": chunks,
     }
+
+
+def nfe_by_phase(chunks: list[dict[str, Any]], phases: tuple[str, ...]) -> dict[str, float]:
+    """The mean NFE of the chunks labelled with each phase, for the phases that occur, in order."""
+    return {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in phases if any(c["phase"] == p for c in chunks)}
 
 
 def phase_allocation(checkpoint: str | Path, sampler: str = "d3p", episodes: int = 100, seed: int = 100_000) -> dict[str, Any]:
@@ -139,7 +143,6 @@ def phase_allocation(checkpoint: str | Path, sampler: str = "d3p", episodes: int
         success.append(ep.success)
         returns.append(ep.total_return)
     env.close()
-    by_phase = {p: float(np.mean([c["nfe"] for c in chunks if c["phase"] == p])) for p in phases_of(policy.spec.task)}
     out: dict[str, Any] = {
         "checkpoint": str(checkpoint),
         "sampler": sampler,
@@ -148,7 +151,7 @@ def phase_allocation(checkpoint: str | Path, sampler: str = "d3p", episodes: int
         "success_rate": float(np.mean(success)),
         "return_mean": float(np.mean(returns)),
         "nfe_mean": float(np.mean([c["nfe"] for c in chunks])),
-        "nfe_by_phase": {p: v for p, v in by_phase.items() if not np.isnan(v)},
+        "nfe_by_phase": nfe_by_phase(chunks, phases_of(policy.spec.task)),
     }
     if policy.spec.task == "gate":
         critical = [c["nfe"] for c in chunks if c["phase"] in gate.CRITICAL]
