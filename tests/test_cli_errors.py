@@ -97,6 +97,8 @@ def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     _one_line_error(capsys, train_main([*collect, "--fault-rate", "1.5"]), "--fault-rate", "[0, 1]", "1.5")
     _one_line_error(capsys, train_main([*collect, "--turn-fault-rate", "-0.1"]), "--turn-fault-rate", "-0.1")
     _one_line_error(capsys, train_main([*collect, "--action-noise", "-1"]), "--action-noise", ">= 0")
+    _one_line_error(capsys, train_main([*collect, "--style", "teleop"]), "--style", "teleop")
+    _one_line_error(capsys, train_main([*collect[:2], "gate", *collect[3:], "--style", "human"]), "--style human", "gate")
     assert not (tmp_path / "d.hdf5").exists()
     _one_line_error(
         capsys, train_main(["bc", "--task", "lift", "--dataset", str(missing), "--out", str(tmp_path / "b")]), "dataset", "does not exist"

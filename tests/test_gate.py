@@ -49,7 +49,7 @@ def test_the_demonstrations_succeed_take_both_gates_and_disagree_only_at_the_dec
     gates: Counter = Counter()
     failed = []
     for seed in range(60):
-        ep, ok, _ = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
+        ep, ok, _, _ = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
         if not ok:  # the executed noise can push the mass into a gate's edge (about 5% of episodes)
             failed.append(seed)
             continue

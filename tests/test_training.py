@@ -33,7 +33,7 @@ def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     env = TaskEnv("lift")
     episodes = []
     for seed in range(3):
-        ep, ok, _ = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
+        ep, ok, _, _ = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01), post_success_steps=5)
         assert ok
         episodes.append(ep)
     path = tmp_path_factory.mktemp("data") / "lift.hdf5"
@@ -45,7 +45,7 @@ def lift_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_expert_succeeds_on_a_seeded_episode(task: str) -> None:
     env = make_env(task)
-    ep, ok, _ = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
+    ep, ok, _, _ = rollout_expert(env, seed=3, config=ExpertConfig(), post_success_steps=0)
     assert ok, f"{task} expert failed on seed 3"
     assert ep.flat_obs(TASKS[task].obs_keys).shape == (len(ep), TASKS[task].obs_dim)
     assert ep.actions.shape == (len(ep), TASKS[task].action_dim)
@@ -59,7 +59,7 @@ def test_square_expert_recovers_from_an_executed_fault() -> None:
     the nut is gone, picks it up again and still inserts it. The recorded labels are its clean
     commands: the gripper is never recorded as opening while the nut is held in the lift."""
     env = TaskEnv("square")
-    ep, ok, recoveries = rollout_expert(
+    ep, ok, recoveries, _ = rollout_expert(
         env, seed=5000, config=ExpertConfig(action_noise=0.1, jitter=0.01, fault_rate=1.0), post_success_steps=0
     )
     env.close()
@@ -76,7 +76,7 @@ def test_square_expert_turns_back_from_a_wrong_way_turn() -> None:
     from d3p_training.experts import _yaw_of
 
     env = TaskEnv("square")
-    ep, ok, recoveries = rollout_expert(env, seed=5001, config=ExpertConfig(turn_fault_rate=1.0), post_success_steps=0)
+    ep, ok, recoveries, _ = rollout_expert(env, seed=5001, config=ExpertConfig(turn_fault_rate=1.0), post_success_steps=0)
     env.close()
     assert ok and "wrist turned toward the other grasp" in recoveries, recoveries
     quat = ep.obs["robot0_eef_quat"]  # (x, y, z, w)

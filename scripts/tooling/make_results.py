@@ -706,6 +706,50 @@ def _gate_section() -> list[str]:
     return out + [""]
 
 
+HUMAN_BESIDE = {"lift": "lift", "can": "can", "square": "square-t"}  # the scripted frontier each human one is shown beside
+
+
+def _human_section() -> list[str]:
+    """The BC fixed-K frontier on human-style demonstrations beside the scripted one, per task."""
+    tasks = [t for t in TASKS if _load(ROOT / "results" / "bc" / f"{t}-human" / "summary.json")]
+    if not tasks:
+        return []
+    out = ["## Human-style demonstrations: the fixed-step frontier", ""]
+    out += [
+        "`collect --style human`: each episode draws a strategy the observation does not reveal (Lift: which pair of faces to "
+        "grasp across; Can: a carrying arc toward the robot or upward; Square: which of the two grasps pi apart, where both fit, "
+        "and which square orientation on the peg), a speed, pauses at phase changes and a late gripper close. BC with the "
+        "recipe of the task's scripted base; 100 episodes per K on seeds 100000–100099, the same seeds in both columns.",
+        "",
+    ]
+    for t in tasks:
+        human = _load(ROOT / "results" / "bc" / f"{t}-human" / "summary.json") or {}
+        scripted = _load(ROOT / "results" / "bc" / HUMAN_BESIDE[t] / "summary.json") or {"samplers": {}}
+        col = _load(ROOT / "results" / "collect" / f"{t}-human.json")
+        out += [f"### {t}", ""]
+        if col:
+            drew = ", ".join(f"{k} {v}" for k, v in col.get("strategies_in_demos", {}).items())
+            out += [
+                f"Demonstrations: {col['demos']} kept of {col['attempts']} ({col['expert_success_rate']:.0%} expert success with noise), "
+                f"mean length {col['mean_length']:.0f} steps, {_fmt_min(col['wall_time_s'])}; strategies in the kept demos: {drew}. "
+                f"Command: `{col.get('command', '')}`.",
+                "",
+            ]
+        out += [
+            f"| K | scripted (`{scripted.get('checkpoint', '—')}`) | return | human (`{human['checkpoint']}`) | return |",
+            "|---|---|---|---|---|",
+        ]
+        for k in (10, 5, 4, 3, 2, 1):
+            a, b = scripted["samplers"].get(f"fixed:{k}"), human["samplers"].get(f"fixed:{k}")
+
+            def cell(r: dict | None) -> str:
+                return "— | —" if r is None else f"{r['successes']}/{r['episodes']} ({r['success_rate']:.0%}) | {r['return_mean']:.1f}"
+
+            out.append(f"| {k} | {cell(a)} | {cell(b)} |")
+        out += ["", f"Command: `{human.get('command', '')}`", ""]
+    return out
+
+
 GATE_CURVES = [
     "gate-d3p-s0", "gate-d3p-s1", "gate-d3p-held-s0", "gate-d3p-held-s1", "gate-d3p-held-lr0-s0", "gate-d3p-joint-s0", "gate-d3p-joint-s1"
 ]  # fmt: skip
@@ -833,6 +877,7 @@ def main() -> None:
         ]
         out += [f"![{t}](../results/bc/{t}/plot.png)", ""]
 
+    out += _human_section()
     out += _protocol_section()
     out += _rl_section()
     out += _criticality_section()

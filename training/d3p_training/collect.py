@@ -33,9 +33,12 @@ def _init_worker(task: str) -> None:
     _ENV = make_env(task)
 
 
-def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int) -> tuple[Episode, bool, list[str]]:
+def rollout_expert(
+    env: TaskEnv, seed: int, config: ExpertConfig, post_success_steps: int
+) -> tuple[Episode, bool, list[str], dict[str, str]]:
     """One expert episode from the initial state of ``seed``. Stops ``post_success_steps`` after the
-    first success, or at the horizon. Returns (episode, succeeded, what the expert started again)."""
+    first success, or at the horizon. Returns (episode, succeeded, what the expert started again,
+    the strategies it drew)."""
     env.reset(seed=seed)
     expert = make_expert(env.spec.name, config, seed=seed)
     expert.reset(env)
@@ -65,10 +68,10 @@ def rollout_expert(env: TaskEnv, seed: int, config: ExpertConfig, post_success_s
         states=np.stack(states),
         seed=seed,
     )
-    return ep, first_success is not None, list(expert.recoveries)
+    return ep, first_success is not None, list(expert.recoveries), dict(expert.strategy)
 
 
-def _work(args: tuple[int, ExpertConfig, int]) -> tuple[Episode, bool, list[str]]:
+def _work(args: tuple[int, ExpertConfig, int]) -> tuple[Episode, bool, list[str], dict[str, str]]:
     seed, config, post = args
     assert _ENV is not None
     return rollout_expert(_ENV, seed, config, post)
@@ -81,6 +84,7 @@ def collect(cfg: CollectConfig) -> dict:
     kept: list[Episode] = []
     tried = succeeded = 0
     recoveries: dict[str, int] = {}  # in the kept episodes
+    strategies: dict[str, int] = {}  # "name: choice" -> kept episodes that drew it
     expert = expert_settings(cfg)
     workers = max(1, min(cfg.workers, cfg.num_demos))
     max_tries = cfg.num_demos * 3
@@ -91,13 +95,15 @@ def collect(cfg: CollectConfig) -> dict:
             while len(kept) < cfg.num_demos and tried < max_tries:
                 batch = [(next_seed + i, expert, cfg.post_success_steps) for i in range(workers * 4)]
                 next_seed += len(batch)
-                for ep, ok, redone in pool.map(_work, batch):
+                for ep, ok, redone, drew in pool.map(_work, batch):
                     tried += 1
                     succeeded += ok
                     if ok and len(kept) < cfg.num_demos:
                         kept.append(ep)
                         for why in redone:
                             recoveries[why] = recoveries.get(why, 0) + 1
+                        for name, choice in drew.items():
+                            strategies[f"{name}: {choice}"] = strategies.get(f"{name}: {choice}", 0) + 1
                         bar.update(1)
                 bar.set_postfix(success=f"{len(kept)}/{tried}")
     if len(kept) < cfg.num_demos:
@@ -115,6 +121,8 @@ def collect(cfg: CollectConfig) -> dict:
         "fault_rate": cfg.fault_rate,
         "grasp_yaw": cfg.grasp_yaw,
         "turn_fault_rate": cfg.turn_fault_rate,
+        "style": cfg.style,
+        "strategies_in_demos": dict(sorted(strategies.items())),
         "recoveries_in_demos": recoveries,
         "mean_length": float(np.mean([len(e) for e in kept])),
         "wall_time_s": round(wall, 1),
@@ -130,12 +138,12 @@ def check_expert(cfg: CheckExpertConfig) -> dict:
     """Success rate of the scripted expert over exactly ``cfg.episodes`` seeded episodes."""
     start = time.time()
     ctx = mp.get_context("spawn")
-    config = ExpertConfig(action_noise=cfg.action_noise, jitter=cfg.jitter, grasp_yaw=cfg.grasp_yaw)
+    config = ExpertConfig(action_noise=cfg.action_noise, jitter=cfg.jitter, grasp_yaw=cfg.grasp_yaw, style=cfg.style)
     jobs = [(cfg.seed + i, config, 0) for i in range(cfg.episodes)]
     workers = max(1, min(cfg.workers, cfg.episodes))
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg.task,)) as pool:
         results = list(tqdm(pool.map(_work, jobs), total=cfg.episodes, desc=f"expert {cfg.task}", unit="ep"))
-    ok = [s for _, s, _ in results]
+    ok = [s for _, s, _, _ in results]
     failed = [cfg.seed + i for i, s in enumerate(ok) if not s]
     return {
         "task": cfg.task,
@@ -146,5 +154,16 @@ def check_expert(cfg: CheckExpertConfig) -> dict:
         "action_noise": cfg.action_noise,
         "jitter": cfg.jitter,
         "grasp_yaw": cfg.grasp_yaw,
+        "style": cfg.style,
+        "by_strategy": _by_strategy(results),
         "wall_time_s": round(time.time() - start, 1),
     }
+
+
+def _by_strategy(results: list[tuple[Episode, bool, list[str], dict[str, str]]]) -> dict[str, dict[str, float]]:
+    """Success rate and episode count of each drawn "name: choice" (empty for scripted experts)."""
+    out: dict[str, list[bool]] = {}
+    for _, ok, _, drew in results:
+        for name, choice in drew.items():
+            out.setdefault(f"{name}: {choice}", []).append(ok)
+    return {k: {"episodes": len(v), "success_rate": float(np.mean(v))} for k, v in sorted(out.items())}

@@ -18,6 +18,7 @@ import tyro
 from .rl.config import RLConfig
 
 GraspYaw = Literal["home", "current"]  # Square's two grasps (experts.ExpertConfig)
+DemoStyle = Literal["scripted", "human"]  # how the demonstrations are made (experts.ExpertConfig.style)
 # The command line that made a result, recorded in its provenance; not a flag.
 Command = Annotated[list[str], tyro.conf.Suppress]
 
@@ -31,6 +32,12 @@ def check_task(task: str) -> None:
 
     if task not in TASKS:
         raise ValueError(f"task {task!r} is not one of {', '.join(sorted(TASKS))}")
+
+
+def check_style(task: str, style: str) -> None:
+    """Refuse the human style where the expert has no human strategies (gate draws its gate already)."""
+    if style == "human" and task == "gate":
+        raise ValueError("--style human is for lift, can and square; gate's expert already draws its gate per episode")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,6 +62,10 @@ class CollectConfig:
     """share of episodes whose first wrist turn goes, executed only, toward the other grasp (Square only)"""
     grasp_yaw: GraspYaw = "home"
     """Square: of the two grasps, the one nearer the wrist's home yaw or its current yaw"""
+    style: DemoStyle = "scripted"
+    """"human": each episode draws a strategy the observation does not reveal (Lift: which faces to
+    grasp across, Can: one of two carrying arcs, Square: which of the two grasps and which peg
+    orientation) and teleoperation variety (speed, pauses, a delayed gripper close)"""
     seed: int = 0
     """seed of the first episode; episode i uses seed + i"""
     post_success_steps: int = 20
@@ -65,6 +76,7 @@ class CollectConfig:
         check_task(self.task)
         if self.num_demos < 1 or self.workers < 1 or self.post_success_steps < 0:
             raise ValueError("num_demos and workers must be >= 1 and post_success_steps >= 0")
+        check_style(self.task, self.style)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -83,6 +95,8 @@ class CheckExpertConfig:
     """waypoint jitter, in metres"""
     grasp_yaw: GraspYaw = "home"
     """Square: of the two grasps, the one nearer the wrist's home yaw or its current yaw"""
+    style: DemoStyle = "scripted"
+    """"scripted" or "human" (see collect --help)"""
     seed: int = 0
     """seed of the first episode"""
     out: Path | None = None
@@ -93,6 +107,7 @@ class CheckExpertConfig:
         check_task(self.task)
         if self.episodes < 1 or self.workers < 1:
             raise ValueError(f"episodes and workers must be >= 1, got {self.episodes} and {self.workers}")
+        check_style(self.task, self.style)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -249,6 +264,7 @@ class EvalConfig:
             self.samplers = ["fixed:10"]
         if self.episodes < 1 or self.workers < 1:
             raise ValueError(f"episodes and workers must be >= 1, got {self.episodes} and {self.workers}")
+        check_style(self.task, self.style)
 
     @property
     def results(self) -> Path:

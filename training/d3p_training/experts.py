@@ -14,6 +14,12 @@ turn of the wrist: it turns toward the other of the two grasps pi apart for a fe
 policy does near the nut yaws where the expert's choice between them jumps. The recorded labels
 stay the expert's clean commands, so the dataset shows the state after a fault and the way back,
 never the fault itself.
+
+``style="human"`` makes the data look like teleoperation rather than a script (see ``Human``): each
+episode draws a strategy the observation does not reveal and whose average fails (Lift: which pair
+of faces to grasp across; Can: one of two carrying routes; Square: which of the two grasps pi apart
+and which of the peg's square orientations), a speed, pauses at phase changes and a delay before
+the gripper closes. The labels record what the person did, pauses and delays included.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ import numpy as np
 
 from d3p_sim import TaskEnv
 
-from .configs import GraspYaw
+from .configs import DemoStyle, GraspYaw
 
 # Panda under OSC_POSE: an action of 1 asks for a 5 cm / 0.5 rad offset of the goal.
 _POS_GAIN = 12.0  # action per metre of position error
@@ -66,6 +72,17 @@ def _yaw_of(mat: np.ndarray) -> float:
 
 
 GRASP_YAW_CHOICES: tuple[str, ...] = typing.get_args(GraspYaw)
+STYLES: tuple[str, ...] = typing.get_args(DemoStyle)
+
+
+@dataclass(frozen=True)
+class Human:
+    """The teleoperation variety of ``style="human"``, drawn once per episode."""
+
+    speed: tuple[float, float] = (0.5, 1.0)  # scale of the translation speed limit
+    pause_rate: float = 0.3  # chance of a pause at each phase change
+    pause_steps: tuple[int, int] = (3, 12)  # its length, steps (inclusive)
+    close_delay: tuple[int, int] = (0, 8)  # steps the gripper stays open at the grasp pose (inclusive)
 
 
 @dataclass
@@ -80,6 +97,8 @@ class ExpertConfig:
     grasp_yaw: str = "home"
     # Square: share of episodes whose first wrist turn goes, in execution only, toward the other grasp.
     turn_fault_rate: float = 0.0
+    # "scripted": the expert as written; "human": per-episode strategies and teleoperation variety.
+    style: str = "scripted"
 
     def __post_init__(self) -> None:
         for name in ("action_noise", "jitter"):
@@ -90,12 +109,15 @@ class ExpertConfig:
                 raise ValueError(f"ExpertConfig.{name} must be in [0, 1], got {getattr(self, name)}")
         if self.grasp_yaw not in GRASP_YAW_CHOICES:
             raise ValueError(f"ExpertConfig.grasp_yaw must be one of {', '.join(GRASP_YAW_CHOICES)}, got {self.grasp_yaw!r}")
+        if self.style not in STYLES:
+            raise ValueError(f"ExpertConfig.style must be one of {', '.join(STYLES)}, got {self.style!r}")
 
 
 class Expert:
     """Base class: a waypoint follower with a phase machine implemented by subclasses."""
 
     phases: tuple[str, ...] = ()
+    human = Human()
 
     def __init__(self, config: ExpertConfig | None = None, rng: np.random.Generator | None = None):
         self.config = config or ExpertConfig()
@@ -104,6 +126,31 @@ class Expert:
         self.fault_steps = 0  # while > 0, the executed gripper command is "open" (see SquareExpert)
         self.executed: np.ndarray | None = None  # set by command(): execute this instead of the label
         self.recoveries: list[str] = []  # what the expert started again, in order
+        self.strategy: dict[str, str] = {}  # the per-episode choices of style "human", by name
+        self.speed_scale = 1.0
+        self.close_delay = 0
+        self.pause_left = 0
+        self._grip = _OPEN  # the last gripper command, held through a pause
+
+    @property
+    def is_human(self) -> bool:
+        return self.config.style == "human"
+
+    def begin_episode(self) -> None:
+        """Draws the teleoperation variety of style "human" (none otherwise, so scripted datasets
+        keep their random streams). Subclasses call it first in ``reset`` and then draw their
+        strategies."""
+        self.phase, self.strategy, self.pause_left, self._grip = "", {}, 0, _OPEN
+        self.speed_scale, self.close_delay = 1.0, 0
+        if self.is_human:
+            self.speed_scale = float(self.rng.uniform(*self.human.speed))
+            self.close_delay = int(self.rng.integers(*self.human.close_delay, endpoint=True))
+
+    def choose(self, name: str, options: tuple[str, ...]) -> str:
+        """One of ``options`` at random (style "human"), or the first; recorded in ``strategy``."""
+        pick = options[int(self.rng.integers(len(options)))] if self.is_human else options[0]
+        self.strategy[name] = pick
+        return pick
 
     # --- to implement -----------------------------------------------------------------------------
     def reset(self, env: TaskEnv) -> None:
@@ -116,7 +163,13 @@ class Expert:
     # --- shared -----------------------------------------------------------------------------------
     def act(self, env: TaskEnv) -> tuple[np.ndarray, np.ndarray]:
         """Returns (clean action to record, noisy action to execute)."""
-        clean = self.command(env)
+        if self.pause_left > 0:  # a person resting on the controls: hold still, keep the grip
+            self.pause_left -= 1
+            clean = np.zeros(7)
+            clean[6] = self._grip
+        else:
+            clean = self.command(env)
+            self._grip = float(clean[6])
         noisy = (clean if self.executed is None else self.executed).copy()
         self.executed = None
         if self.config.action_noise > 0:
@@ -139,6 +192,7 @@ class Expert:
     def move(self, env: TaskEnv, target: np.ndarray, yaw: float, grip: float, speed: float = 1.0) -> np.ndarray:
         """Action toward a grip-site position and a downward gripper turned by ``yaw``."""
         pos, rot = self.eef(env)
+        speed *= self.speed_scale
         dpos = np.clip(_POS_GAIN * (target - pos), -speed, speed)
         drot = np.clip(_ROT_GAIN * _rotvec(_rot_z(yaw) @ _DOWN @ rot.T), -1.0, 1.0)
         return np.concatenate([dpos, drot, [grip]])
@@ -148,6 +202,8 @@ class Expert:
         return bool(np.linalg.norm(Expert.eef(env)[0] - target) < tol)
 
     def _advance(self, nxt: str) -> None:
+        if self.is_human and self.phase and self.rng.random() < self.human.pause_rate:
+            self.pause_left = int(self.rng.integers(*self.human.pause_steps, endpoint=True))
         self.phase = nxt
         self._phase_steps = 0
 
@@ -174,9 +230,10 @@ class Expert:
                 self._advance("grasp")
             return self.move(env, grasp, yaw, _OPEN, speed=descend_speed)
         if self.phase == "grasp":
-            if self._phase_steps > 10:
+            grip = _OPEN if self._phase_steps <= self.close_delay else _CLOSE  # a person may close late
+            if self._phase_steps > 10 + self.close_delay:
                 self._advance("lift")
-            return self.move(env, grasp, yaw, _CLOSE)
+            return self.move(env, grasp, yaw, grip)
         return None
 
 
@@ -187,19 +244,24 @@ def _nearest_grasp_yaw(object_yaw: float, symmetry: float, current: float = 0.0)
 
 
 class LiftExpert(Expert):
-    """Grasp the cube across two faces and lift it 15 cm."""
+    """Grasp the cube across two faces and lift it 15 cm. Of the two pairs of faces, the scripted
+    expert grasps across the one that needs the smaller wrist turn from home; a "human" one draws
+    the pair per episode (the other is a quarter turn further; between them the fingers would
+    meet the cube's edges)."""
 
     phases = ("approach", "descend", "grasp", "lift")
 
     def reset(self, env: TaskEnv) -> None:
+        self.begin_episode()
         self._advance("approach")
         self.offset = self._jitter() * np.array([1.0, 1.0, 0.3])
         self.lift_height = 0.15 + abs(self._jitter(1)[0])
+        self.face_turn = math.pi / 2 if self.choose("faces", ("nearer", "quarter turn")) == "quarter turn" else 0.0
 
     def command(self, env: TaskEnv) -> np.ndarray:
         sim = env.raw.sim
         cube = np.array(sim.data.body_xpos[env.raw.cube_body_id])
-        yaw = _nearest_grasp_yaw(_yaw_of(sim.data.body_xmat[env.raw.cube_body_id].reshape(3, 3)), math.pi / 2)
+        yaw = _nearest_grasp_yaw(_yaw_of(sim.data.body_xmat[env.raw.cube_body_id].reshape(3, 3)), math.pi / 2) + self.face_turn
         self._phase_steps += 1
         grasp = cube + self.offset + np.array([0.0, 0.0, -0.005])
         picking = self._pick(env, grasp, yaw, hover=0.08, approach_tol=0.012, descend_tol=0.008)
@@ -211,12 +273,20 @@ class LiftExpert(Expert):
 
 
 class CanExpert(Expert):
-    """Pick the can from the left bin and drop it in its quadrant of the right bin."""
+    """Pick the can from the left bin and drop it in its quadrant of the right bin. The scripted
+    expert carries it straight across; a "human" one draws per episode whether to carry it along
+    an arc bowed toward the robot or one bowed upward (``arc`` metres at the middle of the way; the
+    place lies at the edge of the arm's reach, so an arc away from the robot would not fit)."""
 
     phases = ("approach", "descend", "grasp", "lift", "carry", "lower", "release", "retreat")
+    arc = 0.12
+    _ROUTES = {"straight": np.zeros(3), "near arc": np.array([-1.0, 0.0, 0.0]), "high arc": np.array([0.0, 0.0, 1.0])}
 
     def reset(self, env: TaskEnv) -> None:
+        self.begin_episode()
         self._advance("approach")
+        self.route = self.arc * self._ROUTES[self.choose("route", ("near arc", "high arc") if self.is_human else ("straight",))]
+        self.carry_start: np.ndarray | None = None
         raw = env.raw
         self.offset = self._jitter() * np.array([0.5, 0.5, 0.3])
         place = np.array(raw.target_bin_placements[raw.object_to_id["can"]], dtype=float)
@@ -244,8 +314,10 @@ class CanExpert(Expert):
             return self.move(env, target, yaw, _CLOSE)
         if self.phase == "carry":
             target = np.array([self.place[0], self.place[1], self.carry_height])
-            if np.linalg.norm(pos[:2] - target[:2]) < 0.02 or self._phase_steps > 80:
+            if np.linalg.norm(pos[:2] - target[:2]) < 0.02 or self._phase_steps > (80 + 40 * self.route.any()) / self.speed_scale:
                 self._advance("lower")
+            if self.route.any():
+                target = self._along_arc(pos, target)
             return self.move(env, target, yaw, _CLOSE)
         if self.phase == "lower":
             target = np.array([self.place[0], self.place[1], self.place[2] + 0.14])
@@ -259,6 +331,19 @@ class CanExpert(Expert):
             return self.move(env, target, yaw, _OPEN)
         target = np.array([self.place[0], self.place[1], self.carry_height])
         return self.move(env, target, yaw, _OPEN, speed=0.5)
+
+    def _along_arc(self, pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """A point 4 cm ahead on the arc from where the carry started to ``goal``, bowed by the
+        vector ``route`` at its middle (a half sine), for the gripper at ``pos``."""
+        if self.carry_start is None:
+            self.carry_start = np.array([pos[0], pos[1], goal[2]])
+        start = self.carry_start
+        span = goal[1] - start[1]
+        if abs(span) < 1e-6:
+            return goal
+        s = float(np.clip((pos[1] - start[1]) / span, 0.0, 1.0))
+        s = min(1.0, s + 0.04 / abs(span))
+        return start + s * (goal - start) + self.route * math.sin(math.pi * s)
 
 
 class SquareExpert(Expert):
@@ -276,8 +361,24 @@ class SquareExpert(Expert):
     held_gap = 0.03  # the grip site this far (m) above the nut means the nut is not in the fingers
     fault_length = 8  # executed steps of an open gripper in a fault
     turn_fault_steps = (6, 20)  # executed steps of a wrist turn toward the other grasp (drawn per episode)
+    # Style "human": the wrist may turn past pi (joint 7 reaches about 2.33 - 4.5 = -2.2 rad there),
+    # so both grasps pi apart fit for about half of the nut yaws; yaws are then tracked unwrapped.
+    human_yaw_top = 4.5
+    human_max_turn = 2.6  # the most one command turns toward its target, so OSC never goes the long way
 
     def reset(self, env: TaskEnv) -> None:
+        self.begin_episode()
+        self.yaw = _yaw_of(self.eef(env)[1])  # the wrist's yaw, unwrapped from here on (style "human")
+        self.start_yaw = self.yaw
+        # Which of the two grasps pi apart (where both fit) and which square orientation on the peg.
+        self.far_grasp = self.choose("grasp", ("rule", "other")) == "other"
+        self.next_place = self.choose("place", ("nearest", "next")) == "next"
+        if self.far_grasp:
+            self.far_grasp = False
+            rule = self._grasp_yaw(self._nut(env)[1], self.yaw)
+            self.far_grasp = True
+            if self._grasp_yaw(self._nut(env)[1], self.yaw) == rule:
+                self.strategy["grasp"] = "other (does not fit: rule)"
         self._advance("orient")
         self.offset = self._jitter() * np.array([0.3, 0.3, 0.0])
         self.carry_height = 1.02 + abs(self._jitter(1)[0])
@@ -307,11 +408,39 @@ class SquareExpert(Expert):
         one inside ``yaw_range`` nearer the wrist's yaw now. Near the nut yaws where the two are
         equally far from home, "home" flips between them from one episode to the next; "current"
         keeps the one the wrist has started to turn to, a choice the state itself shows."""
+        far = self.is_human and self.far_grasp
+        if far:
+            # The other grasp is the other one of the rule's choice *from the episode's start*: taken
+            # from the wrist's yaw now, a "current" rule would flip halfway through the turn.
+            gripper_yaw = self.start_yaw
         if self.config.grasp_yaw == "home":
-            return _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
-        first = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.yaw_range[0])
-        inside = [g for g in (first - math.pi, first, first + math.pi, first + 2 * math.pi) if self.yaw_range[0] <= g <= self.yaw_range[1]]
-        return min(inside, key=lambda g: abs(g - gripper_yaw))
+            rule = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
+        else:
+            first = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.yaw_range[0])
+            inside = [
+                g for g in (first - math.pi, first, first + math.pi, first + 2 * math.pi) if self.yaw_range[0] <= g <= self.yaw_range[1]
+            ]
+            rule = min(inside, key=lambda g: abs(g - gripper_yaw))
+        if not far:
+            return rule
+        for other in (rule + math.pi, rule - math.pi):
+            if self.yaw_range[0] <= other <= self.human_yaw_top:
+                return other
+        return rule  # the other grasp does not fit this nut yaw
+
+    def _track_yaw(self, rot: np.ndarray) -> float:
+        """The wrist's yaw now: wrapped to (-pi, pi] for the scripted expert, unwrapped (continuous
+        since the reset) for style "human", whose wrist turns past pi."""
+        measured = _yaw_of(rot)
+        if not self.is_human:
+            return measured
+        self.yaw += _wrap(measured - self.yaw)
+        return self.yaw
+
+    def move(self, env: TaskEnv, target: np.ndarray, yaw: float, grip: float, speed: float = 1.0) -> np.ndarray:
+        if self.is_human:  # never ask OSC for a turn it would take the short way round, past a joint limit
+            yaw = self.yaw + float(np.clip(yaw - self.yaw, -self.human_max_turn, self.human_max_turn))
+        return super().move(env, target, yaw, grip, speed)
 
     def command(self, env: TaskEnv) -> np.ndarray:
         raw = env.raw
@@ -320,8 +449,9 @@ class SquareExpert(Expert):
         self._phase_steps += 1
         pos, rot = self.eef(env)
         handle_dir = np.array([math.cos(nut_yaw), math.sin(nut_yaw), 0.0])
+        wrist_yaw = self._track_yaw(rot)
         # Fingers close along the eef x axis: put the eef y axis along the handle.
-        grasp_yaw = self._grasp_yaw(nut_yaw, _yaw_of(rot))
+        grasp_yaw = self._grasp_yaw(nut_yaw, wrist_yaw)
         grasp = nut + self.handle_reach * handle_dir + self.offset
         grasp[2] = nut[2] + 0.004
         if self.phase == "orient":
@@ -337,7 +467,7 @@ class SquareExpert(Expert):
                 self.executed = self.move(env, self.hold, float(np.clip(other, *self.yaw_range)), _OPEN)
                 if self.turn_fault == 0:
                     self.recoveries.append("wrist turned toward the other grasp")
-            elif abs(_wrap(_yaw_of(rot) - grasp_yaw)) < 0.05 or self._phase_steps > self.orient_budget:
+            elif abs(_wrap(wrist_yaw - grasp_yaw)) < 0.05 or self._phase_steps > self.orient_budget:
                 self._advance("approach")
             return self.move(env, self.hold, grasp_yaw, _OPEN)
         picking = self._pick(
@@ -345,7 +475,7 @@ class SquareExpert(Expert):
         )
         if picking is not None:
             return picking
-        gripper_yaw = _yaw_of(rot)
+        gripper_yaw = wrist_yaw
         # The nut should now move with the fingers; if the grip site rose away from it, the grasp
         # missed or the nut slipped out: pick it up again.
         if self.phase in ("lift", "carry", "insert") and self._phase_steps > 4 and pos[2] - nut[2] > self.held_gap:
@@ -358,13 +488,17 @@ class SquareExpert(Expert):
             # over the square peg; never let the handle point away from the robot (+x, beyond reach),
             # and keep the wrist within about +-90 degrees of its home yaw (joint 7 limit).
             rel = _wrap(nut_yaw - gripper_yaw)
+            top = self.human_yaw_top if self.is_human else self.yaw_range[1]
             options = []
             for nut_target in (math.pi / 2, math.pi, -math.pi / 2):
                 g = _wrap(nut_target - rel)
                 for cand in (g, g + 2 * math.pi, g - 2 * math.pi):
-                    if self.yaw_range[0] <= cand <= self.yaw_range[1]:
+                    if self.yaw_range[0] <= cand <= top:
                         options.append((abs(cand - gripper_yaw), cand))
-            self.place_yaw = min(options)[1] if options else gripper_yaw
+            options.sort()
+            # Style "human" may take the next orientation (a quarter turn more), if it is within reach.
+            pick = 1 if self.is_human and self.next_place and len(options) > 1 and options[1][0] < 2.0 else 0
+            self.place_yaw = options[pick][1] if options else gripper_yaw
         if self.phase == "lift":
             target = np.array([pos[0], pos[1], self.carry_height])
             if abs(pos[2] - self.carry_height) < 0.02:
@@ -448,4 +582,6 @@ def make_expert(task: str, config: ExpertConfig | None = None, seed: int | None 
     """The scripted expert for a task."""
     if task not in EXPERTS:
         raise ValueError(f"no scripted expert for task {task!r}; known: {', '.join(EXPERTS)}")
+    if config is not None and config.style == "human" and task == "gate":
+        raise ValueError("style 'human' is for the robosuite tasks; gate's expert already draws its gate per episode")
     return EXPERTS[task](config, np.random.default_rng(seed))
