@@ -79,6 +79,18 @@ def self_signed_cert(directory: Path) -> tuple[Path, Path]:
     return key, cert
 
 
+def quat_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a robosuite quaternion observation (x, y, z, w)."""
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def random_obs(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {k: rng.uniform(-1, 1, size=SHAPES[k]).astype(np.float32) for k in KEYS}
 

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import quat_matrix
 
 from d3p_sim import TaskEnv
 from d3p_training.collect import rollout_expert
@@ -67,8 +68,8 @@ def test_lift_quarter_turn_grasps_across_the_other_faces() -> None:
         ep, ok, _, drew = rollout_expert(env, seed, HUMAN, post_success_steps=0)
         assert ok and drew == probe.strategy, (seed, drew)
         closing = int(np.flatnonzero(ep.actions[:, 6] > 0)[0])  # the first closing label
-        wrist = _yaw_of(_quat_matrix(ep.obs["robot0_eef_quat"][closing]))
-        cube = _yaw_of(_quat_matrix(ep.obs["object"][closing, 3:7]))
+        wrist = _yaw_of(quat_matrix(ep.obs["robot0_eef_quat"][closing]))
+        cube = _yaw_of(quat_matrix(ep.obs["object"][closing, 3:7]))
         seen[drew["faces"]] = _wrap(wrist - cube)
         if len(seen) == 2:
             break
@@ -133,17 +134,6 @@ def test_human_style_is_refused_where_it_means_nothing() -> None:
         make_expert("gate", ExpertConfig(style="human"))
 
 
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def test_square_other_grasp_is_fixed_for_the_episode() -> None:
     """The other grasp grips the handle, fits the human wrist range, and does not depend on where the
     wrist has turned to (taken from the wrist's yaw now, the "current" rule's choice would flip
@@ -157,3 +147,28 @@ def test_square_other_grasp_is_fixed_for_the_episode() -> None:
             assert len(grasps) == 1, (rule, nut_yaw, grasps)
             g = grasps.pop()
             assert lo <= g <= top and abs(math.remainder(g - nut_yaw - math.pi / 2, math.pi)) < 1e-6, (rule, nut_yaw, g)
+
+
+def test_idle_executed_keeps_pauses_and_late_closes_out_of_the_labels() -> None:
+    """``idle="executed"`` runs the very same episode as "recorded" (the executed actions, hence the
+    observations, are identical), but where "recorded" labels a pause (no motion) or a late close
+    (gripper open at the grasp), its labels keep the expert's command."""
+    env = TaskEnv("lift")
+    differing = 0
+    for seed in range(4):
+        rec = rollout_expert(env, seed, HUMAN, post_success_steps=0)[0]
+        exe = rollout_expert(env, seed, ExpertConfig(action_noise=0.1, jitter=0.01, style="human", idle="executed"), post_success_steps=0)[
+            0
+        ]
+        for k in rec.obs:
+            np.testing.assert_array_equal(rec.obs[k], exe.obs[k])
+        paused = np.all(rec.actions[:, :6] == 0.0, axis=1)
+        assert not np.any(np.all(exe.actions[:, :6] == 0.0, axis=1)), seed
+        changed = np.any(rec.actions != exe.actions, axis=1)
+        late = (rec.actions[:, 6] < 0) & (exe.actions[:, 6] > 0)
+        assert np.array_equal(changed, paused | late), seed  # only there
+        differing += int(changed.sum())
+    env.close()
+    assert differing > 10, differing
+    with pytest.raises(ValueError, match="idle"):
+        ExpertConfig(idle="sometimes")

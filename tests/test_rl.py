@@ -491,6 +491,31 @@ def test_a_held_base_stays_as_loaded_while_its_critic_and_the_adaptor_learn(tmp_
     assert _moved(critic, tr.critic) and _moved(adaptor, tr.policy.adaptor) and np.isfinite(stats["adaptor_pg_loss"])
 
 
+def test_hold_base_in_stage2_trains_the_base_in_stage1_only(tmp_path: Path) -> None:
+    """``hold_base_in_stage2=True``: a stage-1 update moves the base; a stage-2 update leaves it bit for
+    bit as it was and trains the adaptor."""
+    from d3p_training.rl.rollout import collect
+    from d3p_training.rl.trainer import StageState, Trainer
+
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    cfg = preset("lift", n_envs=2, env_workers=1, episodes_per_iteration=1, horizon=16, update_epochs=2, critic_warmup_iterations=0,
+                 adaptor_critic_warmup_iterations=0, batch_size=32, adaptor_batch_size=32, batch_reference_chunk_steps=None,
+                 threads=1, hold_base_in_stage2=True)  # fmt: skip
+    tr = Trainer(cfg, base, tmp_path / "out")
+    envs = _FakeEnvs(cfg.n_envs, tr.policy.spec.obs_dim)
+    gen = torch.Generator().manual_seed(0)
+    ro = collect(envs, tr.policy, cfg, 0, False, tr.adaptor_critic, gen)  # type: ignore[arg-type]
+    model = _params(tr.policy.model)
+    tr.update(ro, stage=1, epochs=2, rng=np.random.default_rng(0))
+    assert _moved(model, tr.policy.model)
+    tr.stage = StageState(stage=2, stage2_iteration=0)
+    ro = collect(envs, tr.policy, cfg, 0, True, tr.adaptor_critic, gen)  # type: ignore[arg-type]
+    model, adaptor = _params(tr.policy.model), _params(tr.policy.adaptor)
+    stats = tr.update(ro, stage=2, epochs=2, rng=np.random.default_rng(0))
+    assert not _moved(model, tr.policy.model) and "pg_loss" not in stats
+    assert _moved(adaptor, tr.policy.adaptor)
+
+
 @pytest.mark.parametrize("credit", ["episode", "chain"])
 def test_adaptor_credit_stops_at_the_chain_or_at_the_episode(tmp_path: Path, credit: str) -> None:
     """With ``adaptor_credit="chain"`` a stride's advantage is independent of the rewards of the

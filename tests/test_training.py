@@ -14,7 +14,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import log_column, wait_for
+from conftest import log_column, quat_matrix, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_sim import OBS_KEYS, TASKS, TaskEnv, make_env
@@ -80,23 +80,12 @@ def test_square_expert_turns_back_from_a_wrong_way_turn() -> None:
     env.close()
     assert ok and "wrist turned toward the other grasp" in recoveries, recoveries
     quat = ep.obs["robot0_eef_quat"]  # (x, y, z, w)
-    yaw = np.unwrap([_yaw_of(_quat_matrix(q)) for q in quat[:80]])
+    yaw = np.unwrap([_yaw_of(quat_matrix(q)) for q in quat[:80]])
     turned_to = yaw[60] - yaw[0]  # where the wrist ended up turning, by the end of the orientation
     wrong = np.sign(yaw[1:15] - yaw[0]) == -np.sign(turned_to)
     assert abs(turned_to) > 0.3 and wrong.sum() >= 5, (yaw[:20], turned_to)
     # The recorded rotation commands (about z) point the right way from the first step on.
     assert np.all(np.sign(ep.actions[:10, 5]) == np.sign(turned_to)), ep.actions[:10, 5]
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def test_square_grasp_yaw_choices() -> None:

@@ -12,6 +12,7 @@ import pytest
 from d3p_sim import TASKS, TaskEnv, gate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the probes are scripts, not a package
+import episode_anatomy  # noqa: E402
 import gate_oracle  # noqa: E402
 import gate_signal  # noqa: E402
 import hold_probe  # noqa: E402
@@ -106,3 +107,23 @@ def test_gate_signal_allocates_steps_by_phase() -> None:
     assert a.shape == (2, 4, 2) and np.all(np.abs(a) <= 1.0)
     r = gate_signal.episodes(policy, gate_signal.allocation({}), 4, 100_000, "inference")
     assert r["ks"].shape == (20, 4) and np.all(r["ks"] == 1) and r["phases"][0].tolist() == ["start"] * 4
+
+
+def test_episode_anatomy_replays_the_evaluated_episode() -> None:
+    """An episode replayed by the probe is the one ``evaluate`` runs for that seed and sampler, and
+    its phase steps cover the whole horizon."""
+    import torch
+
+    from d3p_policy import load_checkpoint
+    from d3p_sim import make_env
+    from d3p_training.evaluate import episode_record
+
+    torch.set_num_threads(1)
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "lift-bc"
+    env = make_env("lift")
+    row = episode_record(load_checkpoint(ckpt), env, "fixed:2", 100_003)
+    env.close()
+    a = episode_anatomy.anatomy(str(ckpt), "fixed:2", 100_003)
+    assert (a["success"], a["return"]) == (row["success"], row["return"])
+    assert sum(a["steps_by_phase"].values()) == TASKS["lift"].horizon
+    assert 0.0 <= a["still_share"] <= 1.0 and a["last_phase"] in a["steps_by_phase"]

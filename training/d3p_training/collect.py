@@ -122,6 +122,7 @@ def collect(cfg: CollectConfig) -> dict:
         "grasp_yaw": cfg.grasp_yaw,
         "turn_fault_rate": cfg.turn_fault_rate,
         "style": cfg.style,
+        "idle": cfg.idle,
         "strategies_in_demos": dict(sorted(strategies.items())),
         "recoveries_in_demos": recoveries,
         "mean_length": float(np.mean([len(e) for e in kept])),

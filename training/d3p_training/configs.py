@@ -19,6 +19,7 @@ from .rl.config import RLConfig
 
 GraspYaw = Literal["home", "current"]  # Square's two grasps (experts.ExpertConfig)
 DemoStyle = Literal["scripted", "human"]  # how the demonstrations are made (experts.ExpertConfig.style)
+HumanIdle = Literal["recorded", "executed"]  # where style "human" puts its pauses (experts.ExpertConfig.idle)
 # The command line that made a result, recorded in its provenance; not a flag.
 Command = Annotated[list[str], tyro.conf.Suppress]
 
@@ -66,6 +67,8 @@ class CollectConfig:
     """"human": each episode draws a strategy the observation does not reveal (Lift: which faces to
     grasp across, Can: one of two carrying arcs, Square: which of the two grasps and which peg
     orientation) and teleoperation variety (speed, pauses, a delayed gripper close)"""
+    idle: HumanIdle = "recorded"
+    """style human: its pauses and late closes in the labels ("recorded") or in execution only ("executed")"""
     seed: int = 0
     """seed of the first episode; episode i uses seed + i"""
     post_success_steps: int = 20
@@ -264,7 +267,6 @@ class EvalConfig:
             self.samplers = ["fixed:10"]
         if self.episodes < 1 or self.workers < 1:
             raise ValueError(f"episodes and workers must be >= 1, got {self.episodes} and {self.workers}")
-        check_style(self.task, self.style)
 
     @property
     def results(self) -> Path:

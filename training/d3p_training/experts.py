@@ -32,7 +32,7 @@ import numpy as np
 
 from d3p_sim import TaskEnv
 
-from .configs import DemoStyle, GraspYaw
+from .configs import DemoStyle, GraspYaw, HumanIdle
 
 # Panda under OSC_POSE: an action of 1 asks for a 5 cm / 0.5 rad offset of the goal.
 _POS_GAIN = 12.0  # action per metre of position error
@@ -73,6 +73,7 @@ def _yaw_of(mat: np.ndarray) -> float:
 
 GRASP_YAW_CHOICES: tuple[str, ...] = typing.get_args(GraspYaw)
 STYLES: tuple[str, ...] = typing.get_args(DemoStyle)
+IDLE_CHOICES: tuple[str, ...] = typing.get_args(HumanIdle)
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,10 @@ class ExpertConfig:
     turn_fault_rate: float = 0.0
     # "scripted": the expert as written; "human": per-episode strategies and teleoperation variety.
     style: str = "scripted"
+    # Style "human": whether its pauses and late closes are in the labels ("recorded", as a
+    # teleoperation log has them) or in execution only ("executed": the labels keep commanding what
+    # the expert would, as for the noise, so no label says "wait").
+    idle: str = "recorded"
 
     def __post_init__(self) -> None:
         for name in ("action_noise", "jitter"):
@@ -111,6 +116,8 @@ class ExpertConfig:
             raise ValueError(f"ExpertConfig.grasp_yaw must be one of {', '.join(GRASP_YAW_CHOICES)}, got {self.grasp_yaw!r}")
         if self.style not in STYLES:
             raise ValueError(f"ExpertConfig.style must be one of {', '.join(STYLES)}, got {self.style!r}")
+        if self.idle not in IDLE_CHOICES:
+            raise ValueError(f"ExpertConfig.idle must be one of {', '.join(IDLE_CHOICES)}, got {self.idle!r}")
 
 
 class Expert:
@@ -131,6 +138,7 @@ class Expert:
         self.close_delay = 0
         self.pause_left = 0
         self._grip = _OPEN  # the last gripper command, held through a pause
+        self._last_clean = np.zeros(7)  # the last command, the label of an executed-only pause
 
     @property
     def is_human(self) -> bool:
@@ -165,11 +173,18 @@ class Expert:
         """Returns (clean action to record, noisy action to execute)."""
         if self.pause_left > 0:  # a person resting on the controls: hold still, keep the grip
             self.pause_left -= 1
-            clean = np.zeros(7)
-            clean[6] = self._grip
+            still = np.zeros(7)
+            still[6] = self._grip
+            if self.config.idle == "recorded":
+                clean = still
+            else:  # executed only: the label stays the command from before the pause (the robot has
+                # not moved since, and the phase machine must not run on while it stands still)
+                clean = self._last_clean.copy()
+                self.executed = still
         else:
             clean = self.command(env)
             self._grip = float(clean[6])
+            self._last_clean = clean
         noisy = (clean if self.executed is None else self.executed).copy()
         self.executed = None
         if self.config.action_noise > 0:
@@ -230,10 +245,13 @@ class Expert:
                 self._advance("grasp")
             return self.move(env, grasp, yaw, _OPEN, speed=descend_speed)
         if self.phase == "grasp":
-            grip = _OPEN if self._phase_steps <= self.close_delay else _CLOSE  # a person may close late
+            late = self._phase_steps <= self.close_delay  # a person may close late
             if self._phase_steps > 10 + self.close_delay:
                 self._advance("lift")
-            return self.move(env, grasp, yaw, grip)
+            if late and self.config.idle == "executed":
+                self.executed = self.move(env, grasp, yaw, _OPEN)
+                return self.move(env, grasp, yaw, _CLOSE)
+            return self.move(env, grasp, yaw, _OPEN if late else _CLOSE)
         return None
 
 

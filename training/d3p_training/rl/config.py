@@ -39,6 +39,10 @@ class RLConfig:
     # False: the base policy stays as loaded and only the critics and the adaptor learn (not the
     # paper's: an adaptor fitted to a fixed base, which isolates what the adaptor learns).
     train_base: bool = True
+    # True: the base trains (DPPO) in stage 1 only and is held from stage 2 on, while the adaptor
+    # learns where its steps matter (ours: with the base trained jointly, DPPO makes few steps
+    # enough everywhere and leaves the adaptor nothing to allocate; docs/training.md).
+    hold_base_in_stage2: bool = False
     gamma_env: float = 0.999  # γ_ENV, per chunk step
     gae_lambda: float = 0.95  # GAE λ over chunk steps
     gamma_denoise: float = 0.99  # γ_DENOISE: a transition's advantage × γ^(steps left in its chain)

@@ -435,7 +435,7 @@ class Trainer:
         ret_t = torch.as_tensor(ret.reshape(-1), dtype=torch.float32)[flat]
         discount = denoise_discount(t.length, t.pos, cfg.gamma_denoise).float()
         clip = clip_coefficient(t.level_from.float(), self.policy.schedule.num_levels, cfg.clip_base, cfg.clip_coef, cfg.clip_rate)
-        train_actor = cfg.train_base and self.iteration >= cfg.critic_warmup_iterations
+        train_actor = cfg.train_base and self.iteration >= cfg.critic_warmup_iterations and not (cfg.hold_base_in_stage2 and stage >= 2)
         minibatch = cfg.minibatch_size(cfg.batch_size, s_len * n_env)
 
         adaptor = None
