@@ -392,10 +392,8 @@ class SquareExpert(Expert):
         self.far_grasp = self.choose("grasp", ("rule", "other")) == "other"
         self.next_place = self.choose("place", ("nearest", "next")) == "next"
         if self.far_grasp:
-            self.far_grasp = False
-            rule = self._grasp_yaw(self._nut(env)[1], self.yaw)
-            self.far_grasp = True
-            if self._grasp_yaw(self._nut(env)[1], self.yaw) == rule:
+            rule = self._rule_grasp(self._nut(env)[1], self.start_yaw)
+            if self._other_grasp(rule) == rule:
                 self.strategy["grasp"] = "other (does not fit: rule)"
         self._advance("orient")
         self.offset = self._jitter() * np.array([0.3, 0.3, 0.0])
@@ -422,29 +420,30 @@ class SquareExpert(Expert):
         return np.array(raw.sim.data.body_xpos[bid]), _yaw_of(raw.sim.data.body_xmat[bid].reshape(3, 3))
 
     def _grasp_yaw(self, nut_yaw: float, gripper_yaw: float) -> float:
+        """The grasp this episode takes: the rule's (``_rule_grasp``), or for style "human" with the
+        other grasp drawn, the one pi away from the rule's choice *at the episode's start* (taken
+        from the wrist's yaw now, a "current" rule would flip halfway through the turn)."""
+        if not (self.is_human and self.far_grasp):
+            return self._rule_grasp(nut_yaw, gripper_yaw)
+        return self._other_grasp(self._rule_grasp(nut_yaw, self.start_yaw))
+
+    def _rule_grasp(self, nut_yaw: float, gripper_yaw: float) -> float:
         """Of the two grasps pi apart, the one nearer the home yaw or (``grasp_yaw="current"``) the
         one inside ``yaw_range`` nearer the wrist's yaw now. Near the nut yaws where the two are
         equally far from home, "home" flips between them from one episode to the next; "current"
         keeps the one the wrist has started to turn to, a choice the state itself shows."""
-        far = self.is_human and self.far_grasp
-        if far:
-            # The other grasp is the other one of the rule's choice *from the episode's start*: taken
-            # from the wrist's yaw now, a "current" rule would flip halfway through the turn.
-            gripper_yaw = self.start_yaw
         if self.config.grasp_yaw == "home":
-            rule = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
-        else:
-            first = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.yaw_range[0])
-            inside = [
-                g for g in (first - math.pi, first, first + math.pi, first + 2 * math.pi) if self.yaw_range[0] <= g <= self.yaw_range[1]
-            ]
-            rule = min(inside, key=lambda g: abs(g - gripper_yaw))
-        if not far:
-            return rule
+            return _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.preferred_yaw)
+        first = _nearest_grasp_yaw(nut_yaw + math.pi / 2, math.pi, self.yaw_range[0])
+        inside = [g for g in (first - math.pi, first, first + math.pi, first + 2 * math.pi) if self.yaw_range[0] <= g <= self.yaw_range[1]]
+        return min(inside, key=lambda g: abs(g - gripper_yaw))
+
+    def _other_grasp(self, rule: float) -> float:
+        """The grasp pi away from ``rule`` within the human wrist range, or ``rule`` where it does not fit."""
         for other in (rule + math.pi, rule - math.pi):
             if self.yaw_range[0] <= other <= self.human_yaw_top:
                 return other
-        return rule  # the other grasp does not fit this nut yaw
+        return rule
 
     def _track_yaw(self, rot: np.ndarray) -> float:
         """The wrist's yaw now: wrapped to (-pi, pi] for the scripted expert, unwrapped (continuous
