@@ -640,6 +640,12 @@ GATE_RUNS = [  # (folder under results/rl/gate, what it is)
     ("d3p-joint-s1", "D3P, the allocation recipe with the base trained, 600 iterations"),
     ("dppo-k1-s0", "DPPO, 1 fixed step, 600 iterations"),
     ("dppo-k10-s0", "DPPO, 10 fixed steps, 150 iterations"),
+    ("d3p-held-const150-s0", "the allocation recipe stopped at 150 iterations"),
+    ("d3p-held-const150-s1", "the allocation recipe stopped at 150 iterations"),
+    ("d3p-held-warm150-s0", "the allocation recipe, adaptor warm-started from the action gap (ours), 150 iterations"),
+    ("d3p-held-warm150-s1", "the allocation recipe, adaptor warm-started from the action gap (ours), 150 iterations"),
+    ("d3p-held-warm600-s0", "the allocation recipe, adaptor warm-started from the action gap (ours), 600 iterations"),
+    ("d3p-held-warm600-s1", "the allocation recipe, adaptor warm-started from the action gap (ours), 600 iterations"),
 ]
 
 
@@ -681,6 +687,15 @@ def _gate_section() -> list[str]:
             + " | ".join(f"{by[p]:.2f}" if p in by else "—" for p in phases)
             + f" | {r.get('critical_over_rest', float('nan')):.2f} |"
         )
+    warm = _load(base / "probes" / "warm-start-only.json")
+    for w in warm["rows"] if warm else []:
+        a, by = w["allocation"], w["allocation"]["nfe_by_phase"]
+        table.append(
+            f"| warm start only | the action-gap warm start at budget {w['budget']}, no RL (`scripts/probes/warm_start_gate.py`) | "
+            f"{a['success_rate']:.0%} | {a['nfe_mean']:.2f} | "
+            + " | ".join(f"{by[p]:.2f}" if p in by else "—" for p in phases)
+            + f" | {a.get('critical_over_rest', float('nan')):.2f} |"
+        )
     if table:
         out += [
             "",
@@ -707,11 +722,16 @@ def _gate_section() -> list[str]:
 
 
 HUMAN_BESIDE = {"lift": "lift", "can": "can", "square": "square-t"}  # the scripted frontier each human one is shown beside
+HUMAN_TAGS = {  # demonstration versions under results/bc/<task>-<tag>, in the order they are shown
+    "human": "v1: pauses and the late close recorded in the labels",
+    "human-v2": "v2: pauses and the late close in execution only (`--idle executed`)",
+}
 
 
 def _human_section() -> list[str]:
     """The BC fixed-K frontier on human-style demonstrations beside the scripted one, per task."""
-    tasks = [t for t in TASKS if _load(ROOT / "results" / "bc" / f"{t}-human" / "summary.json")]
+    bc = ROOT / "results" / "bc"
+    tasks = [t for t in TASKS if any(_load(bc / f"{t}-{tag}" / "summary.json") for tag in HUMAN_TAGS)]
     if not tasks:
         return []
     out = ["## Human-style demonstrations: the fixed-step frontier", ""]
@@ -719,34 +739,35 @@ def _human_section() -> list[str]:
         "`collect --style human`: each episode draws a strategy the observation does not reveal (Lift: which pair of faces to "
         "grasp across; Can: a carrying arc toward the robot or upward; Square: which of the two grasps pi apart, where both fit, "
         "and which square orientation on the peg), a speed, pauses at phase changes and a late gripper close. BC with the "
-        "recipe of the task's scripted base; 100 episodes per K on seeds 100000–100099, the same seeds in both columns.",
+        "recipe of the task's scripted base; 100 episodes per K on seeds 100000–100099, the same seeds in every column. "
+        + " ".join(f"{tag} = {what}." for tag, what in HUMAN_TAGS.items()),
         "",
     ]
     for t in tasks:
-        human = _load(ROOT / "results" / "bc" / f"{t}-human" / "summary.json") or {}
-        scripted = _load(ROOT / "results" / "bc" / HUMAN_BESIDE[t] / "summary.json") or {"samplers": {}}
-        col = _load(ROOT / "results" / "collect" / f"{t}-human.json")
+        scripted = _load(bc / HUMAN_BESIDE[t] / "summary.json") or {"samplers": {}}
+        versions = [(tag, s) for tag in HUMAN_TAGS if (s := _load(bc / f"{t}-{tag}" / "summary.json"))]
         out += [f"### {t}", ""]
-        if col:
-            drew = ", ".join(f"{k} {v}" for k, v in col.get("strategies_in_demos", {}).items())
-            out += [
-                f"Demonstrations: {col['demos']} kept of {col['attempts']} ({col['expert_success_rate']:.0%} expert success with noise), "
-                f"mean length {col['mean_length']:.0f} steps, {_fmt_min(col['wall_time_s'])}; strategies in the kept demos: {drew}. "
-                f"Command: `{col.get('command', '')}`.",
-                "",
-            ]
-        out += [
-            f"| K | scripted (`{scripted.get('checkpoint', '—')}`) | return | human (`{human['checkpoint']}`) | return |",
-            "|---|---|---|---|---|",
-        ]
+        for tag, _ in versions:
+            col = _load(ROOT / "results" / "collect" / f"{t}-{tag}.json")
+            if col:
+                drew = ", ".join(f"{k} {v}" for k, v in col.get("strategies_in_demos", {}).items())
+                out += [
+                    f"Demonstrations ({tag}): {col['demos']} kept of {col['attempts']} ({col['expert_success_rate']:.0%} expert "
+                    f"success with noise), mean length {col['mean_length']:.0f} steps, {_fmt_min(col['wall_time_s'])}; strategies "
+                    f"in the kept demos: {drew}. Command: `{col.get('command', '')}`.",
+                    "",
+                ]
+        header = f"| K | scripted (`{scripted.get('checkpoint', '—')}`) | return |"
+        header += "".join(f" {tag} (`{s['checkpoint']}`) | return |" for tag, s in versions)
+        out += [header, "|---|" + "---|---|" * (1 + len(versions))]
+
+        def cell(r: dict | None) -> str:
+            return "— | —" if r is None else f"{r['successes']}/{r['episodes']} ({r['success_rate']:.0%}) | {r['return_mean']:.1f}"
+
         for k in (10, 5, 4, 3, 2, 1):
-            a, b = scripted["samplers"].get(f"fixed:{k}"), human["samplers"].get(f"fixed:{k}")
-
-            def cell(r: dict | None) -> str:
-                return "— | —" if r is None else f"{r['successes']}/{r['episodes']} ({r['success_rate']:.0%}) | {r['return_mean']:.1f}"
-
-            out.append(f"| {k} | {cell(a)} | {cell(b)} |")
-        out += ["", f"Command: `{human.get('command', '')}`", ""]
+            cells = [cell(scripted["samplers"].get(f"fixed:{k}"))] + [cell(s["samplers"].get(f"fixed:{k}")) for _, s in versions]
+            out.append(f"| {k} | " + " | ".join(cells) + " |")
+        out += [""] + [f"Command ({tag}): `{s.get('command', '')}`" for tag, s in versions] + [""]
     return out
 
 

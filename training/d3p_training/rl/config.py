@@ -92,6 +92,12 @@ class RLConfig:
     adaptor_init_log_std: float = -1.0  # exploration over strides when stage 2 starts
     adaptor_init_stride: float = 1.5  # initial mean stride; anywhere in [1, 2) starts at NFE = c = N
     gamma_s: float = 0.95  # γ_s: per-denoising-step discount of the adaptor reward (eq. 5)
+    # Ours, not the paper's (rl/warmstart.py): when stage 2 starts, fit the adaptor's mean to the
+    # steps each state of the last stage-1 rollout needs for its K-step action to land within τ of
+    # the N-step one, τ set so the mean is this NFE budget. None: the paper's constant initial stride.
+    adaptor_warm_start_nfe: float | None = None
+    adaptor_warm_start_observations: int = 2048  # observations it reads (a random subset of the rollout's)
+    adaptor_warm_start_draws: int = 4  # initial noises per observation
     alpha: float = 1.0  # weight of the advantage term of eq. 5
     beta: float = 0.2  # weight of the success term of eq. 5
 
@@ -123,6 +129,11 @@ class RLConfig:
             raise ValueError(f"mode must be 'd3p' or 'dppo', got {self.mode!r}")
         if self.adaptor_env_lambda is not None and not 0.0 <= self.adaptor_env_lambda <= 1.0:
             raise ValueError(f"adaptor_env_lambda must be in [0, 1] or null, got {self.adaptor_env_lambda}")
+        if self.adaptor_warm_start_nfe is not None:
+            if self.mode != "d3p":
+                raise ValueError("adaptor_warm_start_nfe needs mode d3p: a DPPO run has no adaptor")
+            if self.adaptor_warm_start_nfe < 1:
+                raise ValueError(f"adaptor_warm_start_nfe is a mean NFE, at least 1; got {self.adaptor_warm_start_nfe}")
         if self.adaptor_credit not in ("episode", "chain"):
             raise ValueError(f"adaptor_credit must be 'episode' or 'chain', got {self.adaptor_credit!r}")
         for name in (
@@ -135,6 +146,8 @@ class RLConfig:
             "adaptor_batch_size",
             "fixed_steps",
             "eval_episodes_per_env",
+            "adaptor_warm_start_observations",
+            "adaptor_warm_start_draws",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

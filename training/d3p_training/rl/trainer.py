@@ -54,6 +54,7 @@ from .ppo import (
 from .ray_envs import RayVecEnv
 from .rollout import Rollout, collect, episode_chunk_steps
 from .vecenv import EnvWorkerLost, VecEnv
+from .warmstart import warm_start_adaptor
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
@@ -95,6 +96,7 @@ class StageState:
     stage2_iteration: int | None = None  # the first iteration of stage 2
     stage3_iteration: int | None = None
     switches: list[dict[str, Any]] = field(default_factory=list)
+    warm_start: dict[str, Any] | None = None  # what the adaptor's warm start did (rl/warmstart.py), once done
 
 
 def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: float, nfe_mean: float) -> StageState:
@@ -182,6 +184,7 @@ class Trainer:
         # every revision that trained it, not only the last.
         self.sittings: list[dict[str, Any]] = []
         self.tables = (self.policy.schedule.level_timesteps(), self.policy.schedule.level_alpha_bars())
+        self._stage1_obs: torch.Tensor | None = None  # the last stage-1 rollout's observations, for the warm start
 
     # --- persistence (resume.rl_state / restore_rl_state) --------------------------------------------
     def _parts(self) -> dict[str, Any]:
@@ -371,9 +374,13 @@ class Trainer:
         adaptive = stage >= 2
         self.policy.model.eval()
         evaluation: dict[str, Any] = {}
+        if adaptive and cfg.adaptor_warm_start_nfe is not None and self.stage.warm_start is None:
+            self.warm_start(vec)
         if cfg.eval_every is not None and it % cfg.eval_every == 0:
             evaluation = self.evaluate_served(vec, adaptive)
         ro = self._collect(vec, adaptive)
+        if not adaptive and cfg.adaptor_warm_start_nfe is not None:
+            self._stage1_obs = ro.obs.reshape(-1, ro.obs.shape[-1])
         t1 = time.time()
         epochs = epochs_for(stage, cfg)
         stats = self.update(ro, stage, epochs, np.random.default_rng(cfg.seed * 7_919 + it))
@@ -403,6 +410,36 @@ class Trainer:
         if self.stage.stage != stage:
             tqdm.write(f"iteration {it}: stage {stage} → {self.stage.stage} ({self.stage.switches[-1]})")
         return row
+
+    def warm_start(self, vec: VecEnv | RayVecEnv) -> None:
+        """Fit the adaptor's mean to the steps each state needs (rl/warmstart.py) on the last
+        stage-1 rollout's observations; a run resumed at the switch rolls the fixed sampler out
+        once for them, and counts those env steps."""
+        cfg = self.cfg
+        assert cfg.adaptor_warm_start_nfe is not None
+        extra_steps = 0
+        obs = self._stage1_obs
+        if obs is None:
+            ro = self._collect(vec, adaptive=False)
+            obs, extra_steps = ro.obs.reshape(-1, ro.obs.shape[-1]), ro.env_steps
+            self.env_steps += extra_steps
+        t0 = time.time()
+        ws = warm_start_adaptor(
+            self.policy,
+            obs,
+            cfg.adaptor_warm_start_nfe,
+            cfg.adaptor_warm_start_observations,
+            cfg.adaptor_warm_start_draws,
+            seed=cfg.seed * 1_000_003 + 999_983,
+        )
+        record = {"iteration": self.iteration, "env_steps": extra_steps, "wall_s": round(time.time() - t0, 1), **ws.to_dict()}
+        self.stage.warm_start = record
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "warm_start.json").write_text(json.dumps(record, indent=2) + "\n")
+        tqdm.write(
+            f"adaptor warm start: steps needed {ws.steps_histogram} (mean {ws.steps_mean}, tau {ws.tau}); "
+            f"fitted NFE {ws.nfe_after}, agreement {ws.fit_agreement}"
+        )
 
     @torch.no_grad()
     def deterministic_nfe(self, ro: Rollout) -> float:
