@@ -276,6 +276,12 @@ def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None
     more = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3"], episodes=3, workers=1, horizon=12))
     assert more["samplers"]["fixed:3"]["episodes"] == 3 and more["wall_time_s_total"] >= summary["wall_time_s_total"]
     assert len((out / "episodes-fixed3.jsonl").read_text().splitlines()) == 3
+    assert more["episodes_this_run"] == 1
+    # An interrupted run leaves episodes and no summary: resumed, the total is unknown, not guessed.
+    (out / "summary.json").unlink()
+    resumed = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3"], episodes=4, workers=1, horizon=12))
+    assert resumed["episodes_this_run"] == 1 and resumed["wall_time_s_total"] is None
+    assert resumed["samplers"]["fixed:3"]["episodes"] == 4
 
 
 def test_bc_records_the_revision_it_started_from(lift_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

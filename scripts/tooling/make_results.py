@@ -34,6 +34,17 @@ def _fmt_min(seconds: float | None) -> str:
     return "—" if seconds is None else f"{seconds / 60:.1f} min"
 
 
+def _eval_wall(s: dict) -> str:
+    """An evaluation summary's wall time; for a run resumed after an interruption, only the part timed."""
+    workers = f"{s['workers']} worker processes"
+    if s.get("wall_time_s_total") is not None:
+        return f"Evaluation wall time: {_fmt_min(s['wall_time_s_total'])} ({workers})."
+    return (
+        f"Evaluation wall time: not known in total (an interrupted run's part was not timed); the last run "
+        f"took {_fmt_min(s.get('wall_time_s_this_run'))} for {s.get('episodes_this_run', '?')} episodes ({workers})."
+    )
+
+
 RL_ROWS = (("D3P", "d3p", "d3p"), ("D3P, seed 1", "d3p-seed1", "d3p"), ("D3P, longer run", "d3p-long", "d3p"), ("DPPO", "dppo", "fixed:10"), ("DPPO", "dppo", "fixed:5"), ("DPPO", "dppo", "fixed:4"),
            ("DPPO", "dppo", "fixed:3"), ("BC", "bc", "fixed:10"), ("BC", "bc", "fixed:5"), ("BC", "bc", "fixed:4"), ("BC", "bc", "fixed:3"),
            ("D3P base", "d3p-base", "fixed:10"), ("D3P base", "d3p-base", "fixed:5"), ("D3P base", "d3p-base", "fixed:4"),
@@ -893,7 +904,7 @@ def main() -> None:
         out += [
             "",
             f"Command: `{cmd}`  ",
-            f"Evaluation wall time: {_fmt_min(s.get('wall_time_s_total'))} ({s['workers']} worker processes).",
+            _eval_wall(s),
             "",
         ]
         out += [f"![{t}](../results/bc/{t}/plot.png)", ""]

@@ -192,6 +192,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     for s in cfg.samplers:
         done = {r["seed"] for r in _read_episodes(_episodes_path(out, s))}
         todo += [(s, seed, cfg.horizon) for seed in seeds if seed not in done]
+    found = cfg.episodes * len(cfg.samplers) - len(todo)  # episodes already in the folder
     start = time.time()
     if todo:
         ctx = mp.get_context("spawn")
@@ -218,19 +219,24 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         "seeds": [seeds[0], seeds[-1]],
         "workers": cfg.workers,
         "wall_time_s_this_run": round(wall, 1),
+        "episodes_this_run": len(todo),
         "samplers": summaries,
     }
+    # The total is known only while every episode in the folder was run by an evaluation that
+    # wrote its summary: an interrupted run leaves episodes but not its time. Then it is null.
+    result["wall_time_s_total"] = round(wall, 1) if found == 0 else None
     previous = out / "summary.json"
     if previous.exists():
         try:
             old = json.loads(previous.read_text())
             if not todo and json.loads(json.dumps(summaries)) == old.get("samplers"):
                 return old  # nothing ran and nothing changed: keep the summary (and its wall times) as written
-            result["wall_time_s_total"] = round(float(old.get("wall_time_s_total", 0.0)) + wall, 1)
-        except (json.JSONDecodeError, ValueError):
-            result["wall_time_s_total"] = round(wall, 1)
-    else:
-        result["wall_time_s_total"] = round(wall, 1)
+            timed = old.get("samplers", {})  # the episodes of these samplers the old total covers
+            covered = sum(min(int(timed[s].get("episodes", 0)), cfg.episodes) for s in cfg.samplers if s in timed)
+            if old.get("wall_time_s_total") is not None and covered == found:
+                result["wall_time_s_total"] = round(float(old["wall_time_s_total"]) + wall, 1)
+        except (json.JSONDecodeError, ValueError, TypeError, AttributeError):
+            pass
     (out / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
     plot_summary(summaries, out / "plot.png", f"{manifest['task']}: {cfg.episodes} episodes per sampler")
     return result
