@@ -13,6 +13,11 @@ The replay uses the evaluation's own seeds, sampler and noise stream (``evaluate
 seeded with the episode's seed), so each replayed episode is the one ``evaluate`` runs now; the
 probe stops, naming the seed, if a replay's success or return differs from the file's (a file
 written by an older version of the sampling code can differ by a step).
+
+With ``--horizon H`` (longer than the task's) the same episodes run on to step H, and each row
+also says when, if ever, the episode first succeeds: a failure that succeeds after the task's
+horizon was slow, one that never does is stuck. Rows then compare with the file's up to the task's
+horizon only (the first success step, if it came before it).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 STILL = 0.05  # |commanded translation| below this (action units, 1 = 5 cm) counts as still
 
 
-def anatomy(checkpoint: str, sampler: str, seed: int) -> dict:
+def anatomy(checkpoint: str, sampler: str, seed: int, horizon: int | None = None) -> dict:
     """One evaluated episode, replayed: its phases, still steps and outcome."""
     import torch
 
@@ -50,6 +55,7 @@ def anatomy(checkpoint: str, sampler: str, seed: int) -> dict:
         env,
         LocalPolicy(policy, sampler, seed),
         seed=seed,
+        horizon=horizon,
         on_chunk=lambda t, obs, solved: {"phase": phase(obs, solved)},
         on_action=on_action,
     )
@@ -62,6 +68,7 @@ def anatomy(checkpoint: str, sampler: str, seed: int) -> dict:
         "seed": seed,
         "success": ep.success,
         "return": ep.total_return,
+        "first_success_step": ep.first_success_step,
         "last_phase": ep.chunks[-1]["phase"],
         "steps_by_phase": dict(steps),
         "still_share": float(still.mean()),
@@ -69,26 +76,42 @@ def anatomy(checkpoint: str, sampler: str, seed: int) -> dict:
     }
 
 
+def _task_horizon(checkpoint: str) -> int:
+    from d3p_policy import load_checkpoint
+    from d3p_sim import TASKS
+
+    return TASKS[load_checkpoint(checkpoint).spec.task].horizon
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("episodes", type=Path, help="an evaluation's episodes-<sampler>.jsonl")
     ap.add_argument("--checkpoint", required=True, help="the checkpoint that evaluation ran")
     ap.add_argument("--limit", type=int, default=40, help="episodes to replay: the first N failures and as many successes")
+    ap.add_argument("--horizon", type=int, help="run each episode on to this step (default: the task's horizon)")
     ap.add_argument("--out", type=Path, help="write the per-episode rows and the summary as JSON here")
     args = ap.parse_args()
     rows = [json.loads(line) for line in args.episodes.read_text().splitlines() if line.strip()]
     picked = [r for r in rows if not r["success"]][: args.limit] + [r for r in rows if r["success"]][: args.limit]
     out = []
     for r in picked:
-        a = anatomy(args.checkpoint, r["sampler"], r["seed"])
-        if (a["success"], a["return"]) != (r["success"], r["return"]):
+        a = anatomy(args.checkpoint, r["sampler"], r["seed"], args.horizon)
+        if args.horizon:  # the file's episode is this one's first task-horizon steps
+            first = a["first_success_step"]
+            a["success_within_horizon"] = first is not None and first < _task_horizon(args.checkpoint)
+            if a["success_within_horizon"] != r["success"] or (r["success"] and first != r["first_success_step"]):
+                raise SystemExit(
+                    f"seed {r['seed']}: the replay's first success ({first}) is not the evaluated episode's ({r['first_success_step']})"
+                )
+        elif (a["success"], a["return"]) != (r["success"], r["return"]):
             raise SystemExit(
                 f"seed {r['seed']}: the replay ({a['success']}, {a['return']}) is not the evaluated episode ({r['success']}, {r['return']})"
             )
         out.append(a)
     summary: dict = {}
+    ok_key = "success_within_horizon" if args.horizon else "success"
     for ok in (False, True):
-        group = [a for a in out if a["success"] is ok]
+        group = [a for a in out if a[ok_key] is ok]
         if not group:
             continue
         phases = sorted({p for a in group for p in a["steps_by_phase"]})
@@ -99,6 +122,9 @@ def main() -> None:
             "still_share_mean": float(np.mean([a["still_share"] for a in group])),
             "longest_still_median": float(np.median([a["longest_still"] for a in group])),
         }
+        if args.horizon and not ok:
+            late = sorted(a["first_success_step"] for a in group if a["first_success_step"] is not None)
+            summary["failures"]["succeed_by_horizon"] = {"horizon": args.horizon, "episodes": len(late), "first_success_steps": late}
     print(json.dumps(summary, indent=2))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

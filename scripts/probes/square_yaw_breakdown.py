@@ -14,6 +14,9 @@ there. With ``--nfe`` it also prints, per bin, the mean NFE of the chunks from e
 success on (the hold on the peg), how many of those holds cost more than 7 NFE, and the share of
 the steps after the first success that are still successes (the reward is 1 per successful step and
 episodes run to the horizon, so that share is return / (horizon - first success step)).
+With ``--two-grasps`` it also splits the episodes by whether style "human"'s expert could take
+either of the two grasps pi apart from that start (where ``_other_grasp`` fits, its demonstrations
+hold both, drawn per episode) or only the rule's: the choice the observation does not reveal.
 """
 
 from __future__ import annotations
@@ -49,6 +52,13 @@ def grasp_jumps(grasp_yaw: str, gripper_yaw: float = 1.55, n: int = 3601) -> lis
     return [float((grid[i] + grid[i + 1]) / 2) for i in np.flatnonzero(np.abs(np.diff(g)) > 1.0)]
 
 
+def both_grasps_fit(yaws: list[float], gripper_yaw: float = 1.55) -> np.ndarray:
+    """Per nut yaw, whether style "human" (``grasp_yaw="current"``) may take either grasp there."""
+    expert = SquareExpert(ExpertConfig(style="human", grasp_yaw="current"))
+    rules = [expert._rule_grasp(y, gripper_yaw) for y in yaws]
+    return np.array([expert._other_grasp(r) != r for r in rules])
+
+
 def hold_nfe(row: dict, act_steps: int = TASKS["square"].act_steps) -> float:
     """Mean NFE of an episode's chunks from the one holding its first successful step on."""
     return float(np.mean(row["nfe"][row["first_success_step"] // act_steps :]))
@@ -65,6 +75,7 @@ def main() -> None:
     p.add_argument("--bins", type=int, default=16, help="yaw bins over [-pi, pi) (default 16)")
     p.add_argument("--grasp-yaw", choices=GRASP_YAW_CHOICES, default="home", help="the expert's grasp rule (default home)")
     p.add_argument("--nfe", action="store_true", help="also the NFE after the first success, per bin")
+    p.add_argument("--two-grasps", action="store_true", help="also success where style human's data holds both grasps")
     args = p.parse_args()
     rows = [json.loads(line) for line in args.episodes.read_text().splitlines() if line.strip()]
     yaws = nut_yaws([r["seed"] for r in rows])
@@ -84,6 +95,11 @@ def main() -> None:
                 line += f", successful steps after it {np.mean(kept):.1%} (lowest {min(kept):.1%})"
         print(line)
     print("  failed at nut yaws:", " ".join(f"{y:+.2f}" for y, s in sorted(zip(yaws, ok, strict=True)) if not s))
+    if args.two_grasps:
+        both = both_grasps_fit(yaws)
+        for name, m in (("both grasps in the data", both), ("the rule's grasp only", ~both)):
+            rate = f"{ok[m].mean():.0%}" if m.any() else "—"
+            print(f"  {name}: {int(m.sum())} episodes, success {rate}")
     print(
         f"  the expert's grasp jumps ({args.grasp_yaw} rule, wrist at home) at nut yaws:",
         " ".join(f"{y:+.2f}" for y in grasp_jumps(args.grasp_yaw)),
