@@ -131,7 +131,10 @@ def test_quaternion_observations_get_one_sign_and_survive_the_round_trip(tmp_pat
 # state names itself here until it finishes.
 IN_PROGRESS: set[str] = set()
 SNAPSHOTS_RESULTS_USE = {"can-d3p/stage1", "square-d3p/stage1"}  # the fixed-K DPPO rows were evaluated on them
-TREE_LIMIT_MIB = 200  # 159 MB by `du -sh checkpoints` on 2026-12-21
+# 181 MiB on 2026-12-24, before issue 35's Square runs on human-style data (each Square checkpoint is
+# 8.5 MiB: BC, two D3P and two DPPO runs add ~45); the whole tree then stays well under the
+# 512 MiB a submission may hold. Past this limit, prune superseded runs rather than raise it.
+TREE_LIMIT_MIB = 240
 
 
 def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:

@@ -17,7 +17,8 @@
 # checkpoint, evaluation keeps the finished episodes). Extra arguments go to both training runs
 # (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
 #   nohup scripts/pipelines/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
-# STAGE=train or STAGE=eval runs only that half.
+# STAGE=train or STAGE=eval runs only that half. D3P_ARGS="..." goes to the D3P run only (flags a
+# DPPO run refuses, such as --adaptor-warm-start-nfe).
 set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
 cd "$(dirname "$0")/../.."
@@ -33,9 +34,10 @@ dppo=checkpoints/$task-dppo-$run
 bc_cells=results/rl/$task/protocol-bc${tag:+-$tag}
 stage=${STAGE:-all}
 episodes=${EPISODES:-100}
+read -r -a d3p_only <<< "${D3P_ARGS:-}"
 
 if [ "$stage" != eval ]; then
-  .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@"
+  .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@" "${d3p_only[@]}"
   .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$iterations" "$@"
 fi
 [ "$stage" = train ] && exit 0
