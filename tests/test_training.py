@@ -88,6 +88,24 @@ def test_square_expert_turns_back_from_a_wrong_way_turn() -> None:
     assert np.all(np.sign(ep.actions[:10, 5]) == np.sign(turned_to)), ep.actions[:10, 5]
 
 
+def test_human_square_expert_turns_back_from_a_wrong_way_turn() -> None:
+    """Style "human" draws the wrong turn's direction too (its wrist turns past pi, so the grasp pi
+    away may lie either way round). On seed 5007 it first turns up, away from the rule's grasp
+    below; the labels turn down from the first step, and the expert grasps and inserts."""
+    from d3p_training.experts import _yaw_of
+
+    env = TaskEnv("square")
+    cfg = ExpertConfig(style="human", idle="executed", grasp_yaw="current", turn_fault_rate=1.0)
+    ep, ok, recoveries, strategy = rollout_expert(env, seed=5007, config=cfg, post_success_steps=0)
+    env.close()
+    assert ok and "wrist turned toward the other grasp" in recoveries, recoveries
+    assert strategy["grasp"] == "rule", strategy
+    yaw = np.unwrap([_yaw_of(quat_matrix(q)) for q in ep.obs["robot0_eef_quat"][:80]])
+    turned_to = yaw[60] - yaw[0]
+    assert turned_to < -0.3 and yaw[:20].max() - yaw[0] > 0.2, np.round(yaw[:20] - yaw[0], 2)
+    assert np.all(ep.actions[:10, 5] < 0), ep.actions[:10, 5]
+
+
 def test_square_grasp_yaw_choices() -> None:
     """Both rules grip the handle (nut yaw + pi/2, mod pi). "current" always stays inside the
     wrist's reachable range and, where both grasps are reachable, keeps the one the wrist is

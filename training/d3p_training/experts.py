@@ -11,7 +11,8 @@ insertion that jammed on the peg) and starts that part again. So that such recov
 data, ``fault_rate`` makes a share of episodes suffer one fault in *execution only*: the gripper
 opens for a few steps while the nut is carried. ``turn_fault_rate`` does the same for the first
 turn of the wrist: it turns toward the other of the two grasps pi apart for a few steps, as a
-policy does near the nut yaws where the expert's choice between them jumps. The recorded labels
+policy does near the nut yaws where the expert's choice between them jumps (style "human": either
+way round, into the wider range its wrist turns in). The recorded labels
 stay the expert's clean commands, so the dataset shows the state after a fault and the way back,
 never the fault itself.
 
@@ -407,6 +408,8 @@ class SquareExpert(Expert):
         self.turn_fault = 0
         if self.config.turn_fault_rate > 0 and self.rng.random() < self.config.turn_fault_rate:
             self.turn_fault = int(self.rng.integers(*self.turn_fault_steps, endpoint=True))
+            # Style "human" also draws the turn's direction (the scripted one turns the only way in range).
+            self.turn_fault_sign = float(self.rng.choice((-1.0, 1.0))) if self.is_human else 0.0
 
     def _start_over(self, why: str) -> None:
         """Back to the beginning of the pick: open, turn the wrist to the nut, approach again."""
@@ -480,8 +483,14 @@ class SquareExpert(Expert):
             if self.turn_fault > 0:
                 # Execute a turn toward the other grasp (the label stays the turn toward this one).
                 self.turn_fault -= 1
-                other = grasp_yaw - math.pi if grasp_yaw - math.pi >= self.yaw_range[0] else grasp_yaw + math.pi
-                self.executed = self.move(env, self.hold, float(np.clip(other, *self.yaw_range)), _OPEN)
+                if self.is_human:
+                    # Either way round (drawn at reset), toward the grasp pi away, up to the wrist's
+                    # human range: the wrong turns a policy that learned the grasp draw takes.
+                    other = float(np.clip(grasp_yaw + self.turn_fault_sign * math.pi, self.yaw_range[0], self.human_yaw_top))
+                else:
+                    other = grasp_yaw - math.pi if grasp_yaw - math.pi >= self.yaw_range[0] else grasp_yaw + math.pi
+                    other = float(np.clip(other, *self.yaw_range))
+                self.executed = self.move(env, self.hold, other, _OPEN)
                 if self.turn_fault == 0:
                     self.recoveries.append("wrist turned toward the other grasp")
             elif abs(_wrap(wrist_yaw - grasp_yaw)) < 0.05 or self._phase_steps > self.orient_budget:
