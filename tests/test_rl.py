@@ -32,7 +32,7 @@ from d3p_training.rl.ppo import (
     rollout_gae,
 )
 from d3p_training.rl.rollout import Transitions, chain_log_prob, episode_chunk_steps, sample_chains
-from d3p_training.rl.trainer import LOG_FIELDS, TIMING_FIELDS, StageState, epochs_for, next_stage
+from d3p_training.rl.trainer import LOG_FIELDS, TIMING_FIELDS, StageState, epochs_for, next_stage, nfe_plateau
 
 # --- GAE ---------------------------------------------------------------------------------------
 
@@ -272,6 +272,24 @@ def test_stage1_budget_starts_stage2_below_zeta1() -> None:
         preset("square", stage1_max_iterations=0)
 
 
+def test_nfe_plateau_waits_for_two_windows_and_a_stalled_fall() -> None:
+    falling = [6.0 - 0.2 * i for i in range(20)]
+    assert nfe_plateau(falling[:9], window=5, tol=0.05) is None  # fewer than two windows
+    assert nfe_plateau(falling, window=5, tol=0.05) is None  # still falling by 1.0 a window
+    flat = [5.0, 4.0, 3.1, 3.0, 3.05, 3.0, 2.98, 3.02, 3.0, 3.0]
+    got = nfe_plateau(flat, window=4, tol=0.05)
+    assert got is not None and got["nfe_mean_last"] == pytest.approx(3.0) and got["nfe_mean_before"] == pytest.approx(3.0375)
+    assert nfe_plateau(flat, window=4, tol=0.0) is None  # by 0.0375 it still fell, beyond a zero tolerance
+    rising = [3.0] * 5 + [3.5] * 5
+    assert nfe_plateau(rising, window=5, tol=0.0) is not None  # a rising NFE has stopped falling too
+    with pytest.raises(ValueError, match="nfe_plateau_window needs mode d3p"):
+        preset("lift", mode="dppo", nfe_plateau_window=10)
+    with pytest.raises(ValueError, match="nfe_plateau_window must be >= 1"):
+        preset("lift", nfe_plateau_window=0)
+    with pytest.raises(ValueError, match="nfe_plateau_tol"):
+        preset("lift", nfe_plateau_window=10, nfe_plateau_tol=-0.1)
+
+
 def test_presets_carry_the_papers_task_numbers() -> None:
     assert (preset("can").zeta2, preset("can").beta) == (4.0, 0.2)
     assert (preset("square").zeta2, preset("square").beta) == (5.0, 0.06)
@@ -342,6 +360,34 @@ def test_two_iteration_d3p_run_loads_in_evaluate_and_server(tmp_path: Path) -> N
             assert 1 <= r.nfe <= 10 and r.mode == "d3p"
     finally:
         s.stop()
+
+
+@pytest.mark.slow
+def test_d3p_run_stops_at_the_nfe_plateau_and_stays_stopped(tmp_path: Path) -> None:
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    out = tmp_path / "d3p"
+    # A tolerance no NFE can beat: the plateau is declared after the first two stage-2 iterations.
+    args = [*_rl_args(base, out, 20), "--set", "nfe_plateau_window=1", "--set", "nfe_plateau_tol=100"]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    log = list(csv.DictReader((out / "log.csv").open()))
+    stages = [int(r["stage"]) for r in log]
+    assert stages.count(2) == 2 and len(log) < 20  # stopped at the second stage-2 iteration
+    prov = read_manifest(out)["provenance"]
+    stopped = prov["stages"]["stopped"]
+    assert stopped["reason"] == "rollout NFE plateau" and stopped["iteration"] == len(log) == prov["iterations"]
+    assert stopped["nfe_mean_last"] == pytest.approx(float(log[-1]["nfe_mean"]), abs=1e-4)
+    # Rerun with the same line: nothing more is trained, the log keeps its rows.
+    again = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert len(list(csv.DictReader((out / "log.csv").open()))) == len(log)
+    assert read_manifest(out)["provenance"]["iterations"] == len(log)
+    # Without the rule the same run trains on to its iteration count.
+    on = subprocess.run(_rl_args(base, out, len(log) + 1), capture_output=True, text=True, timeout=300)
+    assert on.returncode == 0, on.stderr[-3000:]
+    assert "does not hold under this config" in on.stdout
+    assert read_manifest(out)["provenance"]["iterations"] == len(log) + 1
+    assert read_manifest(out)["provenance"]["stages"]["stopped"] is None
 
 
 @pytest.mark.slow
@@ -648,7 +694,7 @@ def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(tmp_path: Path, monk
     staged = read_manifest(out / NEXT_DIR)["weights"]["sha256"]
     assert json.loads((out / "resume.json").read_text())["state"]["iteration"] == 3
     assert read_manifest(out)["provenance"]["iterations"] == 2  # the checkpoint in place is one save behind
-    assert Trainer(cfg, base, out).run() == {"iterations": 3, "resumed": True, "stage": 2}  # only finishes the save
+    assert Trainer(cfg, base, out).run() == {"iterations": 3, "resumed": True, "stage": 2, "stopped": None}  # only finishes the save
     assert not (out / NEXT_DIR).exists()
     assert read_manifest(out)["weights"]["sha256"] == staged and read_manifest(out)["provenance"]["iterations"] == 3
     assert staged == read_manifest(straight)["weights"]["sha256"]  # the same weights as the run without a stop

@@ -18,7 +18,7 @@
 # (e.g. --set beta=0.3); they are part of each run's config, so keep them the same when resuming.
 #   nohup scripts/pipelines/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
 # STAGE=train or STAGE=eval runs only that half. D3P_ARGS="..." goes to the D3P run only (flags a
-# DPPO run refuses, such as --adaptor-warm-start-nfe).
+# DPPO run refuses, such as --adaptor-warm-start-nfe or --nfe-plateau-window 10).
 set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
 cd "$(dirname "$0")/../.."
@@ -38,7 +38,10 @@ read -r -a d3p_only <<< "${D3P_ARGS:-}"
 
 if [ "$stage" != eval ]; then
   .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@" "${d3p_only[@]}"
-  .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$iterations" "$@"
+  # DPPO gets the iterations (and so the env steps) the D3P run took: fewer than asked where
+  # D3P_ARGS="--nfe-plateau-window 10" stopped it once its rollout NFE had stopped falling.
+  d3p_iterations=$(.venv/bin/python -c 'import json, sys; print(json.load(open(sys.argv[1]))["provenance"]["iterations"])' "$d3p/manifest.json")
+  .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$d3p_iterations" "$@"
 fi
 [ "$stage" = train ] && exit 0
 

@@ -317,7 +317,11 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
         if not m:
             continue
         p = m["provenance"]
-        sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in p.get("stages", {}).get("switches", [])) or "—"
+        stages = p.get("stages", {})
+        sw = "; ".join(f"stage {x['to']} from iteration {x['iteration']}" for x in stages.get("switches", [])) or "—"
+        if stages.get("stopped"):
+            st = stages["stopped"]
+            sw += f"; stopped after iteration {st['iteration']}, NFE plateau ({st['nfe_mean_before']:.2f} → {st['nfe_mean_last']:.2f})"
         runs.append(
             f"| {name} | {p.get('iterations')} | {p.get('env_steps', 0):,} | {_fmt_min(p.get('wall_time_s'))} | "
             f"{p.get('env_steps_per_s') or '—'} | {sw} | `{p.get('command', '')}` |"
@@ -328,6 +332,17 @@ def _protocol_block(t: str, base: Path, tag: str) -> list[str]:
             "|---|---|---|---|---|---|---|",
         ]
         out += [*runs, ""]
+    d3p_names = [f"{t}-d3p-{rtag}s{sd}" for _, rtag, cells in runs_d3p for sd in cells]
+    tpng = base / (f"training-{tag}.png" if tag else "training.png")
+    if _plot_training(d3p_names, f"{t}-", f"{t}: D3P over training (10-iteration rolling means)", tpng, window=10):
+        out += [
+            "Over training (each D3P run's `log.csv`): the correlation between the stride the adaptor took and its advantage "
+            "for it (stage 2 on; near zero means the adaptor's signal does not say which stride was better where), and the "
+            "NFE at inference on the rollout's observations.",
+            "",
+            f"![{t}: D3P over training]({os.path.relpath(tpng, ROOT / 'docs')})",
+            "",
+        ]
     png = base / (f"frontier-{tag}.png" if tag else "frontier.png")
     if any(dppo.values()) or bc:
         _plot_frontier(t, [(label, list(cells.values())) for label, _, cells in runs_d3p], dppo, bc, ks, png, baselines)
@@ -588,8 +603,9 @@ def _plot_rl(task: str, points: dict[str, list[tuple[float, float, float]]], pat
 def _criticality_section() -> list[str]:
     """The perturbed-return study (``d3p-train criticality``): per task, the Monte-Carlo episodes by
     the phase of the perturbed step and D3P's chunks by phase, beside D_φ's prediction."""
-    runs = [(t, _load(ROOT / "results" / "criticality" / t / "summary.json")) for t in TASKS]
-    runs = [(t, s) for t, s in runs if s]
+    order = (*TASKS, "gate")
+    found = [(d.name, _load(d / "summary.json")) for d in sorted((ROOT / "results" / "criticality").glob("*/"))]
+    runs = sorted(((n, s) for n, s in found if s), key=lambda r: (order.index(r[1]["task"]) if r[1]["task"] in order else 99, r[0]))
     if not runs:
         return []
     out = ["## Which actions are crucial: the perturbed-return study", ""]
@@ -600,7 +616,7 @@ def _criticality_section() -> list[str]:
     ]
     for t, s in runs:
         d = s.get("d3p", {})
-        out += [f"### {t}: expert {s['expert']}, {s['episodes']} episodes" + (f"; D3P {d['checkpoint']}" if d else ""), ""]
+        out += [f"### {s['task']}: expert {s['expert']}, {s['episodes']} episodes" + (f"; D3P {d['checkpoint']}" if d else ""), ""]
         fit = s["predictor"]
         out.append(
             f"Expert success with the slip: {s['expert_success_rate']:.1%}. D_φ: held-out R² {fit['val_r2']:.2f} on "
@@ -719,7 +735,7 @@ def _gate_section() -> list[str]:
             *table,
         ]
     png = base / "training.png"
-    if _plot_gate_training(png):
+    if _plot_training(GATE_CURVES, "gate-", "gate: D3P over training", png):
         out += [
             "",
             "Over training (`log.csv` of each checkpoint, 20-iteration rolling means): the correlation between the stride taken and "
@@ -736,6 +752,7 @@ HUMAN_BESIDE = {"lift": "lift", "can": "can", "square": "square-t"}  # the scrip
 HUMAN_TAGS = {  # demonstration versions under results/bc/<task>-<tag>, in the order they are shown
     "human": "v1: pauses and the late close recorded in the labels",
     "human-v2": "v2: pauses and the late close in execution only (`--idle executed`)",
+    "human-v3": "v3 (Square only): v2 with wrong-way first turns executed and turned back (`--turn-fault-rate 0.3`)",
 }
 
 
@@ -787,14 +804,17 @@ GATE_CURVES = [
 ]  # fmt: skip
 
 
-def _plot_gate_training(path: Path) -> bool:
+def _plot_training(names: list[str], prefix: str, title: str, path: Path, window: int = 20) -> bool:
+    """Each D3P run's stride–advantage correlation and inference NFE over training (``window``-iteration
+    rolling means of ``checkpoints/NAME/log.csv``; iterations where the adaptor does not learn, e.g. stage 1,
+    have no correlation and are left out of that panel). False (and no file) when no run has a log."""
     import matplotlib
     import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [(n, _log_rows(ROOT / "checkpoints" / n / "log.csv")) for n in GATE_CURVES]
+    runs = [(n, _log_rows(ROOT / "checkpoints" / n / "log.csv")) for n in names]
     runs = [(n, rows) for n, rows in runs if rows]
     if not runs:
         return False
@@ -805,16 +825,17 @@ def _plot_gate_training(path: Path) -> bool:
             if not pts:
                 continue
             it, v = np.array(pts).T
-            w = min(20, len(v))
+            w = min(window, len(v))
             smooth = np.convolve(v, np.ones(w) / w, mode="valid")
-            ax.plot(it[w - 1 :], smooth, label=n.removeprefix("gate-"))
+            ax.plot(it[w - 1 :], smooth, label=n.removeprefix(prefix))
+    axes[0].axhline(0.0, color="0.5", lw=0.8)
     axes[0].set_ylabel("stride–advantage correlation")
     axes[1].set_ylabel("NFE at inference")
     for ax in axes:
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)
-    fig.suptitle("gate: D3P over training", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

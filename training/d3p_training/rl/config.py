@@ -109,6 +109,12 @@ class RLConfig:
     # not reached ζ1 (None: the paper's rule only). For runs far below the paper's samples per
     # iteration, where DPPO alone does not lift the return to ζ1 within the hour.
     stage1_max_iterations: int | None = None
+    # Stop a D3P run once its rollout NFE has stopped falling (ours: the paper trains a fixed
+    # budget): after an iteration of stage 2 or 3, when the mean rollout NFE over its last
+    # ``nfe_plateau_window`` iterations is not below the mean over the window before by more than
+    # ``nfe_plateau_tol``. ``iterations`` stays the cap. None: run all ``iterations``.
+    nfe_plateau_window: int | None = None
+    nfe_plateau_tol: float = 0.05  # how much lower the last window's mean NFE must be to count as still falling
 
     # --- evaluation during training ---------------------------------------------------------------
     # Every ``eval_every`` iterations (iteration 0 first), before that iteration's rollout, the
@@ -157,6 +163,13 @@ class RLConfig:
             raise ValueError(f"eval_every must be >= 1 or null, got {self.eval_every}")
         if self.stage1_max_iterations is not None and self.stage1_max_iterations < 1:
             raise ValueError(f"stage1_max_iterations must be >= 1 or null, got {self.stage1_max_iterations}")
+        if self.nfe_plateau_window is not None:
+            if self.mode != "d3p":
+                raise ValueError("nfe_plateau_window needs mode d3p: a DPPO run's NFE is fixed")
+            if self.nfe_plateau_window < 1:
+                raise ValueError(f"nfe_plateau_window must be >= 1 or null, got {self.nfe_plateau_window}")
+        if self.nfe_plateau_tol < 0:
+            raise ValueError(f"nfe_plateau_tol must be >= 0, got {self.nfe_plateau_tol}")
         if self.env_workers > self.n_envs:
             raise ValueError(f"env_workers ({self.env_workers}) cannot exceed n_envs ({self.n_envs})")
         if not 0 < self.clip_base <= self.clip_coef:
@@ -188,7 +201,15 @@ class RLConfig:
 
 
 # Fields a resumed run may change: how long it runs and what it measures, not how it learns.
-RESUMABLE_FIELDS = ("iterations", "stage1_max_iterations", "eval_every", "eval_episodes_per_env", "eval_seed_base")
+RESUMABLE_FIELDS = (
+    "iterations",
+    "stage1_max_iterations",
+    "eval_every",
+    "eval_episodes_per_env",
+    "eval_seed_base",
+    "nfe_plateau_window",
+    "nfe_plateau_tol",
+)
 
 
 # Per-task values of the paper's "Task-specific hyperparameters" table (update epochs, adaptor

@@ -97,6 +97,7 @@ class StageState:
     stage3_iteration: int | None = None
     switches: list[dict[str, Any]] = field(default_factory=list)
     warm_start: dict[str, Any] | None = None  # what the adaptor's warm start did (rl/warmstart.py), once done
+    stopped: dict[str, Any] | None = None  # why the run ended before ``iterations`` (the NFE plateau), once it did
 
 
 def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: float, nfe_mean: float) -> StageState:
@@ -122,6 +123,26 @@ def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: fl
         state.stage, state.stage3_iteration = 3, done
         state.switches.append({"iteration": done, "to": 3, "nfe_mean": nfe_mean, "zeta2": cfg.zeta2})
     return state
+
+
+def nfe_plateau(nfe: list[float], window: int, tol: float) -> dict[str, Any] | None:
+    """Whether the rollout NFE of the iterations of stage 2 on (``nfe``, in order) has stopped
+    falling: the mean of the last ``window`` is not below the mean of the ``window`` before it by
+    more than ``tol``. Returns the two means when it has, None before ``2 * window`` iterations or
+    while the NFE still falls."""
+    if len(nfe) < 2 * window:
+        return None
+    before = sum(nfe[-2 * window : -window]) / window
+    last = sum(nfe[-window:]) / window
+    if last < before - tol:
+        return None
+    return {"nfe_mean_before": round(before, 4), "nfe_mean_last": round(last, 4), "window": window, "tol": tol}
+
+
+def _logged_nfe_after_switch(log_path: Path) -> list[float]:
+    """The rollout NFE of the logged iterations of stage 2 on: the plateau rule's history on resume."""
+    with open(log_path, newline="") as f:
+        return [float(r["nfe_mean"]) for r in csv.DictReader(f) if r.get("stage") and int(r["stage"]) >= 2]
 
 
 def epochs_for(stage: int, cfg: RLConfig) -> int:
@@ -255,8 +276,13 @@ class Trainer:
         resumed = self._resume()
         if resumed:
             print(f"resuming from iteration {self.iteration} (stage {self.stage.stage})", flush=True)
-        if self.iteration >= cfg.iterations:
-            return {"iterations": self.iteration, "resumed": resumed, "stage": self.stage.stage}
+        if self.stage.stopped and not self._still_stopped():
+            print(
+                f"the NFE plateau at iteration {self.stage.stopped['iteration']} does not hold under this config; training on", flush=True
+            )
+            self.stage.stopped = None
+        if self.iteration >= cfg.iterations or self.stage.stopped:
+            return {"iterations": self.iteration, "resumed": resumed, "stage": self.stage.stage, "stopped": self.stage.stopped}
         self.out.mkdir(parents=True, exist_ok=True)
         started = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         self.sittings.append({"from_iteration": self.iteration, "git_revision": self.revision, "started": started})
@@ -269,6 +295,7 @@ class Trainer:
             if new_log:
                 writer.writeheader()
             bar = tqdm(total=cfg.iterations, initial=self.iteration, desc=f"{cfg.mode} {cfg.task}", unit="it")
+            nfe_after_switch = _logged_nfe_after_switch(log_path) if resumed and not new_log else []
             while self.iteration < cfg.iterations:
                 t0 = time.time()
                 row = self.iteration_step(vec)
@@ -289,8 +316,16 @@ class Trainer:
                 bar.set_postfix(
                     stage=row["stage"], succ=f"{row['success_rate']:.2f}", ret=f"{row['return_mean']:.0f}", nfe=f"{row['nfe_mean']:.2f}"
                 )
-                if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations:
+                if row["stage"] >= 2 and cfg.nfe_plateau_window is not None:
+                    nfe_after_switch.append(float(row["nfe_mean"]))
+                    plateau = nfe_plateau(nfe_after_switch, cfg.nfe_plateau_window, cfg.nfe_plateau_tol)
+                    if plateau is not None:
+                        self.stage.stopped = {"iteration": self.iteration, "reason": "rollout NFE plateau", **plateau}
+                        tqdm.write(f"iteration {row['iteration']}: the rollout NFE has stopped falling ({plateau}); stopping")
+                if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations or self.stage.stopped:
                     self.save()
+                if self.stage.stopped:
+                    break
             bar.close()
         if tb is not None:
             tb.close()
@@ -299,9 +334,19 @@ class Trainer:
             "resumed": resumed,
             "stage": self.stage.stage,
             "switches": self.stage.switches,
+            "stopped": self.stage.stopped,
             "wall_s": self.wall_s,
             "rollouts_redone": self.rollouts_redone,
         }
+
+    def _still_stopped(self) -> bool:
+        """A run stopped at the NFE plateau stays stopped when resumed, unless the plateau rule it is
+        resumed with (no window, a smaller tolerance) does not hold on the logged iterations."""
+        window = self.cfg.nfe_plateau_window
+        log = self.out / "log.csv"
+        return (
+            window is not None and log.exists() and nfe_plateau(_logged_nfe_after_switch(log), window, self.cfg.nfe_plateau_tol) is not None
+        )
 
     def _envs(self) -> VecEnv | RayVecEnv:
         cfg = self.cfg
