@@ -272,7 +272,7 @@ def test_stage1_budget_starts_stage2_below_zeta1() -> None:
         preset("square", stage1_max_iterations=0)
 
 
-def test_nfe_plateau_waits_for_two_windows_and_a_stalled_fall() -> None:
+def test_nfe_plateau_waits_for_two_windows_and_an_nfe_that_stopped_moving() -> None:
     falling = [6.0 - 0.2 * i for i in range(20)]
     assert nfe_plateau(falling[:9], window=5, tol=0.05) is None  # fewer than two windows
     assert nfe_plateau(falling, window=5, tol=0.05) is None  # still falling by 1.0 a window
@@ -280,8 +280,11 @@ def test_nfe_plateau_waits_for_two_windows_and_a_stalled_fall() -> None:
     got = nfe_plateau(flat, window=4, tol=0.05)
     assert got is not None and got["nfe_mean_last"] == pytest.approx(3.0) and got["nfe_mean_before"] == pytest.approx(3.0375)
     assert nfe_plateau(flat, window=4, tol=0.0) is None  # by 0.0375 it still fell, beyond a zero tolerance
-    rising = [3.0] * 5 + [3.5] * 5
-    assert nfe_plateau(rising, window=5, tol=0.0) is not None  # a rising NFE has stopped falling too
+    rising = [1.0 + 0.1 * i for i in range(10)]
+    assert nfe_plateau(rising, window=5, tol=0.05) is None  # still rising by 0.5 a window: learning, not a plateau
+    risen = [1.0, 1.5, 2.0, 2.5, 2.9, 3.0, 3.02, 2.98, 3.0, 3.01, 3.0, 2.99]
+    got = nfe_plateau(risen, window=4, tol=0.05)  # flat after the rise: 3.0 against 2.975 before
+    assert got is not None and got["nfe_mean_last"] == pytest.approx(3.0) and got["nfe_mean_before"] == pytest.approx(2.975)
     with pytest.raises(ValueError, match="nfe_plateau_window needs mode d3p"):
         preset("lift", mode="dppo", nfe_plateau_window=10)
     with pytest.raises(ValueError, match="nfe_plateau_window must be >= 1"):

@@ -39,7 +39,7 @@ read -r -a d3p_only <<< "${D3P_ARGS:-}"
 if [ "$stage" != eval ]; then
   .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@" "${d3p_only[@]}"
   # DPPO gets the iterations (and so the env steps) the D3P run took: fewer than asked where
-  # D3P_ARGS="--nfe-plateau-window 10" stopped it once its rollout NFE had stopped falling.
+  # D3P_ARGS="--nfe-plateau-window 10" stopped it once its rollout NFE had stopped moving.
   d3p_iterations=$(.venv/bin/python -c 'import json, sys; print(json.load(open(sys.argv[1]))["provenance"]["iterations"])' "$d3p/manifest.json")
   .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$d3p_iterations" "$@"
 fi

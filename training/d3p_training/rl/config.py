@@ -109,12 +109,12 @@ class RLConfig:
     # not reached ζ1 (None: the paper's rule only). For runs far below the paper's samples per
     # iteration, where DPPO alone does not lift the return to ζ1 within the hour.
     stage1_max_iterations: int | None = None
-    # Stop a D3P run once its rollout NFE has stopped falling (ours: the paper trains a fixed
+    # Stop a D3P run once its rollout NFE has stopped moving (ours: the paper trains a fixed
     # budget): after an iteration of stage 2 or 3, when the mean rollout NFE over its last
-    # ``nfe_plateau_window`` iterations is not below the mean over the window before by more than
-    # ``nfe_plateau_tol``. ``iterations`` stays the cap. None: run all ``iterations``.
+    # ``nfe_plateau_window`` iterations is within ``nfe_plateau_tol`` of the mean over the window
+    # before, in either direction. ``iterations`` stays the cap. None: run all ``iterations``.
     nfe_plateau_window: int | None = None
-    nfe_plateau_tol: float = 0.05  # how much lower the last window's mean NFE must be to count as still falling
+    nfe_plateau_tol: float = 0.05  # how far the last window's mean NFE may move and still count as a plateau
 
     # --- evaluation during training ---------------------------------------------------------------
     # Every ``eval_every`` iterations (iteration 0 first), before that iteration's rollout, the

@@ -127,14 +127,15 @@ def next_stage(state: StageState, cfg: RLConfig, iteration: int, return_mean: fl
 
 def nfe_plateau(nfe: list[float], window: int, tol: float) -> dict[str, Any] | None:
     """Whether the rollout NFE of the iterations of stage 2 on (``nfe``, in order) has stopped
-    falling: the mean of the last ``window`` is not below the mean of the ``window`` before it by
-    more than ``tol``. Returns the two means when it has, None before ``2 * window`` iterations or
-    while the NFE still falls."""
+    moving: the mean of the last ``window`` is within ``tol`` of the mean of the ``window`` before
+    it. Returns the two means when it is, None before ``2 * window`` iterations or while the NFE
+    still falls or rises (an adaptor started at one step adds steps where they pay: a rise is
+    learning too, not a plateau)."""
     if len(nfe) < 2 * window:
         return None
     before = sum(nfe[-2 * window : -window]) / window
     last = sum(nfe[-window:]) / window
-    if last < before - tol:
+    if abs(last - before) > tol:
         return None
     return {"nfe_mean_before": round(before, 4), "nfe_mean_last": round(last, 4), "window": window, "tol": tol}
 
@@ -321,7 +322,7 @@ class Trainer:
                     plateau = nfe_plateau(nfe_after_switch, cfg.nfe_plateau_window, cfg.nfe_plateau_tol)
                     if plateau is not None:
                         self.stage.stopped = {"iteration": self.iteration, "reason": "rollout NFE plateau", **plateau}
-                        tqdm.write(f"iteration {row['iteration']}: the rollout NFE has stopped falling ({plateau}); stopping")
+                        tqdm.write(f"iteration {row['iteration']}: the rollout NFE has stopped moving ({plateau}); stopping")
                 if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations or self.stage.stopped:
                     self.save()
                 if self.stage.stopped:
