@@ -17,6 +17,7 @@ from d3p_policy import (
     CheckpointTruncatedError,
     DiffusionPolicy,
     Normalizer,
+    golden,
     load_checkpoint,
     save_checkpoint,
 )
@@ -128,8 +129,8 @@ def test_quaternion_observations_get_one_sign_and_survive_the_round_trip(tmp_pat
 
 # What the repository keeps (docs/design.md): a finished run keeps its weights, manifest and logs;
 # its resume state and stage snapshots leave the tree. A run in progress that commits its resume
-# state names itself here until it finishes.
-IN_PROGRESS: set[str] = set()
+# state names itself in checkpoints/in-progress.txt until it finishes (and is pinned only then).
+IN_PROGRESS = golden.in_progress(Path(__file__).resolve().parent.parent / "checkpoints")
 SNAPSHOTS_RESULTS_USE = {"can-d3p/stage1", "square-d3p/stage1"}  # the fixed-K DPPO rows were evaluated on them
 # 181 MiB on 2026-12-24, before issue 35's Square runs on human-style data (each Square checkpoint is
 # 8.5 MiB: BC, two D3P and two DPPO runs add ~45); the whole tree then stays well under the
@@ -141,6 +142,9 @@ def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
     root = Path(__file__).resolve().parent.parent / "checkpoints"
     holding = {p.parent.name for p in root.glob("*/resume.*")}
     assert holding <= IN_PROGRESS, sorted(holding - IN_PROGRESS)
+    assert IN_PROGRESS <= holding, (
+        f"in-progress.txt names runs with no resume state (finished? remove them): {sorted(IN_PROGRESS - holding)}"
+    )
     snapshots = {str(p.parent.relative_to(root)) for p in root.glob("*/stage*/manifest.json")}
     assert snapshots <= SNAPSHOTS_RESULTS_USE | {f"{r}/stage1" for r in IN_PROGRESS}, sorted(snapshots - SNAPSHOTS_RESULTS_USE)
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 2**20
@@ -148,3 +152,14 @@ def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
     for manifest in root.glob("*/manifest.json"):  # what a result needs stays: the weights the manifest names
         weights = json.loads(manifest.read_text())["weights"]
         assert (manifest.parent / weights["file"]).stat().st_size == weights["bytes"], manifest.parent.name
+
+
+def test_a_run_in_progress_is_left_out_of_the_finished_checkpoints(tmp_path: Path) -> None:
+    for name in ("done", "running", "other"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "manifest.json").write_text("{}")
+    (tmp_path / "in-progress.txt").write_text("# resumed next session\nrunning  # stage 2\n\n")
+    assert golden.in_progress(tmp_path) == {"running"}
+    assert [p.name for p in golden.checkpoints(tmp_path)] == ["done", "other"]
+    (tmp_path / "in-progress.txt").unlink()
+    assert [p.name for p in golden.checkpoints(tmp_path)] == ["done", "other", "running"]

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -25,6 +26,7 @@ from d3p_training.data import DatasetError, read_dataset, write_dataset
 from d3p_training.distill import DistillConfig, distill, lr_at
 from d3p_training.evaluate import EvalConfig, evaluate
 from d3p_training.experts import ExpertConfig, SquareExpert
+from d3p_training.resume import ResumeMismatchError
 
 
 @pytest.fixture(scope="module")
@@ -223,6 +225,35 @@ def test_tiny_bc_decreases_loss_writes_checkpoint_and_resumes(lift_dataset: Path
     iters = log_column(out / "log.csv", "iteration")
     assert iters == sorted(iters) and iters[-1] == 400 and len(iters) == len(set(iters))
     assert read_manifest(out)["provenance"]["iterations"] == 400
+
+
+def test_bc_resumes_only_the_run_it_saved(lift_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The same demonstrations at another path resume; other demonstrations or another batch size
+    are refused, naming what differs (on the command line: one line, exit status 2)."""
+    out = tmp_path / "bc"
+    cfg = BCConfig(
+        dataset=lift_dataset, out=out, task="lift", iterations=40, batch_size=16, hidden_dim=32, checkpoint_every=20, log_every=10
+    )
+    train_bc(cfg)
+    moved = tmp_path / "again.hdf5"
+    moved.write_bytes(lift_dataset.read_bytes())
+    train_bc(replace(cfg, dataset=moved, iterations=60))
+    assert read_manifest(out)["provenance"]["iterations"] == 60
+    fewer = tmp_path / "fewer.hdf5"
+    fewer.write_bytes(lift_dataset.read_bytes())
+    with h5py.File(fewer, "a") as f:
+        del f["data/demo_2"]
+    with pytest.raises(ResumeMismatchError, match="data_sha256.*rerun with the data and options it was started with"):
+        train_bc(replace(cfg, dataset=fewer, iterations=80))
+    with pytest.raises(ResumeMismatchError, match="batch_size: saved 16, now 32"):
+        train_bc(replace(cfg, batch_size=32, iterations=80))
+    assert read_manifest(out)["provenance"]["iterations"] == 60  # nothing was overwritten
+    argv = ["bc", "--task", "lift", "--dataset", str(fewer), "--out", str(out), "--iterations", "80", "--batch-size", "16"]
+    argv += ["--hidden-dim", "32", "--checkpoint-every", "20", "--log-every", "10"]
+    capsys.readouterr()
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("d3p-train bc: ") and "data_sha256" in err and err.count("\n") == 1, err
 
 
 def test_distillation_lowers_its_loss_ships_a_cp_checkpoint_and_resumes(lift_dataset: Path, tmp_path: Path) -> None:

@@ -40,6 +40,21 @@ def chunks(policy, obs: np.ndarray, sampler: str) -> tuple[np.ndarray, np.ndarra
     return actions, np.asarray([int(c.nfe[0]) for _, c in out], dtype=np.int64)
 
 
+IN_PROGRESS_FILE = "in-progress.txt"
+
+
+def in_progress(root: Path) -> set[str]:
+    """The runs under ``root`` still training, which commit their resume state so that a later
+    session resumes them: one folder name per line of ``root/in-progress.txt`` (``#`` starts a
+    comment). Their weights change at every checkpoint, so they are pinned when they finish."""
+    path = root / IN_PROGRESS_FILE
+    if not path.exists():
+        return set()
+    names = {line.split("#", 1)[0].strip() for line in path.read_text().splitlines()}
+    return {n for n in names if n}
+
+
 def checkpoints(root: Path) -> list[Path]:
-    """Every checkpoint folder (one with a manifest) under ``root``."""
-    return sorted(p.parent for p in root.glob("*/manifest.json"))
+    """Every finished checkpoint folder under ``root``: one with a manifest, not in progress."""
+    running = in_progress(root)
+    return sorted(p.parent for p in root.glob("*/manifest.json") if p.parent.name not in running)

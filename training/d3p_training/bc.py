@@ -23,7 +23,7 @@ from d3p_sim import get_task
 from .configs import BCConfig
 from .data import make_chunks, read_dataset
 from .provenance import git_revision, provenance
-from .resume import SupervisedRun
+from .resume import SupervisedRun, data_fingerprint, supervised_identity
 from .supervised import fit
 
 
@@ -62,7 +62,8 @@ def train_bc(cfg: BCConfig) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    run = SupervisedRun(cfg.out, model, ema, opt, gen)
+    identity = supervised_identity(cfg, data_sha256=data_fingerprint(obs_np, chunks_np), samples=int(obs_np.shape[0]))
+    run = SupervisedRun(cfg.out, model, ema, opt, gen, identity)
     n = obs_t.shape[0]
 
     def step_loss() -> dict[str, torch.Tensor]:

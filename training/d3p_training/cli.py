@@ -354,7 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         from d3p_policy import CheckpointError  # (not before: --help answers without torch)
 
-        if not isinstance(e, UsageError | CheckpointError):
+        from .resume import ResumeMismatchError
+
+        if not isinstance(e, UsageError | CheckpointError | ResumeMismatchError):
             raise
         print(f"d3p-train {name}: {e}".replace("\n", " ").rstrip(), file=sys.stderr)
         return 2

@@ -27,7 +27,7 @@ from .bc import _jsonable
 from .configs import DistillConfig
 from .data import make_chunks, read_dataset
 from .provenance import git_revision, provenance
-from .resume import SupervisedRun
+from .resume import SupervisedRun, data_fingerprint, supervised_identity
 from .supervised import fit
 
 
@@ -75,7 +75,8 @@ def distill(cfg: DistillConfig) -> dict:
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    run = SupervisedRun(cfg.out, model, ema, opt, gen)
+    data = {"data_sha256": data_fingerprint(obs_np, chunks_np), "samples": int(obs_np.shape[0]), "teacher_sha256": teacher_digest}
+    run = SupervisedRun(cfg.out, model, ema, opt, gen, supervised_identity(cfg, **data))
     n = obs_t.shape[0]
 
     def step_loss() -> dict[str, torch.Tensor]:

@@ -20,6 +20,7 @@ use it), ``upgrade_log_header``: carry a log begun under fewer columns over to t
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import secrets
@@ -27,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
@@ -179,23 +181,75 @@ def upgrade_log_header(path: Path, fields: list[str]) -> None:
     os.replace(tmp, path)
 
 
+class ResumeMismatchError(ValueError):
+    """A resume state written by a different run than the one asked for (other data, other
+    options): resuming would mix two runs, so it is refused with what differs."""
+
+
+def data_fingerprint(*arrays: Any) -> str:
+    """SHA-256 of the training samples (their dtype, shape and bytes): the same demonstrations give
+    the same fingerprint wherever the file lives and however HDF5 laid it out."""
+    digest = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        digest.update(f"{a.dtype.str}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return digest.hexdigest()
+
+
+# The options a supervised run may change when it resumes: its length (the cosine schedule is
+# recomputed for the new length), how often it saves and logs, and where and how fast it runs. The
+# dataset's path may change too (say, demonstrations collected again with the same command): its
+# samples' fingerprint is what is checked, as a teacher's weights' digest is, not its path.
+SUPERVISED_RESUMABLE = frozenset(
+    {"dataset", "teacher", "out", "iterations", "checkpoint_every", "log_every", "threads", "device", "command"}
+)
+
+
+def supervised_identity(config: Any, **data: Any) -> dict[str, Any]:
+    """A BC or distillation run's identity: its options but those in ``SUPERVISED_RESUMABLE``, and
+    ``data`` (the samples' fingerprint and count, a teacher's digest)."""
+    options = {k: v for k, v in asdict(config).items() if k not in SUPERVISED_RESUMABLE}
+    return {**options, **data}
+
+
 class SupervisedRun:
     """The resume state and log of a supervised run (BC, distillation): a model, its EMA, the
     optimiser and the batch generator, plus the iteration and the wall time spent.
 
-        run = SupervisedRun(out, model, ema, opt, gen)   # loads out/resume.* when they exist
+        run = SupervisedRun(out, model, ema, opt, gen, identity)  # loads out/resume.* when they exist
         log = run.open_log(["iteration", "loss", ...])   # log.csv, cut back to the resumed iteration
         run.save(step, elapsed)                          # with every checkpoint
+
+    ``identity`` is what a resume must not change (the data's fingerprint, the options that define
+    the training problem); a state saved under another identity is refused, naming what differs.
+    A state saved before identities were kept resumes unchecked and is given one at its next save.
     """
 
     def __init__(
-        self, out: Path, model: torch.nn.Module, ema: torch.nn.Module, optimizer: torch.optim.Optimizer, generator: torch.Generator
+        self,
+        out: Path,
+        model: torch.nn.Module,
+        ema: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        generator: torch.Generator,
+        identity: dict[str, Any] | None = None,
     ):
         self.out, self.model, self.ema, self.optimizer, self.generator = out, model, ema, optimizer, generator
+        self.identity = json.loads(json.dumps(identity or {}, default=str))
         self.step, self.elapsed = 0, 0.0
         out.mkdir(parents=True, exist_ok=True)
         state = load_state(out)
         if state is not None:
+            saved = state.get("identity")
+            if saved:
+                changed = sorted(k for k in set(saved) | set(self.identity) if saved.get(k) != self.identity.get(k))
+                if changed:
+                    detail = "; ".join(f"{k}: saved {saved.get(k)!r}, now {self.identity.get(k)!r}" for k in changed)
+                    raise ResumeMismatchError(
+                        f"{out / REST} belongs to another run ({detail}); rerun with the data and options it was "
+                        "started with, or train into a new --out"
+                    )
             model.load_state_dict(state["model"])
             ema.load_state_dict(state["ema"])
             optimizer.load_state_dict(state["optimizer"])
@@ -226,6 +280,7 @@ class SupervisedRun:
                 "generator": self.generator.get_state(),
                 "step": step,
                 "elapsed": elapsed,
+                "identity": self.identity,
             },
         )
 
@@ -271,7 +326,7 @@ def restore_rl_state(out: Path, config: RLConfig, policy: Any, parts: dict[str, 
     saved, mine = RLConfig.from_dict(s["config"]).to_dict(), config.to_dict()  # fields added since: their defaults
     changed = sorted(k for k in mine if k not in RESUMABLE_FIELDS and mine[k] != saved[k])
     if changed:
-        raise ValueError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
+        raise ResumeMismatchError(f"{path} was written with a different config ({', '.join(changed)}); use a new --out or the same options")
     if "model" in s:  # states saved before the weights were left to the checkpoint
         policy.model.load_state_dict(s["model"])
         if policy.adaptor is not None:
