@@ -563,3 +563,20 @@ def test_criticality_study_collects_fits_and_plots_and_resumes(tmp_path: Path, t
     before = (out / "episodes.jsonl").read_text()
     run(cfg)
     assert (out / "episodes.jsonl").read_text() == before
+    # another study reads these episodes instead of running them: the same predictor and D3P half
+    other = replace(cfg, out=tmp_path / "again", episodes_from=out)
+    again_summary = run(other)
+    assert not (other.out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text() == before
+    assert again_summary["predictor"] == pytest.approx(summary["predictor"], rel=1e-5)  # the same fit, to float noise
+    mine, theirs = again_summary["d3p"], summary["d3p"]
+    assert mine["chunks"] == theirs["chunks"] and mine["nfe_mean_before_success"] == theirs["nfe_mean_before_success"]
+    assert {p: v["nfe_mean"] for p, v in mine["by_phase"].items()} == {p: v["nfe_mean"] for p, v in theirs["by_phase"].items()}
+    for bad, why in [
+        (replace(other, noise_std=0.2), "other settings \\(noise_std 0.1 there, 0.2 here\\)"),
+        (replace(other, episodes=20), "holds seeds 300000-300011, this study asks for 300000-300019"),
+        (replace(other, episodes_from=tmp_path), "no summary.json there"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            run(bad)
+    assert cli_main(["criticality", "--expert", str(tiny_checkpoint), "--out", str(tmp_path / "x"), "--episodes-from", str(out)]) == 2
+    assert not (tmp_path / "x").exists()  # refused before anything ran (sampler fixed:10 there, fixed:2 here)

@@ -316,9 +316,13 @@ class CriticalityConfig:
     """episode length (None: the task's)"""
     paired: bool = False
     """also run every seed without its perturbation (twice the episodes): the summary then gives the return and success each slip cost"""
+    episodes_from: Path | None = None
+    """read the Monte-Carlo episodes from this earlier study of the same expert and settings instead of running them (to study another D3P policy on them)"""
     command: Command = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if self.episodes_from is not None and Path(self.episodes_from).resolve() == Path(self.out).resolve():
+            raise ValueError("episodes_from must be another study's folder than out")
         if self.episodes < 10 or self.workers < 1 or self.epochs < 1:
             raise ValueError("episodes must be >= 10, workers and epochs >= 1")
         if not (self.noise_std > 0 and 0 < self.gamma <= 1):

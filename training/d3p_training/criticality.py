@@ -19,7 +19,9 @@ With ``paired`` every seed also runs without its perturbation (``unperturbed.jso
 chains and the environment are seeded, so that twin is the same episode up to the perturbed step,
 and the difference of the two returns is what the slip cost, free of how many steps remained.
 
-Episodes are appended to their file as they finish, so an interrupted run resumes.
+Episodes are appended to their file as they finish, so an interrupted run resumes. A second D3P
+policy of the same task is studied on the same episodes with ``episodes_from`` (the folder of the
+study that ran them): the predictor is fitted again on them, and only the D3P half runs.
 """
 
 from __future__ import annotations
@@ -102,17 +104,46 @@ def _work(args: tuple[int, str, float, float, int | None, bool]) -> dict[str, An
     return row
 
 
+# What must match for one study to use another's Monte-Carlo episodes (``episodes_from``).
+SHARED_SETTINGS = ("sampler", "noise_std", "gamma", "horizon", "paired")
+
+
+def check_episode_source(cfg: CriticalityConfig, expert_sha256: str) -> None:
+    """Refuse ``cfg.episodes_from`` unless it is a finished study of the same expert weights, under
+    the same Monte-Carlo settings, that holds every seed ``cfg`` asks for."""
+    src = Path(cfg.episodes_from)  # type: ignore[arg-type]
+    try:
+        theirs = json.loads((src / "summary.json").read_text())
+    except FileNotFoundError:
+        raise ValueError(f"--episodes-from {src}: no summary.json there (not a finished criticality study)") from None
+    if theirs.get("expert_sha256") != expert_sha256:
+        raise ValueError(f"--episodes-from {src}: its episodes are of another expert ({theirs.get('expert')}), not {cfg.expert}")
+    mine = asdict(cfg)
+    differ = [f"{k} {theirs['config'].get(k)!r} there, {mine[k]!r} here" for k in SHARED_SETTINGS if theirs["config"].get(k) != mine[k]]
+    if differ:
+        raise ValueError(f"--episodes-from {src}: its episodes were run with other settings ({'; '.join(differ)})")
+    lo, n = theirs["config"]["seed"], theirs["config"]["episodes"]
+    if not (lo <= cfg.seed and cfg.seed + cfg.episodes <= lo + n):
+        raise ValueError(
+            f"--episodes-from {src}: it holds seeds {lo}-{lo + n - 1}, this study asks for {cfg.seed}-{cfg.seed + cfg.episodes - 1}"
+        )
+
+
 def collect(cfg: CriticalityConfig) -> list[dict[str, Any]]:
     """Run the episodes not yet in ``episodes.jsonl`` (and, paired, their unperturbed twins not yet
     in ``unperturbed.jsonl``); return every episode of this config's seeds, a paired one with its
-    twin's ``return_unperturbed`` and ``success_unperturbed``."""
+    twin's ``return_unperturbed`` and ``success_unperturbed``. With ``episodes_from`` nothing runs:
+    the episodes are read from that study's files (checked by ``check_episode_source``)."""
     cfg.out.mkdir(parents=True, exist_ok=True)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    files = {True: cfg.out / "episodes.jsonl", False: cfg.out / "unperturbed.jsonl"}
+    src = cfg.out if cfg.episodes_from is None else Path(cfg.episodes_from)
+    files = {True: src / "episodes.jsonl", False: src / "unperturbed.jsonl"}
     todo = []
     for perturb in (True, False) if cfg.paired else (True,):
         done = {r["seed"] for r in _read_episodes(files[perturb])}
         todo += [(s, cfg.sampler, cfg.noise_std, cfg.gamma, cfg.horizon, perturb) for s in seeds if s not in done]
+    if todo and cfg.episodes_from is not None:
+        raise ValueError(f"--episodes-from {src}: {len(todo)} of the episodes asked for are missing there; finish that study first")
     if todo:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
@@ -327,6 +358,8 @@ def run(cfg: CriticalityConfig) -> dict[str, Any]:
     from d3p_policy import load_checkpoint, read_manifest
 
     t0 = time.time()
+    if cfg.episodes_from is not None:
+        check_episode_source(cfg, read_manifest(cfg.expert)["weights"]["sha256"])
     rows = collect(cfg)
     expert = load_checkpoint(cfg.expert)
     predict, fit, net = fit_predictor(cfg, rows, expert.normalizer.normalize_obs)
