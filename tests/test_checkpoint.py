@@ -136,6 +136,15 @@ SNAPSHOTS_RESULTS_USE = {"can-d3p/stage1", "square-d3p/stage1"}  # the fixed-K D
 # 8.5 MiB: BC, two D3P and two DPPO runs add ~45); the whole tree then stays well under the
 # 512 MiB a submission may hold. Past this limit, prune superseded runs rather than raise it.
 TREE_LIMIT_MIB = 240
+# What a run in progress commits on top, until it finishes: its resume state (19.7 MB for a Square
+# D3P run) and stage-1 snapshot (8.5 MiB).
+WITH_RUNS_IN_PROGRESS_LIMIT_MIB = 300
+
+
+def _transient(path: Path, root: Path) -> bool:
+    """A file that leaves the tree when its run finishes: an in-progress run's resume state or snapshot."""
+    run, *rest = path.relative_to(root).parts
+    return run in IN_PROGRESS and (path.name.startswith("resume.") or (len(rest) > 1 and rest[0].startswith("stage")))
 
 
 def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
@@ -147,8 +156,13 @@ def test_the_repository_keeps_no_resume_state_of_finished_runs() -> None:
     )
     snapshots = {str(p.parent.relative_to(root)) for p in root.glob("*/stage*/manifest.json")}
     assert snapshots <= SNAPSHOTS_RESULTS_USE | {f"{r}/stage1" for r in IN_PROGRESS}, sorted(snapshots - SNAPSHOTS_RESULTS_USE)
-    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 2**20
-    assert size < TREE_LIMIT_MIB, f"checkpoints/ holds {size:.0f} MiB (limit {TREE_LIMIT_MIB} MiB)"
+    files = [p for p in root.rglob("*") if p.is_file()]
+    kept = sum(p.stat().st_size for p in files if not _transient(p, root)) / 2**20
+    assert kept < TREE_LIMIT_MIB, f"checkpoints/ keeps {kept:.0f} MiB (limit {TREE_LIMIT_MIB} MiB)"
+    size = sum(p.stat().st_size for p in files) / 2**20
+    assert size < WITH_RUNS_IN_PROGRESS_LIMIT_MIB, (
+        f"checkpoints/ holds {size:.0f} MiB with the runs in progress (limit {WITH_RUNS_IN_PROGRESS_LIMIT_MIB})"
+    )
     for manifest in root.glob("*/manifest.json"):  # what a result needs stays: the weights the manifest names
         weights = json.loads(manifest.read_text())["weights"]
         assert (manifest.parent / weights["file"]).stat().st_size == weights["bytes"], manifest.parent.name
