@@ -24,7 +24,7 @@ from d3p_training.cli import main as cli_main
 from d3p_training.collect import rollout_expert
 from d3p_training.data import DatasetError, read_dataset, write_dataset
 from d3p_training.distill import DistillConfig, distill, lr_at
-from d3p_training.evaluate import EvalConfig, evaluate
+from d3p_training.evaluate import EvalConfig, OutputFolderError, evaluate
 from d3p_training.experts import ExpertConfig, SquareExpert
 from d3p_training.resume import ResumeMismatchError
 
@@ -331,6 +331,21 @@ def test_evaluate_two_short_episodes(lift_dataset: Path, tmp_path: Path) -> None
     resumed = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3"], episodes=4, workers=1, horizon=12))
     assert resumed["episodes_this_run"] == 1 and resumed["wall_time_s_total"] is None
     assert resumed["samplers"]["fixed:3"]["episodes"] == 4
+    # Another folder takes these episodes instead of running them, and runs only the seed they lack;
+    # that one is the episode this folder would have run (an episode is a function of its seed).
+    other = tmp_path / "copy"
+    copy = evaluate(EvalConfig(checkpoint=ckpt, out=other, samplers=["fixed:3"], episodes=5, workers=1, horizon=12, episodes_from=out))
+    assert copy["episodes_copied"] == {"from": str(out), "episodes": 4} and copy["episodes_this_run"] == 1
+    theirs = {r["seed"]: r for r in map(json.loads, (out / "episodes-fixed3.jsonl").read_text().splitlines())}
+    mine = {r["seed"]: r for r in map(json.loads, (other / "episodes-fixed3.jsonl").read_text().splitlines())}
+    assert sorted(mine) == list(range(100_000, 100_005)) and all(mine[k] == theirs[k] for k in theirs)
+    fifth = evaluate(EvalConfig(checkpoint=ckpt, out=out, samplers=["fixed:3"], episodes=5, workers=1, horizon=12))
+    ran = json.loads((out / "episodes-fixed3.jsonl").read_text().splitlines()[-1])
+    assert fifth["episodes_this_run"] == 1 and {k: v for k, v in ran.items() if not k.endswith("_s")} == {
+        k: v for k, v in mine[100_004].items() if not k.endswith("_s")
+    }
+    with pytest.raises(OutputFolderError, match="not of these weights at this horizon"):
+        evaluate(EvalConfig(checkpoint=ckpt, out=tmp_path / "h", samplers=["fixed:3"], episodes=2, workers=1, horizon=8, episodes_from=out))
 
 
 def test_bc_records_the_revision_it_started_from(lift_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

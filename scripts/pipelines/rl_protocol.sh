@@ -19,6 +19,8 @@
 #   nohup scripts/pipelines/rl_protocol.sh square 0 60 > logs/protocol-square-s0.log 2>&1 &
 # STAGE=train or STAGE=eval runs only that half. D3P_ARGS="..." goes to the D3P run only (flags a
 # DPPO run refuses, such as --adaptor-warm-start-nfe or --nfe-plateau-window 10).
+# BC_FRONTIER=results/bc/... (an evaluation of the same BC checkpoint on the same seeds, such as its
+# fixed-K frontier) lends the BC cells the episodes it already holds, so they are not run again.
 set -euo pipefail
 task=$1; seed=$2; iterations=$3; shift 3
 cd "$(dirname "$0")/../.."
@@ -58,4 +60,4 @@ for k in 10 5 4 3 2 "$nfe_k"; do
   case " ${samplers[*]} " in *" --sampler fixed:$k "*) ;; *) samplers+=(--sampler "fixed:$k") ;; esac
 done
 ev --checkpoint "$dppo" --out "results/rl/$task/dppo-$run" "${samplers[@]}"
-ev --checkpoint "$bc" --out "$bc_cells" "${samplers[@]}"
+ev --checkpoint "$bc" --out "$bc_cells" ${BC_FRONTIER:+--episodes-from "$BC_FRONTIER"} "${samplers[@]}"

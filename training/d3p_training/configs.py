@@ -260,6 +260,8 @@ class EvalConfig:
     """episode length (None: the task's horizon)"""
     device: str = "cpu"
     """device of the policy in each worker"""
+    episodes_from: Path | None = None
+    """an earlier evaluation of the same checkpoint and horizon: its episodes of these samplers and seeds are copied in, not run again (an episode is a function of its seed)"""
     command: Command = field(default_factory=list)
 
     def __post_init__(self) -> None:

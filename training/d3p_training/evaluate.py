@@ -180,6 +180,32 @@ def _claim(out: Path, checkpoint: Path, sha256: str, horizon: int | None) -> Non
         (out / "source.json").write_text(json.dumps(mine, indent=2) + "\n")
 
 
+def _copy_episodes(src: Path, out: Path, samplers: list[str], seeds: list[int], sha256: str, horizon: int | None) -> int:
+    """Append to ``out`` the episodes of ``samplers`` and ``seeds`` that ``src``, an evaluation of
+    the same weights and horizon, holds and ``out`` lacks; returns how many. An evaluation episode
+    is a function of its seed (the environment's and the chains' noise are seeded from it), so a
+    copy is the episode a rerun would give, without its cost."""
+    try:
+        theirs = json.loads((src / "source.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError) as e:
+        raise OutputFolderError(f"--episodes-from {src}: no readable source.json there ({e}); not an evaluation folder") from None
+    if theirs.get("checkpoint_sha256") != sha256 or theirs.get("horizon") != horizon:
+        raise OutputFolderError(
+            f"--episodes-from {src}: its episodes are of {theirs.get('checkpoint')} at horizon {theirs.get('horizon')}, "
+            "not of these weights at this horizon"
+        )
+    wanted, copied = set(seeds), 0
+    for s in samplers:
+        have = {r["seed"] for r in _read_episodes(_episodes_path(out, s))}
+        rows = [r for r in _read_episodes(_episodes_path(src, s)) if r["seed"] in wanted and r["seed"] not in have]
+        rows = list({r["seed"]: r for r in sorted(rows, key=lambda r: r["seed"])}.values())  # one per seed
+        if rows:
+            with open(_episodes_path(out, s), "a") as f:
+                f.writelines(json.dumps(r) + "\n" for r in rows)
+            copied += len(rows)
+    return copied
+
+
 def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Run (or finish) every sampler's episodes; write summary.json and plot.png. Returns the summary."""
     manifest = read_manifest(cfg.checkpoint)
@@ -188,6 +214,9 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     out = cfg.results
     _claim(out, cfg.checkpoint, manifest["weights"]["sha256"], cfg.horizon)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    copied = 0
+    if cfg.episodes_from is not None:
+        copied = _copy_episodes(Path(cfg.episodes_from), out, cfg.samplers, seeds, manifest["weights"]["sha256"], cfg.horizon)
     todo = []
     for s in cfg.samplers:
         done = {r["seed"] for r in _read_episodes(_episodes_path(out, s))}
@@ -222,6 +251,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         "episodes_this_run": len(todo),
         "samplers": summaries,
     }
+    if copied:
+        result["episodes_copied"] = {"from": str(cfg.episodes_from), "episodes": copied}
     # The total is known only while every episode in the folder was run by an evaluation that
     # wrote its summary: an interrupted run leaves episodes but not its time. Then it is null.
     result["wall_time_s_total"] = round(wall, 1) if found == 0 else None
