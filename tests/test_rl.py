@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ServerThread, log_column, make_checkpoint, make_policy, random_obs
+from conftest import ServerThread, log_column, make_checkpoint, make_policy, random_obs, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_policy.networks import next_level
@@ -320,6 +320,40 @@ def _rl_args(base: Path, out: Path, iterations: int) -> list[str]:
             "--iterations", str(iterations), "--n-envs", "2", "--env-workers", "2", "--horizon", "12",
             "--set", "critic_warmup_iterations=1", "--set", "zeta1=-1", "--set", "save_every=1",
             "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "batch_reference_chunk_steps=null", "--set", "threads=1"]  # fmt: skip
+
+
+def _last_logged(log: Path) -> int:
+    return log_column(log, "iteration")[-1] if log.exists() and len(log.read_text().splitlines()) > 1 else -1
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_run_after_its_iteration_saved(tmp_path: Path) -> None:
+    """Between two checkpoints (save_every 1000), SIGTERM still loses nothing: the run saves the
+    iteration it was in, exits 143 so that a pipeline stops, and resumes from there."""
+    base = make_checkpoint(tmp_path / "base", adaptor=False)
+    out = tmp_path / "rl"
+
+    def args(iterations: int) -> list[str]:
+        return [a if a != "save_every=1" else "save_every=1000" for a in _rl_args(base, out, iterations)]
+
+    proc = subprocess.Popen(args(1000), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: _last_logged(out / "log.csv") >= 1, timeout=180, what="two logged iterations")
+        assert not (out / "resume.json").exists()  # no checkpoint yet: what SIGTERM saves is all there is
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, stderr[-3000:]
+    assert "stopped by SIGTERM after iteration" in stderr
+    logged = log_column(out / "log.csv", "iteration")
+    saved = read_manifest(out)["provenance"]["iterations"]
+    assert saved == len(logged) and logged == list(range(saved))  # the iteration in progress finished and was saved
+    assert json.loads(stdout.strip().splitlines()[-2])["interrupted"] is True
+    done = subprocess.run(args(saved + 1), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"resuming from iteration {saved}" in done.stdout
+    assert log_column(out / "log.csv", "iteration") == list(range(saved + 1))
 
 
 @pytest.mark.slow

@@ -149,13 +149,18 @@ def _evaluate(cfg: EvalConfig) -> None:
 def _rl(cmd: RLCommand) -> None:
     from d3p_policy import read_manifest
 
-    from .rl.trainer import Trainer
+    from .rl.trainer import STOPPED_BY_SIGNAL, Trainer
 
     read_manifest(cmd.checkpoint)  # a missing or foreign checkpoint fails here, not after the envs start
     backend = _value(cmd.backend)
     trainer = Trainer(cmd.config, cmd.checkpoint, cmd.out, command=_command(cmd), env_backend=backend, ray_address=cmd.ray_address)
-    print(json.dumps(trainer.run()))
+    result = trainer.run()
+    print(json.dumps(result))
     print(f"wrote {cmd.out} (log: {cmd.out / 'log.csv'})")
+    if result.get("interrupted"):
+        # not 0, so that a pipeline (set -e) stops here instead of going on to its next step
+        print(f"stopped by SIGTERM after iteration {result['iterations']}, saved; rerun the same command to go on", file=sys.stderr)
+        raise SystemExit(STOPPED_BY_SIGNAL)
 
 
 def _trace(cfg: TraceConfig) -> None:

@@ -14,7 +14,9 @@ stage, iteration, and the sha256 of the checkpoint's weights, which it does not 
 time) is replaced with it, so a killed run resumes from its last checkpoint when
 the same command runs again, on this machine or from a fresh clone where it is committed. The
 random streams need no state of their own: each iteration seeds its rollout noise and minibatch
-order from the run's seed and the iteration number.
+order from the run's seed and the iteration number. SIGTERM to the trainer (``pkill -TERM -f
+"d3p-train rl"``, or a scheduler's preemption notice) stops it after the iteration in progress,
+saved, so nothing since the last checkpoint is lost; a second SIGTERM kills it at once.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +61,33 @@ from .vecenv import EnvWorkerLost, VecEnv
 from .warmstart import warm_start_adaptor
 
 MAX_REDOS = 3  # rollouts redone per iteration after a lost environment worker, before giving up
+STOPPED_BY_SIGNAL = 143  # the exit status of a run stopped (and saved) on SIGTERM: 128 + 15, as a shell reports it
+
+
+class _StopOnSigterm:
+    """While active, the first SIGTERM only asks the loop to stop after its iteration (it saves,
+    then ends); a second one restores the default and kills. Outside the main thread (where
+    Python cannot install handlers) it does nothing."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: Any = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.requested = True
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        tqdm.write("SIGTERM: stopping after this iteration, saved (send it again to kill now)")
+
+    def __enter__(self) -> _StopOnSigterm:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+
 STAGE1_DIR = "stage1"  # the policy when stage 1 ended: the run's paired DPPO baseline
 LOG_FIELDS = [
     "iteration", "stage", "epochs", "episodes", "success_rate", "return_mean", "nfe_mean", "nfe_std", "nfe_deterministic",
@@ -291,7 +322,7 @@ class Trainer:
         tb = _tensorboard(self.out / "tb")
         log_path = self.out / "log.csv"
         new_log = not resumed or not log_path.exists()  # no saved state: the run starts over, so does its log
-        with self._envs() as vec, open(log_path, "w" if new_log else "a", newline="") as f:
+        with _StopOnSigterm() as stop, self._envs() as vec, open(log_path, "w" if new_log else "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=LOG_FIELDS, lineterminator="\n")
             if new_log:
                 writer.writeheader()
@@ -323,9 +354,9 @@ class Trainer:
                     if plateau is not None:
                         self.stage.stopped = {"iteration": self.iteration, "reason": "rollout NFE plateau", **plateau}
                         tqdm.write(f"iteration {row['iteration']}: the rollout NFE has stopped moving ({plateau}); stopping")
-                if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations or self.stage.stopped:
+                if self.iteration % cfg.save_every == 0 or self.iteration == cfg.iterations or self.stage.stopped or stop.requested:
                     self.save()
-                if self.stage.stopped:
+                if self.stage.stopped or stop.requested:
                     break
             bar.close()
         if tb is not None:
@@ -338,6 +369,7 @@ class Trainer:
             "stopped": self.stage.stopped,
             "wall_s": self.wall_s,
             "rollouts_redone": self.rollouts_redone,
+            "interrupted": stop.requested,  # by SIGTERM, saved at this iteration: rerun the command to go on
         }
 
     def _still_stopped(self) -> bool:
