@@ -46,6 +46,12 @@ def log_column(path: Path, column: str, kind: type = int) -> list:
         return [kind(row[column]) for row in csv.DictReader(f)]
 
 
+def last_logged(path: Path) -> int:
+    """The last iteration a run's log.csv holds; -1 while it has no row (or does not exist yet)."""
+    rows = log_column(path, "iteration") if path.exists() else []
+    return rows[-1] if rows else -1
+
+
 def wait_for(condition: Callable[[], bool], timeout: float = 10.0, what: str = "condition") -> None:
     """Poll ``condition`` until it holds; fail the test (not hang it) after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ServerThread, log_column, make_checkpoint, make_policy, random_obs, wait_for
+from conftest import ServerThread, last_logged, log_column, make_checkpoint, make_policy, random_obs, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_policy.networks import next_level
@@ -322,10 +322,6 @@ def _rl_args(base: Path, out: Path, iterations: int) -> list[str]:
             "--set", "batch_size=64", "--set", "adaptor_batch_size=64", "--set", "batch_reference_chunk_steps=null", "--set", "threads=1"]  # fmt: skip
 
 
-def _last_logged(log: Path) -> int:
-    return log_column(log, "iteration")[-1] if log.exists() and len(log.read_text().splitlines()) > 1 else -1
-
-
 @pytest.mark.slow
 def test_sigterm_stops_a_run_after_its_iteration_saved(tmp_path: Path) -> None:
     """Between two checkpoints (save_every 1000), SIGTERM still loses nothing: the run saves the
@@ -338,7 +334,7 @@ def test_sigterm_stops_a_run_after_its_iteration_saved(tmp_path: Path) -> None:
 
     proc = subprocess.Popen(args(1000), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for(lambda: _last_logged(out / "log.csv") >= 1, timeout=180, what="two logged iterations")
+        wait_for(lambda: last_logged(out / "log.csv") >= 1, timeout=180, what="two logged iterations")
         assert not (out / "resume.json").exists()  # no checkpoint yet: what SIGTERM saves is all there is
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=120)

@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import log_column, quat_matrix, wait_for
+from conftest import last_logged, log_column, quat_matrix, wait_for
 
 from d3p_policy import load_checkpoint, read_manifest
 from d3p_sim import OBS_KEYS, TASKS, TaskEnv, make_env
@@ -378,11 +378,6 @@ def test_cli_help_documents_every_subcommand(capsys: pytest.CaptureFixture[str])
         assert "--task" in text or "--checkpoint" in text
 
 
-def _last_logged(log: Path) -> int:
-    rows = log_column(log, "iteration")
-    return rows[-1] if rows else -1
-
-
 @pytest.mark.slow
 def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "bc"
@@ -399,7 +394,7 @@ def test_bc_killed_mid_run_resumes_from_last_checkpoint(lift_dataset: Path, tmp_
             pytest.fail("no checkpoint at 200 iterations within 120 s")
         # Let it log past its last checkpoint before it dies, so the resume must drop those rows.
         saved_at = read_manifest(out)["provenance"]["iterations"]
-        wait_for(lambda: _last_logged(out / "log.csv") > saved_at + 10, timeout=60, what="log rows past the checkpoint")
+        wait_for(lambda: last_logged(out / "log.csv") > saved_at + 10, timeout=60, what="log rows past the checkpoint")
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
