@@ -17,6 +17,7 @@ import gate_oracle  # noqa: E402
 import gate_signal  # noqa: E402
 import hold_probe  # noqa: E402
 import phase_nfe  # noqa: E402
+import rollout_noise  # noqa: E402
 import square_yaw_breakdown  # noqa: E402
 
 
@@ -127,3 +128,23 @@ def test_episode_anatomy_replays_the_evaluated_episode() -> None:
     assert (a["success"], a["return"]) == (row["success"], row["return"])
     assert sum(a["steps_by_phase"].values()) == TASKS["lift"].horizon
     assert 0.0 <= a["still_share"] <= 1.0 and a["last_phase"] in a["steps_by_phase"]
+
+
+def test_rollout_noise_chains_are_the_policys_chain_at_eta_0_and_sample_around_it_above() -> None:
+    import torch
+
+    from d3p_policy import load_checkpoint
+
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints" / "lift-bc"
+    policy = load_checkpoint(ckpt)
+    obs = np.zeros((3, policy.spec.obs_dim), np.float32)
+    mine, nfe = rollout_noise.chain_actions(policy, obs, 2, 0.0, 0.0, torch.Generator().manual_seed(5))
+    theirs, chain = policy.sample(obs, "fixed:2", generator=torch.Generator().manual_seed(5))
+    np.testing.assert_allclose(mine, theirs, atol=1e-6)
+    assert nfe.tolist() == chain.nfe.tolist() == [2, 2, 2]
+    noisy, _ = rollout_noise.chain_actions(policy, obs, 2, 1.0, 0.1, torch.Generator().manual_seed(5))
+    assert not np.allclose(noisy, theirs, atol=1e-3)  # eta 1 and the floor do sample
+    row = rollout_noise.episode(str(ckpt), 110_000, 1, 1.0, 0.1, horizon=8)
+    assert row["k"] == 1 and isinstance(row["success"], bool) and 0 <= row["return"] <= 8
+    with pytest.raises(Exception, match="K:ETA:STD_MIN"):
+        rollout_noise.parse_chain("2:1.0")
