@@ -26,6 +26,13 @@ def _log_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def in_progress(root: Path) -> set[str]:
+    """The runs ``root/in-progress.txt`` names (d3p_policy.golden.in_progress, kept import-free)."""
+    path = root / "in-progress.txt"
+    lines = path.read_text().splitlines() if path.exists() else []
+    return {n for n in (line.split("#", 1)[0].strip() for line in lines) if n}
+
+
 def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
@@ -544,6 +551,7 @@ def _rl_runs_table() -> list[str]:
     """Every committed RL run: command, wall time, environment steps and steps per second. Runs
     whose manifest predates the env-step count get it from log.csv (chunk steps × Ta)."""
     rows = ["| run | mode | iterations | env steps | wall time | env steps/s | command |", "|---|---|---|---|---|---|---|"]
+    running = in_progress(ROOT / "checkpoints")
     dirs = sorted(d for d in (ROOT / "checkpoints").glob("**/manifest.json"))
     for man in dirs:
         m = _load(man)
@@ -558,9 +566,8 @@ def _rl_runs_table() -> list[str]:
         wall = p.get("wall_time_s")
         rate = p.get("env_steps_per_s") or (round(steps / wall, 1) if steps and wall else None)
         name = man.parent.relative_to(ROOT / "checkpoints")
-        rows.append(
-            f"| {name} | {p['stage']} | {p.get('iterations')} | {steps or 0:,} | {_fmt_min(wall)} | {rate or '—'} | `{p.get('command', '')}` |"
-        )
+        iters = f"{p.get('iterations')} so far (in progress)" if str(name) in running else p.get("iterations")
+        rows.append(f"| {name} | {p['stage']} | {iters} | {steps or 0:,} | {_fmt_min(wall)} | {rate or '—'} | `{p.get('command', '')}` |")
     return rows
 
 
