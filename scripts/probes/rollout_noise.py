@@ -3,12 +3,12 @@
 Probe of 2026-12-25 (issue 35, item 3). The Square human-v3 D3P run's rollouts fell from 85% (stage
 1, K = 10) to 3% success in the first stage-2 iterations, at 1.5 NFE, though the same BC policy
 succeeds 87% of the time with 2 deterministic steps. An RL rollout samples every transition: DDIM
-with eta (``RLConfig.eta``, 1 by default) and a floor ``std_min`` (0.1) on its std. At a long stride
-eta = 1 throws most of the prediction away (the transition from the top level keeps almost none of
-the predicted noise direction and draws its own), so a 1–2-step stochastic chain is a worse sampler
-than the deterministic one the policy is evaluated with. This probe runs the same episodes under
-each (K, eta, std_min) asked for, the chains sampled as ``rollout.sample_chains`` samples them, and
-prints the success and return of each:
+with eta (``RLConfig.eta``, 1 by default) and a floor ``std_min`` (0.1) on its std, so the first
+suspect was that noise at long strides. This probe runs the same episodes under each (K, eta,
+std_min) asked for, the chains sampled as ``rollout.sample_chains`` samples them, and prints the
+success and return of each. What it found (docs/results-notes.md, "Square on human-style data
+under the protocol"): the noise costs nothing at K = 2; it was stage 1's DPPO at K = 10 that left
+the one-step chain at 0%.
 
     .venv/bin/python scripts/probes/rollout_noise.py --checkpoint checkpoints/square-bc-human-v3 \\
         --chain 10:1.0:0.1 --chain 2:1.0:0.1 --chain 2:0.0:0 --episodes 16 --out /tmp/noise.json

@@ -110,19 +110,15 @@ def _distill(cfg: DistillConfig) -> None:
 
 
 def _criticality(cfg: CriticalityConfig) -> None:
-    from d3p_policy import read_manifest
-
-    from .criticality import check_episode_source, run
+    from .criticality import EpisodeSourceError, run
 
     _check_samplers(cfg.expert, [cfg.sampler])
     if cfg.d3p is not None:
         _check_samplers(cfg.d3p, ["d3p"])
-    if cfg.episodes_from is not None:
-        try:
-            check_episode_source(cfg, read_manifest(cfg.expert)["weights"]["sha256"])
-        except ValueError as e:
-            raise UsageError(str(e)) from None
-    s = run(cfg)
+    try:
+        s = run(cfg)  # an unusable --episodes-from is refused before anything runs
+    except EpisodeSourceError as e:
+        raise UsageError(str(e)) from None
     print(json.dumps({k: s[k] for k in ("task", "episodes", "expert_success_rate", "predictor", "perturbed_return_by_phase")}, indent=2))
     if "d3p" in s:
         print(json.dumps(s["d3p"], indent=2))

@@ -108,6 +108,10 @@ def _work(args: tuple[int, str, float, float, int | None, bool]) -> dict[str, An
 SHARED_SETTINGS = ("sampler", "noise_std", "gamma", "horizon", "paired")
 
 
+class EpisodeSourceError(ValueError):
+    """``episodes_from`` names a folder whose episodes this study cannot use."""
+
+
 def check_episode_source(cfg: CriticalityConfig, expert_sha256: str) -> None:
     """Refuse ``cfg.episodes_from`` unless it is a finished study of the same expert weights, under
     the same Monte-Carlo settings, that holds every seed ``cfg`` asks for."""
@@ -115,16 +119,16 @@ def check_episode_source(cfg: CriticalityConfig, expert_sha256: str) -> None:
     try:
         theirs = json.loads((src / "summary.json").read_text())
     except FileNotFoundError:
-        raise ValueError(f"--episodes-from {src}: no summary.json there (not a finished criticality study)") from None
+        raise EpisodeSourceError(f"--episodes-from {src}: no summary.json there (not a finished criticality study)") from None
     if theirs.get("expert_sha256") != expert_sha256:
-        raise ValueError(f"--episodes-from {src}: its episodes are of another expert ({theirs.get('expert')}), not {cfg.expert}")
+        raise EpisodeSourceError(f"--episodes-from {src}: its episodes are of another expert ({theirs.get('expert')}), not {cfg.expert}")
     mine = asdict(cfg)
     differ = [f"{k} {theirs['config'].get(k)!r} there, {mine[k]!r} here" for k in SHARED_SETTINGS if theirs["config"].get(k) != mine[k]]
     if differ:
-        raise ValueError(f"--episodes-from {src}: its episodes were run with other settings ({'; '.join(differ)})")
+        raise EpisodeSourceError(f"--episodes-from {src}: its episodes were run with other settings ({'; '.join(differ)})")
     lo, n = theirs["config"]["seed"], theirs["config"]["episodes"]
     if not (lo <= cfg.seed and cfg.seed + cfg.episodes <= lo + n):
-        raise ValueError(
+        raise EpisodeSourceError(
             f"--episodes-from {src}: it holds seeds {lo}-{lo + n - 1}, this study asks for {cfg.seed}-{cfg.seed + cfg.episodes - 1}"
         )
 
@@ -143,7 +147,7 @@ def collect(cfg: CriticalityConfig) -> list[dict[str, Any]]:
         done = {r["seed"] for r in _read_episodes(files[perturb])}
         todo += [(s, cfg.sampler, cfg.noise_std, cfg.gamma, cfg.horizon, perturb) for s in seeds if s not in done]
     if todo and cfg.episodes_from is not None:
-        raise ValueError(f"--episodes-from {src}: {len(todo)} of the episodes asked for are missing there; finish that study first")
+        raise EpisodeSourceError(f"--episodes-from {src}: {len(todo)} of the episodes asked for are missing there; finish that study first")
     if todo:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
