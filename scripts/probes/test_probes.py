@@ -12,6 +12,8 @@ import pytest
 from d3p_sim import TASKS, TaskEnv, gate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the probes are scripts, not a package
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))  # conftest's make_policy
+import adaptor_spread  # noqa: E402
 import episode_anatomy  # noqa: E402
 import gate_oracle  # noqa: E402
 import gate_signal  # noqa: E402
@@ -148,3 +150,27 @@ def test_rollout_noise_chains_are_the_policys_chain_at_eta_0_and_sample_around_i
     assert row["k"] == 1 and isinstance(row["success"], bool) and 0 <= row["return"] <= 8
     with pytest.raises(Exception, match="K:ETA:STD_MIN"):
         rollout_noise.parse_chain("2:1.0")
+
+
+def test_adaptor_spread_reads_the_chain_the_mean_stride_serves() -> None:
+    """A constant mean stride of 6.4 serves 10 -> 4 -> 0 on every state (two steps, no spread); a
+    head that moves the mean with the state shows the spread, and drawing the stride from a wide
+    Gaussian gives chains of other lengths."""
+    import torch
+    from conftest import make_policy
+
+    policy = make_policy(adaptor=True)
+    obs = np.random.default_rng(0).normal(size=(64, policy.spec.obs_dim)).astype(np.float32)
+    with torch.no_grad():
+        policy.adaptor.head.weight.zero_()
+        policy.adaptor.head.bias.fill_(6.4)
+        policy.adaptor.log_std.fill_(1.0)
+    out = adaptor_spread.spread(policy, obs, seed=0)
+    assert out["served_nfe"] == {"2": 64} and out["served_first_level"] == {"4": 64}
+    assert [s["levels"] for s in out["per_step"]] == [{"10": 64}, {"4": 64}]
+    assert out["per_step"][0]["mean_stride"]["std"] == pytest.approx(0.0, abs=1e-6)
+    assert len(out["drawn_stride_nfe"]) > 1  # std e: strides from below 1 to above 10
+    with torch.no_grad():
+        policy.adaptor.head.weight.normal_(0.0, 1.0)
+    moved = adaptor_spread.spread(policy, obs, seed=0)["per_step"][0]["mean_stride"]
+    assert moved["std"] > 0.1 and moved["min"] < moved["max"]
