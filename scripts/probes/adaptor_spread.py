@@ -37,17 +37,17 @@ from d3p_training.data import read_dataset
 
 
 class Recorder:
-    """A stride rule that asks the adaptor as D3P does and keeps, per chain step, the mean stride of
-    every row still denoising (and the level it was asked at)."""
+    """D3P's served stride rule (``AdaptorStrides`` with the mean stride) that also keeps, per chain
+    step, the mean stride of every row still denoising and the level it was asked at."""
 
-    def __init__(self, rule: AdaptorStrides):
-        self.rule = rule
+    def __init__(self, adaptor):
+        self.adaptor = adaptor
         self.steps: list[tuple[np.ndarray, np.ndarray]] = []  # (levels, mean strides) per call
 
     def __call__(self, obs: torch.Tensor, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        mean, _ = self.rule.adaptor(obs, x, level)
-        self.steps.append((level.cpu().numpy().copy(), mean.detach().cpu().numpy().copy()))
-        return self.rule(obs, x, level)
+        mean, _ = self.adaptor(obs, x, level)
+        self.steps.append((level.cpu().numpy().copy(), mean.cpu().numpy().copy()))
+        return next_level(level, mean)
 
 
 def stats(x: np.ndarray) -> dict[str, float]:
@@ -66,11 +66,10 @@ def spread(policy, obs: np.ndarray, seed: int) -> dict:
     if policy.adaptor is None:
         raise ValueError("the checkpoint has no adaptor: this probe reads a D3P policy")
     on = policy.normalizer.normalize_obs(torch.as_tensor(obs, dtype=torch.float32))
-    rec = Recorder(AdaptorStrides(policy.adaptor, deterministic=True))
+    rec = Recorder(policy.adaptor)
     served = sample_chain(policy.model, policy.schedule, on, rec, eta=0.0, generator=torch.Generator().manual_seed(seed))
     per_step = [{"step": i, "rows": int(len(m)), "levels": histogram(lv), "mean_stride": stats(m)} for i, (lv, m) in enumerate(rec.steps)]
-    top = rec.steps[0][1]
-    first = next_level(torch.full((len(top),), policy.schedule.num_levels), torch.as_tensor(top)).numpy()
+    first = np.array([levels[1] for levels in served.levels])  # each chain's level after its first step
     drawn = AdaptorStrides(policy.adaptor, deterministic=False, generator=torch.Generator().manual_seed(seed + 1))
     rollout = sample_chain(policy.model, policy.schedule, on, drawn, eta=0.0, generator=torch.Generator().manual_seed(seed))
     return {
