@@ -657,6 +657,20 @@ def test_resume_state_round_trips_an_optimiser_and_refuses_a_mixed_save(tmp_path
     assert load_state(tmp_path / "none") is None
 
 
+def test_training_into_a_finished_run_is_refused_and_keeps_its_weights(tmp_path: Path) -> None:
+    """A finished run keeps its weights and manifest but not its resume state; a fresh start there
+    would overwrite it (a pipeline rerun after the resume state left the tree), so it is refused."""
+    from d3p_training.resume import ResumeMismatchError, restore_rl_state
+
+    done = make_checkpoint(tmp_path / "finished", adaptor=True)
+    before = {f.name: f.read_bytes() for f in done.iterdir() if f.is_file()}
+    policy = load_checkpoint(done)
+    with pytest.raises(ResumeMismatchError, match="no resume state.*Use a new --out"):
+        restore_rl_state(done, preset("lift"), policy, {})
+    assert {f.name: f.read_bytes() for f in done.iterdir() if f.is_file()} == before
+    assert restore_rl_state(tmp_path / "fresh", preset("lift"), policy, {}) is None
+
+
 @pytest.mark.slow
 def test_a_run_resumes_from_its_committed_files_in_a_fresh_clone(tmp_path: Path) -> None:
     """Only what git keeps (no tb/, nothing else of the machine that trained) moves to a new

@@ -38,12 +38,16 @@ stage=${STAGE:-all}
 episodes=${EPISODES:-100}
 read -r -a d3p_only <<< "${D3P_ARGS:-}"
 
+# A finished run keeps its manifest and loses its resume state (docs/design.md); d3p-train rl
+# refuses to start over it, so a rerun passes it by. A killed run has both and resumes.
+finished() { [ -f "$1/manifest.json" ] && [ ! -f "$1/resume.json" ]; }
+
 if [ "$stage" != eval ]; then
-  .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@" "${d3p_only[@]}"
+  finished "$d3p" || .venv/bin/d3p-train rl --task "$task" --mode d3p --checkpoint "$bc" --out "$d3p" --seed "$seed" --iterations "$iterations" "$@" "${d3p_only[@]}"
   # DPPO gets the iterations (and so the env steps) the D3P run took: fewer than asked where
   # D3P_ARGS="--nfe-plateau-window 10" stopped it once its rollout NFE had stopped moving.
   d3p_iterations=$(.venv/bin/python -c 'import json, sys; print(json.load(open(sys.argv[1]))["provenance"]["iterations"])' "$d3p/manifest.json")
-  .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$d3p_iterations" "$@"
+  finished "$dppo" || .venv/bin/d3p-train rl --task "$task" --mode dppo --checkpoint "$bc" --out "$dppo" --seed "$seed" --iterations "$d3p_iterations" "$@"
 fi
 [ "$stage" = train ] && exit 0
 

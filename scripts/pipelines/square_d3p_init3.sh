@@ -8,6 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 out=checkpoints/square-d3p-init3-s0
-.venv/bin/d3p-train rl --task square --mode d3p --checkpoint checkpoints/square-bc-dppo-size --out "$out" --seed 0 --iterations 60 \
-  --set adaptor_clip=0.1 --set adaptor_lr=1e-3 --set adaptor_init_log_std=-0.5 --set adaptor_init_stride=3.0 --set beta=0.3 --set zeta2=3.0
+# A finished run has a manifest and no resume state; d3p-train rl refuses to start over it.
+[ -f "$out/manifest.json" ] && [ ! -f "$out/resume.json" ] ||
+  .venv/bin/d3p-train rl --task square --mode d3p --checkpoint checkpoints/square-bc-dppo-size --out "$out" --seed 0 --iterations 60 \
+    --set adaptor_clip=0.1 --set adaptor_lr=1e-3 --set adaptor_init_log_std=-0.5 --set adaptor_init_stride=3.0 --set beta=0.3 --set zeta2=3.0
 .venv/bin/d3p-train evaluate --episodes 100 --workers 2 --checkpoint "$out" --out results/rl/square/d3p-init3-s0 --sampler d3p

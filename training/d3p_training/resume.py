@@ -316,11 +316,17 @@ def rl_state(config: RLConfig, progress: RLProgress, parts: dict[str, Any], weig
 def restore_rl_state(out: Path, config: RLConfig, policy: Any, parts: dict[str, Any]) -> RLProgress | None:
     """Load ``out``'s resume state into ``policy`` and ``parts`` and return the run's progress, or
     None on a fresh ``out``. A state written with another configuration (but for the fields a
-    resumed run may change, ``RESUMABLE_FIELDS``) is refused. States of earlier versions are read too: without ``env_steps`` (0),
+    resumed run may change, ``RESUMABLE_FIELDS``) is refused, and so is an ``out`` that holds a
+    checkpoint without a resume state, which a fresh start would overwrite. States of earlier versions are read too: without ``env_steps`` (0),
     with the weights inside the state (before they were left to the checkpoint), and without
     ``sittings`` (rebuilt from the checkpoint's manifest)."""
     s = load_state(out)
     if s is None:
+        if (out / "manifest.json").exists():  # a save writes the resume state before the manifest
+            raise ResumeMismatchError(
+                f"{out} holds a checkpoint but no resume state (a finished run whose resume state left the tree, "
+                "or another stage's checkpoint); training would overwrite it. Use a new --out"
+            )
         return None
     path = out / REST
     saved, mine = RLConfig.from_dict(s["config"]).to_dict(), config.to_dict()  # fields added since: their defaults
