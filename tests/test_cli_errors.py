@@ -114,6 +114,9 @@ def test_train_bc_and_rl(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     _one_line_error(capsys, train_main([*rl, "--set", "update_epochs=0"]), "update_epochs must be >= 1")
     _one_line_error(capsys, train_main([*rl, "--mode", "fast"]), "--mode", "fast")
     _one_line_error(capsys, train_main([*rl[:4], str(tmp_path / "missing"), *rl[5:]]), "does not exist")
+    weights = (tiny_checkpoint / "model.safetensors").read_bytes()  # a checkpoint as --out: refused, not overwritten
+    _one_line_error(capsys, train_main([*rl[:6], str(tiny_checkpoint)]), str(tiny_checkpoint), "no resume state", "new --out")
+    assert (tiny_checkpoint / "model.safetensors").read_bytes() == weights
     _one_line_error(capsys, train_main(["rl", *rl[3:]]), "--task is required")
     _one_line_error(capsys, train_main(["rl", "--task", "kitchen", *rl[3:]]), "kitchen", "lift, can, square")
     _one_line_error(
